@@ -1,0 +1,6 @@
+"""scim_ros: open-world semantic scene understanding (SCIM) as a ROS 2 node graph.
+
+The ROS-free algorithms live in :mod:`scim_ros.core`; :mod:`scim_ros.ros` holds the thin rclpy nodes.
+"""
+
+__version__ = "0.1.0"
