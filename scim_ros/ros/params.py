@@ -25,7 +25,10 @@ def declare(node: Any, params: list[Param]) -> dict[str, Any]:
     values: dict[str, Any] = {}
     for p in params:
         if not node.has_parameter(p.name):  # use_sim_time is declared by rclpy itself
-            node.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description))
+            # an empty list would be typed BYTE_ARRAY and reject a string list from a params file
+            dynamic = isinstance(p.default, (list, tuple)) and len(p.default) == 0
+            node.declare_parameter(p.name, p.default,
+                                   ParameterDescriptor(description=p.description, dynamic_typing=dynamic))
         values[p.name] = node.get_parameter(p.name).value
     return values
 

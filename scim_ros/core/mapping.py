@@ -1,0 +1,771 @@
+"""Paper step 2: volumetric semantic map (TSDF + per-voxel class counts + mean uncertainty).
+
+The map is an Open3D tensor ``VoxelBlockGrid`` (sparse hash of dense ``res^3`` voxel blocks) with
+the attributes ``tsdf``, ``weight``, ``color`` (integrated by Open3D's own kernel), ``counts``
+(one vote counter per class), ``unc_mean`` and ``unc_weight`` (running mean of the pixel
+uncertainty).  The semantic update is a vectorised torch computation on the grid's own memory
+(zero-copy through dlpack), so it runs on the grid's device.
+
+Conventions that matter to users:
+
+* **Voxel centres.** Open3D's ray caster samples voxel ``floor(x / voxel_size)`` for a point
+  ``x`` (it treats voxel ``i`` as the cell ``[i, i+1) * voxel_size``) while its integrator stores
+  voxel ``i`` at ``i * voxel_size``; together that biases rendered depth by half a voxel.  We
+  integrate in a frame shifted by half a voxel, so voxel ``i`` holds the field at the *cell
+  centre* ``(i + 0.5) * voxel_size`` (world) and both kernels agree.  Open3D also truncates the
+  projected pixel coordinate; integration uses ``K`` shifted by half a pixel so it rounds.
+* **Global voxel ids.** Every block gets a serial number (``uid``) when it is first allocated;
+  a voxel's id is ``uid * res^3 + (z * res + y) * res + x`` (local coordinates in the block).
+  Ids are unique over the map's whole life (never reused after clearing), survive save/load
+  and device moves, and fit in int32 (``MAX_VOXEL_ID``), so ``/scim/render/voxel_ids`` (32SC1)
+  carries them losslessly.  ``Surface.voxel_ids`` and rendered ids are the same id space.
+* **Semantics.** A voxel of the frame's blocks receives a vote when it projects into the image
+  onto a valid depth ``d`` with ``|d - z| < band`` (band = truncation unless
+  ``semantic_band_voxels`` says otherwise), the pixel label is ``1..num_classes`` and the pixel
+  uncertainty is finite (when given).  Label 0 pixels do not vote; non-finite uncertainty
+  pixels are **dropped and counted** (``stats()['dropped_nonfinite_uncertainty']``).
+* **Bad input** (shapes, dtypes, K, pose, label range) raises ``MapInputError`` before the
+  grid is touched.  Non-finite / negative / out-of-range depth is invalid depth (counted).
+* **Memory** is bounded by ``block_count`` blocks; the grid starts smaller and doubles up to
+  it.  A frame that would need more raises ``MapFullError`` (the map is left unchanged).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import torch
+import torch.utils.dlpack as tdl
+
+__all__ = [
+    "MAX_VOXEL_ID", "MapError", "MapFullError", "MapInputError", "SemanticMap", "Surface",
+]
+
+MAX_VOXEL_ID = 2**31 - 1  # ids must fit the 32SC1 render topic
+_FORMAT = "scim_ros.semantic_map/1"
+_ATTRS = ("tsdf", "weight", "color", "counts", "unc_mean", "unc_weight")
+_U16_MAX = 65535
+
+
+class MapError(Exception):
+    """Base class of the mapping errors."""
+
+
+class MapInputError(MapError, ValueError):
+    """An input frame (or a render request) is malformed; the map was not touched."""
+
+
+class MapFullError(MapError, RuntimeError):
+    """The frame needs more voxel blocks than ``block_count`` allows; the map was not touched."""
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+# ----------------------------------------------------------------------------------------------
+
+def _to_torch(t: o3c.Tensor) -> torch.Tensor:
+    """Zero-copy torch view of an Open3D tensor (same device)."""
+    return tdl.from_dlpack(t.to_dlpack())
+
+
+def _writable(t: torch.Tensor) -> torch.Tensor:
+    """Same memory, a dtype torch can write (uint16 -> int16 bit view)."""
+    return t.view(torch.int16) if t.dtype == torch.uint16 else t
+
+
+def _to_o3d(t: torch.Tensor) -> o3c.Tensor:
+    """Zero-copy Open3D view of a contiguous torch tensor."""
+    return o3c.Tensor.from_dlpack(tdl.to_dlpack(t.contiguous()))
+
+
+def _torch_device(device: o3c.Device) -> torch.device:
+    if device.get_type() == o3c.Device.DeviceType.CUDA:
+        return torch.device("cuda", device.get_id())
+    return torch.device("cpu")
+
+
+def _u16_inc(x: torch.Tensor) -> torch.Tensor:
+    """Saturating +1 on uint16 values held in an int16 view (torch cannot write uint16)."""
+    v = x.to(torch.int32) & 0xFFFF
+    v = torch.clamp(v + 1, max=_U16_MAX)
+    return torch.where(v > 32767, v - 65536, v).to(torch.int16)
+
+
+def check_intrinsics(K: Any, what: str = "K") -> np.ndarray:
+    """3x3 finite pinhole intrinsics with positive focal lengths, as float64."""
+    if K is None:
+        raise MapInputError(f"{what} is missing (need a 3x3 intrinsic matrix)")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise MapInputError(f"{what} must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise MapInputError(f"{what} has non-finite entries")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or abs(K[0, 1]) > 1e-9:
+        raise MapInputError(f"{what} is not a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx,fy>0: {K.tolist()}")
+    return K
+
+
+def check_pose(T: Any, what: str = "pose", tol: float = 1e-3) -> np.ndarray:
+    """4x4 finite rigid camera-to-world transform (orthonormal rotation, det +1), as float64."""
+    if T is None:
+        raise MapInputError(f"{what} is missing (need a 4x4 camera-to-world matrix)")
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise MapInputError(f"{what} must be 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise MapInputError(f"{what} has non-finite entries (NaN/inf pose)")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol):
+        raise MapInputError(f"{what} last row must be [0,0,0,1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > tol or np.linalg.det(R) < 0:
+        raise MapInputError(f"{what} rotation is not orthonormal with det +1 (max |R^T R - I| = {err:.2e})")
+    return T
+
+
+def _atomic_path(path: Path, suffix: str) -> tuple[int, str]:
+    return tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
+
+
+# ----------------------------------------------------------------------------------------------
+# surface
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Surface:
+    """Surface voxels of the map (one point per voxel near the zero crossing), sorted by id.
+
+    ``points`` are the voxel centres moved onto the zero crossing along the TSDF gradient;
+    ``normals`` are unit TSDF gradients in the world frame (zero where undetermined).
+    ``uncertainty`` is NaN and ``labels`` 0 where a voxel never got a vote.
+    """
+
+    points: np.ndarray        # (N, 3) float32, world, metres
+    normals: np.ndarray       # (N, 3) float32
+    voxel_ids: np.ndarray     # (N,) int64, global, ascending
+    voxel_coords: np.ndarray  # (N, 3) int64 integer voxel coordinates (centre = (c + .5) * voxel_size)
+    labels: np.ndarray        # (N,) uint16, argmax of the class counts, 0 = no votes
+    votes: np.ndarray         # (N,) int32, total label votes
+    uncertainty: np.ndarray   # (N,) float32, mean pixel uncertainty, NaN = none
+    weight: np.ndarray        # (N,) float32, TSDF weight
+    colors: np.ndarray        # (N, 3) uint8
+
+    def __len__(self) -> int:
+        return int(self.voxel_ids.shape[0])
+
+    def index_of(self, voxel_ids: np.ndarray) -> np.ndarray:
+        """Row of each id in this surface, -1 where absent (e.g. -1 render pixels)."""
+        ids = np.asarray(voxel_ids, dtype=np.int64)
+        pos = np.searchsorted(self.voxel_ids, ids)
+        pos = np.clip(pos, 0, max(len(self) - 1, 0))
+        ok = (len(self) > 0) & (self.voxel_ids[pos] == ids) if len(self) else np.zeros(ids.shape, bool)
+        return np.where(ok, pos, -1)
+
+    def pointcloud_fields(self) -> dict[str, np.ndarray]:
+        """Fields of the ``/scim/map/voxels`` PointCloud2 (for ``conversions.arrays_to_pointcloud2``)."""
+        return {
+            "x": self.points[:, 0].astype(np.float32), "y": self.points[:, 1].astype(np.float32),
+            "z": self.points[:, 2].astype(np.float32), "label": self.labels.astype(np.uint16),
+            "uncertainty": self.uncertainty.astype(np.float32), "weight": self.weight.astype(np.float32),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# the map
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class _Counters:
+    frames_integrated: int = 0
+    frames_rejected: int = 0
+    invalid_depth_pixels: int = 0
+    dropped_nonfinite_uncertainty: int = 0
+    label_votes: int = 0
+    blocks_cleared: int = 0
+    last_integrate_ms: float = 0.0
+    last_semantic_ms: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+class SemanticMap:
+    """Semantic TSDF map: integrate RGB-D + labels + uncertainty, ray-cast it into any pose.
+
+    Parameters follow the paper's setup: 3 cm voxels, truncation ``trunc_voxels`` voxels,
+    depth range ``[depth_min, depth_max]`` m.  ``block_count`` bounds memory (blocks of
+    ``block_resolution^3`` voxels); ``initial_block_count`` is the first allocation, doubled on
+    demand.  ``clear_radius`` (m) drops blocks whose centre is further than that from the
+    camera before each frame.  ``o3d_threads`` / ``torch_threads`` set the (process-wide)
+    thread pools of Open3D (TBB, ``o3d.utility.set_max_threads``) and torch.
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 0.03,
+        trunc_voxels: float = 3.0,
+        depth_min: float = 0.1,
+        depth_max: float = 5.0,
+        block_resolution: int = 8,
+        block_count: int = 50000,
+        num_classes: int = 40,
+        device: str = "CPU:0",
+        clear_radius: float | None = None,
+        o3d_threads: int | None = None,
+        *,
+        torch_threads: int | None = None,
+        initial_block_count: int = 1024,
+        counts_dtype: str = "uint16",
+        semantic_band_voxels: float | None = None,
+        render_weight_threshold: float = 1.0,
+    ) -> None:
+        if not (voxel_size > 0 and math.isfinite(voxel_size)):
+            raise MapInputError(f"voxel_size must be > 0, got {voxel_size}")
+        if not (trunc_voxels >= 1.0):
+            raise MapInputError(f"trunc_voxels must be >= 1, got {trunc_voxels}")
+        if not (0 <= depth_min < depth_max):
+            raise MapInputError(f"need 0 <= depth_min < depth_max, got {depth_min}, {depth_max}")
+        if block_resolution not in (4, 8, 16):
+            raise MapInputError(f"block_resolution must be 4, 8 or 16, got {block_resolution}")
+        if int(num_classes) < 1:
+            raise MapInputError(f"num_classes must be >= 1, got {num_classes}")
+        if counts_dtype not in ("uint16", "float32"):
+            raise MapInputError(f"counts_dtype must be 'uint16' or 'float32', got {counts_dtype!r}")
+        res3 = block_resolution**3
+        max_blocks = (MAX_VOXEL_ID + 1) // res3
+        if not (1 <= block_count <= max_blocks):
+            raise MapInputError(f"block_count must be in [1, {max_blocks}] (int32 voxel ids), got {block_count}")
+        if clear_radius is not None and not clear_radius > 0:
+            raise MapInputError(f"clear_radius must be > 0 or None, got {clear_radius}")
+        self.voxel_size = float(voxel_size)
+        self.trunc_voxels = float(trunc_voxels)
+        self.depth_min = float(depth_min)
+        self.depth_max = float(depth_max)
+        self.block_resolution = int(block_resolution)
+        self.block_count = int(block_count)
+        self.num_classes = int(num_classes)
+        self.clear_radius = None if clear_radius is None else float(clear_radius)
+        self.counts_dtype = counts_dtype
+        self.semantic_band_voxels = None if semantic_band_voxels is None else float(semantic_band_voxels)
+        self.render_weight_threshold = float(render_weight_threshold)
+        self.o3d_threads = o3d_threads
+        self.torch_threads = torch_threads
+        if o3d_threads is not None:
+            o3d.utility.set_max_threads(int(o3d_threads))
+        if torch_threads is not None:
+            torch.set_num_threads(int(torch_threads))
+
+        self.device = o3c.Device(device)
+        self._tdev = _torch_device(self.device)
+        if self._tdev.type == "cuda" and not (o3c.cuda.is_available() and torch.cuda.is_available()):
+            raise MapInputError(f"device {device} needs CUDA builds of open3d and torch (available: "
+                                f"open3d {o3c.cuda.is_available()}, torch {torch.cuda.is_available()})")
+        self._res3 = res3
+        cap = int(min(self.block_count, max(16, initial_block_count)))
+        cdt = o3c.uint16 if counts_dtype == "uint16" else o3c.float32
+        self._vbg = o3d.t.geometry.VoxelBlockGrid(
+            _ATTRS, (o3c.float32, o3c.float32, o3c.float32, cdt, o3c.float32, o3c.float32),
+            (1, 1, 3, self.num_classes, 1, 1), self.voxel_size, self.block_resolution, cap, self.device)
+        self._uid = torch.full((cap,), -1, dtype=torch.int64, device=self._tdev)  # buf index -> block uid
+        self._uid_keys = torch.zeros((max(cap, 16), 3), dtype=torch.int32, device=self._tdev)  # uid -> key
+        self._next_uid = 0
+        r = self.block_resolution
+        zz, yy, xx = torch.meshgrid(torch.arange(r), torch.arange(r), torch.arange(r), indexing="ij")
+        self._local = torch.stack([xx, yy, zz], -1).reshape(-1, 3).to(self._tdev)  # (res3, 3) x,y,z; row = linear idx
+        self._c = _Counters()
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def frames_integrated(self) -> int:
+        return self._c.frames_integrated
+
+    @property
+    def trunc(self) -> float:
+        """Truncation distance in metres."""
+        return self.trunc_voxels * self.voxel_size
+
+    @property
+    def grid(self) -> o3d.t.geometry.VoxelBlockGrid:
+        """The underlying Open3D grid (voxel ``i`` sits at world ``(i + 0.5) * voxel_size``)."""
+        return self._vbg
+
+    def config(self) -> dict:
+        """Constructor arguments (what ``save`` records)."""
+        return dict(voxel_size=self.voxel_size, trunc_voxels=self.trunc_voxels, depth_min=self.depth_min,
+                    depth_max=self.depth_max, block_resolution=self.block_resolution,
+                    block_count=self.block_count, num_classes=self.num_classes, clear_radius=self.clear_radius,
+                    counts_dtype=self.counts_dtype, semantic_band_voxels=self.semantic_band_voxels,
+                    render_weight_threshold=self.render_weight_threshold)
+
+    # ------------------------------------------------------------------ memory
+    def _bytes_per_block(self) -> int:
+        return sum(int(np.prod(self._vbg.attribute(a).shape[1:])) * self._vbg.attribute(a).dtype.byte_size()
+                   for a in _ATTRS) + 12 + 8  # + key + uid
+
+    def memory_bytes(self) -> int:
+        """Bytes allocated for the voxel blocks (capacity, not just the used blocks)."""
+        return self._vbg.hashmap().capacity() * self._bytes_per_block()
+
+    def stats(self) -> dict:
+        """Blocks used / allocated / allowed, bytes, counters."""
+        hm = self._vbg.hashmap()
+        bpb = self._bytes_per_block()
+        c = self._c
+        return {
+            "blocks_used": int(hm.size()), "blocks_allocated": int(hm.capacity()), "block_count": self.block_count,
+            "bytes_per_block": bpb, "bytes_used": int(hm.size()) * bpb, "bytes_allocated": self.memory_bytes(),
+            "bytes_max": self.block_count * bpb, "voxel_size": self.voxel_size,
+            "block_resolution": self.block_resolution, "frames_integrated": c.frames_integrated,
+            "frames_rejected": c.frames_rejected, "invalid_depth_pixels": c.invalid_depth_pixels,
+            "dropped_nonfinite_uncertainty": c.dropped_nonfinite_uncertainty, "label_votes": c.label_votes,
+            "blocks_cleared": c.blocks_cleared, "blocks_ever": self._next_uid,
+            "last_integrate_ms": c.last_integrate_ms, "last_semantic_ms": c.last_semantic_ms,
+            "device": str(self.device),
+        }
+
+    # ------------------------------------------------------------------ frames
+    def _shifted(self, K: np.ndarray, pose: np.ndarray) -> tuple[o3c.Tensor, o3c.Tensor, np.ndarray]:
+        """Intrinsic (rounding pixels) and extrinsic (half-voxel grid frame) for integration."""
+        Ki = K.copy()
+        Ki[0, 2] += 0.5
+        Ki[1, 2] += 0.5
+        shift = np.eye(4)
+        shift[:3, 3] = 0.5 * self.voxel_size
+        E = np.linalg.inv(pose) @ shift  # grid frame -> camera
+        return o3c.Tensor(Ki), o3c.Tensor(E), E
+
+    def _validate_frame(self, depth, K, pose, labels, uncertainty, color):
+        if depth is None:
+            raise MapInputError("depth is missing")
+        depth = np.asarray(depth)
+        if depth.ndim != 2 or depth.shape[0] < 1 or depth.shape[1] < 1:
+            raise MapInputError(f"depth must be an H x W image, got shape {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise MapInputError(f"depth must be float metres (convert mm first), got dtype {depth.dtype}")
+        H, W = depth.shape
+        K = check_intrinsics(K)
+        pose = check_pose(pose)
+        if labels is not None:
+            labels = np.asarray(labels)
+            if labels.shape != (H, W):
+                raise MapInputError(f"labels shape {labels.shape} != depth shape {(H, W)}")
+            if not np.issubdtype(labels.dtype, np.integer):
+                raise MapInputError(f"labels must be integer ids, got dtype {labels.dtype}")
+            if labels.size:
+                lo, hi = int(labels.min()), int(labels.max())
+                if lo < 0 or hi > self.num_classes:
+                    raise MapInputError(f"labels out of range [0, {self.num_classes}] (got min {lo}, max {hi}); "
+                                        "construct the map with a larger num_classes")
+        if uncertainty is not None:
+            uncertainty = np.asarray(uncertainty)
+            if uncertainty.shape != (H, W):
+                raise MapInputError(f"uncertainty shape {uncertainty.shape} != depth shape {(H, W)}")
+            if not np.issubdtype(uncertainty.dtype, np.floating):
+                raise MapInputError(f"uncertainty must be float, got dtype {uncertainty.dtype}")
+        if color is not None:
+            color = np.asarray(color)
+            if color.shape != (H, W, 3):
+                raise MapInputError(f"color shape {color.shape} != {(H, W, 3)} (must match depth)")
+            if color.dtype != np.uint8:
+                raise MapInputError(f"color must be uint8 RGB, got dtype {color.dtype}")
+        d = depth.astype(np.float32, copy=True)
+        bad = ~np.isfinite(d) | (d < self.depth_min) | (d > self.depth_max)
+        d[bad] = 0.0
+        return d, K, pose, labels, uncertainty, color, int(bad.sum())
+
+    def integrate(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray, labels: np.ndarray | None = None,
+                  uncertainty: np.ndarray | None = None, color: np.ndarray | None = None) -> None:
+        """Fuse one frame (depth m, 3x3 K, 4x4 camera-to-world pose, optional labels/uncertainty/colour).
+
+        Raises ``MapInputError`` / ``MapFullError`` without touching the map.
+        """
+        t0 = time.perf_counter()
+        try:
+            d, K, pose, labels, uncertainty, color, n_bad = self._validate_frame(
+                depth, K, pose, labels, uncertainty, color)
+            Ki, E, E_np = self._shifted(K, pose)
+            dev = self.device
+            dimg = o3d.t.geometry.Image(o3c.Tensor(d).to(dev))
+            hm = self._vbg.hashmap()
+            bc = self._vbg.compute_unique_block_coordinates(dimg, Ki, E, 1.0, self.depth_max, self.trunc_voxels)
+            far = self._far_blocks(pose) if self.clear_radius is not None else None
+            n_far = 0 if far is None else int(far.shape[0])
+            n_new = 0
+            if bc.shape[0] > 0:
+                _, found = hm.find(bc)
+                new_keys = bc[found.logical_not()]
+                n_new = int(new_keys.shape[0])
+            need = int(hm.size()) - n_far + n_new
+            if need > self.block_count:
+                raise MapFullError(
+                    f"semantic map is full: this frame needs {need} voxel blocks but block_count = "
+                    f"{self.block_count} ({self.block_count * self._bytes_per_block() / 1e6:.0f} MB); "
+                    "construct SemanticMap with a larger block_count or set clear_radius")
+            if self._next_uid + n_new > (MAX_VOXEL_ID + 1) // self._res3:
+                raise MapFullError("voxel id space (int32) exhausted: too many blocks allocated over the map's life")
+        except MapError:
+            self._c.frames_rejected += 1
+            raise
+        # ---- from here on the frame is accepted and the grid is modified
+        if n_far:
+            hm.erase(far)
+            self._c.blocks_cleared += n_far
+        if n_new:
+            self._ensure_capacity(int(hm.size()) + n_new)
+            hm = self._vbg.hashmap()
+            buf_new, ok = hm.activate(new_keys)
+            buf_new_t = _to_torch(buf_new).to(torch.int64)
+            ok_t = _to_torch(ok)
+            if not bool(ok_t.all()):  # cannot happen: keys were checked absent and unique
+                raise RuntimeError("open3d failed to activate new voxel blocks")
+            self._init_blocks(buf_new_t, _to_torch(new_keys))
+        if bc.shape[0] > 0:
+            if color is not None:
+                # open3d accepts (float depth, float colour) or (uint16 depth, uint8 colour)
+                cimg = o3d.t.geometry.Image(o3c.Tensor(color.astype(np.float32)).to(dev))
+                self._vbg.integrate(bc, dimg, cimg, Ki, Ki, E, 1.0, self.depth_max, self.trunc_voxels)
+            else:
+                self._vbg.integrate(bc, dimg, Ki, E, 1.0, self.depth_max, self.trunc_voxels)
+        t1 = time.perf_counter()
+        if bc.shape[0] > 0 and (labels is not None or uncertainty is not None):
+            self._integrate_semantics(bc, d, K, E_np, labels, uncertainty)
+        t2 = time.perf_counter()
+        c = self._c
+        c.frames_integrated += 1
+        c.invalid_depth_pixels += n_bad
+        c.last_integrate_ms = (t2 - t0) * 1e3
+        c.last_semantic_ms = (t2 - t1) * 1e3
+
+    def _far_blocks(self, pose: np.ndarray) -> o3c.Tensor | None:
+        hm = self._vbg.hashmap()
+        if hm.size() == 0:
+            return None
+        keys = _to_torch(hm.key_tensor()[hm.active_buf_indices().to(o3c.int64)]).to(torch.float64)
+        bsize = self.voxel_size * self.block_resolution
+        centres = (keys + 0.5) * bsize
+        cam = torch.as_tensor(pose[:3, 3], dtype=torch.float64, device=self._tdev)
+        far = torch.linalg.norm(centres - cam, dim=1) > self.clear_radius
+        if not bool(far.any()):
+            return None
+        return _to_o3d(keys[far].round().to(torch.int32))
+
+    def _ensure_capacity(self, n: int) -> None:
+        """Grow the hash map (doubling, capped at block_count) and carry the block uids along."""
+        hm = self._vbg.hashmap()
+        cap = int(hm.capacity())
+        if n <= cap:
+            return
+        new_cap = min(self.block_count, max(n, 2 * cap))
+        active = hm.active_buf_indices().to(o3c.int64)
+        keys = hm.key_tensor()[active].clone()
+        uids = self._uid[_to_torch(active)].clone()
+        hm.reserve(new_cap)
+        buf, ok = hm.find(keys)
+        if not bool(_to_torch(ok).all()):
+            raise RuntimeError("open3d lost voxel blocks while growing the hash map")
+        self._uid = torch.full((int(hm.capacity()),), -1, dtype=torch.int64, device=self._tdev)
+        self._uid[_to_torch(buf).to(torch.int64)] = uids
+
+    def _init_blocks(self, buf: torch.Tensor, keys: torch.Tensor) -> None:
+        """Zero new blocks (Open3D reuses freed slots without clearing) and give them uids."""
+        for a in _ATTRS:
+            # unobserved tsdf = +1 (free): the ray caster then strides a truncation per step
+            # through unobserved voxels instead of one voxel (weight 0 keeps them out of everything)
+            _writable(_to_torch(self._vbg.attribute(a)))[buf] = 1 if a == "tsdf" else 0
+        n = int(buf.shape[0])
+        uids = torch.arange(self._next_uid, self._next_uid + n, dtype=torch.int64, device=self._tdev)
+        self._uid[buf] = uids
+        if self._next_uid + n > self._uid_keys.shape[0]:
+            grown = torch.zeros((max(2 * self._uid_keys.shape[0], self._next_uid + n), 3), dtype=torch.int32,
+                                device=self._tdev)
+            grown[: self._next_uid] = self._uid_keys[: self._next_uid]
+            self._uid_keys = grown
+        self._uid_keys[self._next_uid: self._next_uid + n] = keys.to(torch.int32)
+        self._next_uid += n
+
+    def _integrate_semantics(self, bc: o3c.Tensor, d: np.ndarray, K: np.ndarray, E: np.ndarray,
+                             labels: np.ndarray | None, uncertainty: np.ndarray | None) -> None:
+        """Vote for the voxels of the frame's blocks that lie within the band around the depth."""
+        tdev = self._tdev
+        hm = self._vbg.hashmap()
+        buf, _ = hm.find(bc)
+        buf_t = _to_torch(buf).to(torch.int64)
+        keys = _to_torch(bc).to(torch.float32)
+        r, vs, res3 = self.block_resolution, self.voxel_size, self._res3
+        R = torch.as_tensor(E[:3, :3], dtype=torch.float32, device=tdev)
+        t = torch.as_tensor(E[:3, 3], dtype=torch.float32, device=tdev)
+        # camera coordinates = R (key * r * vs) + t  +  R (local * vs): per block + per local offset
+        blk = (keys * (r * vs)) @ R.T + t                              # (M, 3)
+        loc = (self._local.to(torch.float32) * vs) @ R.T               # (res3, 3)
+        z = blk[:, None, 2] + loc[None, :, 2]                          # (M, res3)
+        H, W = d.shape
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+        u = torch.floor((blk[:, None, 0] + loc[None, :, 0]) * (fx / zs) + cx + 0.5)
+        v = torch.floor((blk[:, None, 1] + loc[None, :, 1]) * (fy / zs) + cy + 0.5)
+        inb = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        sel = inb.nonzero()                                            # (P, 2): block row, local idx
+        bi, li = sel[:, 0], sel[:, 1]
+        pix = (v[bi, li].to(torch.int64) * W + u[bi, li].to(torch.int64))
+        depth_t = torch.from_numpy(d).to(tdev).reshape(-1)
+        dz = depth_t[pix]
+        band = (self.semantic_band_voxels if self.semantic_band_voxels is not None else self.trunc_voxels) * vs
+        vote = (dz > 0) & (torch.abs(dz - z[bi, li]) < band)
+        if labels is not None:
+            lab = torch.from_numpy(labels.astype(np.int64, copy=False)).to(tdev).reshape(-1)[pix]
+            vote &= lab > 0
+        if uncertainty is not None:
+            unc = torch.from_numpy(np.ascontiguousarray(uncertainty, dtype=np.float32)).to(tdev).reshape(-1)[pix]
+            fin = torch.isfinite(unc)
+            self._c.dropped_nonfinite_uncertainty += int((vote & ~fin).sum())
+            vote &= fin
+        idx = vote.nonzero().squeeze(1)
+        lin = buf_t[bi[idx]] * res3 + li[idx]
+        if labels is not None and idx.numel():
+            cls = lab[idx] - 1
+            counts = _to_torch(self._vbg.attribute("counts")).reshape(-1, self.num_classes)
+            if self.counts_dtype == "uint16":
+                c16 = counts.view(torch.int16)
+                c16[lin, cls] = _u16_inc(c16[lin, cls])
+            else:
+                counts[lin, cls] += 1.0
+            self._c.label_votes += int(idx.numel())
+        if uncertainty is not None and idx.numel():
+            um = _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)
+            uw = _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)
+            w = uw[lin]
+            um[lin] = (um[lin] * w + unc[idx]) / (w + 1.0)
+            uw[lin] = w + 1.0
+
+    # ------------------------------------------------------------------ lookups
+    def _active(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(buf indices int64, keys int64) of the active blocks."""
+        hm = self._vbg.hashmap()
+        if hm.size() == 0:
+            z = torch.zeros((0,), dtype=torch.int64, device=self._tdev)
+            return z, torch.zeros((0, 3), dtype=torch.int64, device=self._tdev)
+        act = hm.active_buf_indices().to(o3c.int64)
+        return _to_torch(act).clone(), _to_torch(hm.key_tensor()[act]).to(torch.int64)
+
+    def active_block_keys(self) -> np.ndarray:
+        """(n, 3) int32 block coordinates of the allocated blocks."""
+        return self._active()[1].cpu().numpy().astype(np.int32)
+
+    def _linear_of_coords(self, coords: torch.Tensor) -> torch.Tensor:
+        """Flat voxel index (buf * res3 + local) of integer voxel coords (N, 3), -1 where unallocated."""
+        r = self.block_resolution
+        if coords.shape[0] == 0:
+            return torch.zeros((0,), dtype=torch.int64, device=self._tdev)
+        blk = torch.div(coords, r, rounding_mode="floor")
+        loc = coords - blk * r
+        buf, ok = self._vbg.hashmap().find(_to_o3d(blk.to(torch.int32)))
+        buf_t = _to_torch(buf).to(torch.int64)
+        lin = buf_t * self._res3 + (loc[:, 2] * r + loc[:, 1]) * r + loc[:, 0]
+        return torch.where(_to_torch(ok), lin, torch.full_like(lin, -1))
+
+    def linear_to_ids(self, lin: torch.Tensor) -> torch.Tensor:
+        """Global voxel ids of flat voxel indices (buf * res3 + local); -1 stays -1."""
+        ok = lin >= 0
+        linc = torch.where(ok, lin, torch.zeros_like(lin))
+        ids = self._uid[torch.div(linc, self._res3, rounding_mode="floor")] * self._res3 + linc % self._res3
+        return torch.where(ok, ids, torch.full_like(ids, -1))
+
+    def voxel_coords_of(self, voxel_ids: np.ndarray) -> np.ndarray:
+        """Integer voxel coordinates (N, 3) int64 of global ids (also for cleared blocks); -1 ids raise."""
+        ids = torch.as_tensor(np.asarray(voxel_ids, dtype=np.int64), device=self._tdev).reshape(-1)
+        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self._next_uid * self._res3):
+            raise MapInputError("voxel id out of range of this map")
+        r = self.block_resolution
+        uid = torch.div(ids, self._res3, rounding_mode="floor")
+        loc = ids % self._res3
+        key = self._uid_keys[uid].to(torch.int64)
+        xyz = torch.stack([loc % r, (loc // r) % r, loc // (r * r)], 1)
+        return (key * r + xyz).cpu().numpy()
+
+    def class_counts(self, voxel_ids: np.ndarray) -> np.ndarray:
+        """(N, num_classes) vote counts of voxels by global id (zeros for ids not in the map now)."""
+        ids = np.asarray(voxel_ids, dtype=np.int64).reshape(-1)
+        out = np.zeros((ids.shape[0], self.num_classes), dtype=np.int64)
+        ok = ids >= 0
+        if not ok.any():
+            return out
+        coords = torch.as_tensor(self.voxel_coords_of(ids[ok]), device=self._tdev)
+        lin = self._linear_of_coords(coords)
+        # a slot may have been cleared and reused by another block: check the uid too
+        lin = torch.where(self.linear_to_ids(lin) == torch.as_tensor(ids[ok], device=self._tdev), lin, -1)
+        good = lin >= 0
+        cnt = self._gather_counts(lin[good])
+        sub = np.zeros((int(ok.sum()), self.num_classes), dtype=np.int64)
+        sub[good.cpu().numpy()] = cnt.cpu().numpy()
+        out[ok] = sub
+        return out
+
+    def _gather_counts(self, lin: torch.Tensor) -> torch.Tensor:
+        counts = _to_torch(self._vbg.attribute("counts")).reshape(-1, self.num_classes)
+        g = counts.view(torch.int16)[lin].to(torch.int64) & 0xFFFF if self.counts_dtype == "uint16" else \
+            counts[lin].to(torch.int64)
+        return g
+
+    def lookup(self, lin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(labels int64, votes int64, uncertainty float32 NaN=none) of flat voxel indices (all >= 0)."""
+        cnt = self._gather_counts(lin)
+        if cnt.shape[0] == 0:
+            e = torch.zeros((0,), dtype=torch.int64, device=self._tdev)
+            return e, e, torch.zeros((0,), dtype=torch.float32, device=self._tdev)
+        best, arg = cnt.max(dim=1)  # ties -> lowest id (torch returns the first maximum)
+        votes = cnt.sum(dim=1)
+        labels = torch.where(best > 0, arg + 1, torch.zeros_like(arg))
+        um = _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[lin]
+        uw = _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[lin]
+        unc = torch.where(uw > 0, um, torch.full_like(um, float("nan")))
+        return labels, votes, unc
+
+    # ------------------------------------------------------------------ outputs
+    def render(self, K: np.ndarray, pose: np.ndarray, width: int, height: int, **kwargs: Any):
+        """Ray-cast the map into a camera (see ``scim_ros.core.rendering.render``)."""
+        from scim_ros.core.rendering import render
+
+        return render(self, K, pose, width, height, **kwargs)
+
+    def surface(self, weight_threshold: float = 1.0, band_voxels: float = 1.0) -> Surface:
+        """Voxels with weight >= threshold whose |sdf| <= band_voxels voxels (default one voxel:
+        every cell that can contain the zero crossing, so rendered voxel ids are found here)."""
+        tdev = self._tdev
+        buf, keys = self._active()
+        r, res3, vs = self.block_resolution, self._res3, self.voxel_size
+        tsdf = _to_torch(self._vbg.attribute("tsdf")).reshape(-1)
+        wgt = _to_torch(self._vbg.attribute("weight")).reshape(-1)
+        lin = (buf[:, None] * res3 + torch.arange(res3, device=tdev)[None]).reshape(-1)
+        sdf_m = tsdf[lin] * self.trunc
+        keep = (wgt[lin] >= weight_threshold) & (wgt[lin] > 0) & (sdf_m.abs() <= band_voxels * vs)
+        k = keep.nonzero().squeeze(1)
+        lin = lin[k]
+        sdf_m = sdf_m[k]
+        coords = keys[torch.div(k, res3, rounding_mode="floor")] * r + self._local[k % res3]
+        # normals: central differences of the TSDF (one-sided at unobserved neighbours)
+        grad = torch.zeros((lin.shape[0], 3), dtype=torch.float32, device=tdev)
+        for ax in range(3):
+            off = torch.zeros(3, dtype=torch.int64, device=tdev)
+            off[ax] = 1
+            lp = self._linear_of_coords(coords + off)
+            lm = self._linear_of_coords(coords - off)
+            okp = lp >= 0
+            okm = lm >= 0
+            okp[okp.clone()] = wgt[lp[okp]] > 0
+            okm[okm.clone()] = wgt[lm[okm]] > 0
+            tp = torch.where(okp, tsdf[lp.clamp(min=0)], tsdf[lin])
+            tm = torch.where(okm, tsdf[lm.clamp(min=0)], tsdf[lin])
+            span = okp.to(torch.float32) + okm.to(torch.float32)
+            grad[:, ax] = torch.where(span > 0, (tp - tm) / span.clamp(min=1), torch.zeros_like(tp))
+        norm = torch.linalg.norm(grad, dim=1, keepdim=True)
+        normals = torch.where(norm > 1e-9, grad / norm.clamp(min=1e-9), torch.zeros_like(grad))
+        centre = (coords.to(torch.float32) + 0.5) * vs
+        points = centre - sdf_m[:, None] * normals
+        labels, votes, unc = self.lookup(lin)
+        ids = self.linear_to_ids(lin)
+        order = torch.argsort(ids)
+        col = _to_torch(self._vbg.attribute("color")).reshape(-1, 3)[lin]
+        s = Surface(
+            points=points[order].cpu().numpy().astype(np.float32),
+            normals=normals[order].cpu().numpy().astype(np.float32),
+            voxel_ids=ids[order].cpu().numpy(),
+            voxel_coords=coords[order].cpu().numpy(),
+            labels=labels[order].cpu().numpy().astype(np.uint16),
+            votes=votes[order].cpu().numpy().astype(np.int32),
+            uncertainty=unc[order].cpu().numpy().astype(np.float32),
+            weight=wgt[lin][order].cpu().numpy().astype(np.float32),
+            colors=np.clip(col[order].cpu().numpy() + 0.5, 0, 255).astype(np.uint8),
+        )
+        return s
+
+    def export_ply(self, path: str | os.PathLike, weight_threshold: float = 1.0) -> Path:
+        """Surface points coloured by class (``classes.palette``) with label/uncertainty/id fields."""
+        from scim_ros.core.classes import palette
+
+        path = Path(path)
+        s = self.surface(weight_threshold)
+        pal = palette(max(256, self.num_classes + 1))
+        pc = o3d.t.geometry.PointCloud(o3c.Tensor(s.points))
+        pc.point.normals = o3c.Tensor(s.normals)
+        pc.point.colors = o3c.Tensor(pal[s.labels.astype(np.int64)].astype(np.float32) / 255.0)
+        pc.point.label = o3c.Tensor(s.labels.astype(np.int32)[:, None])
+        pc.point.uncertainty = o3c.Tensor(s.uncertainty[:, None])
+        pc.point.weight = o3c.Tensor(s.weight[:, None])
+        pc.point.voxel_id = o3c.Tensor(s.voxel_ids[:, None])
+        fd, tmp = _atomic_path(path, ".ply")
+        os.close(fd)
+        try:
+            if not o3d.t.io.write_point_cloud(tmp, pc, write_ascii=False):
+                raise OSError(f"open3d could not write {path}")
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike, compress: bool = True) -> Path:
+        """Write the whole map to one .npz (atomically: temp file in the same folder + os.replace)."""
+        path = Path(path)
+        buf, keys = self._active()
+        order = np.lexsort(keys.cpu().numpy().T[::-1]) if keys.shape[0] else np.zeros(0, np.int64)
+        order_t = torch.as_tensor(order, device=self._tdev)
+        buf, keys = buf[order_t], keys[order_t]
+        arrays: dict[str, np.ndarray] = {
+            "format": np.array(_FORMAT),
+            "config": np.array(json.dumps(self.config())),
+            "counters": np.array(json.dumps({k: v for k, v in vars(self._c).items() if k != "extra"})),
+            "keys": keys.cpu().numpy().astype(np.int32),
+            "uids": self._uid[buf].cpu().numpy(),
+            "uid_keys": self._uid_keys[: self._next_uid].cpu().numpy(),
+        }
+        for a in _ATTRS:
+            arrays[f"attr_{a}"] = _to_torch(self._vbg.attribute(a))[buf].cpu().numpy()
+        fd, tmp = _atomic_path(path, ".npz")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                (np.savez_compressed if compress else np.savez)(f, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str = "CPU:0", **overrides: Any) -> SemanticMap:
+        """Restore a map written by ``save`` (same blocks, values, ids and counters)."""
+        with np.load(Path(path), allow_pickle=False) as z:
+            if "format" not in z or str(z["format"]) != _FORMAT:
+                raise MapInputError(f"{path} is not a scim_ros semantic map ({_FORMAT})")
+            cfg = json.loads(str(z["config"]))
+            cfg.update(overrides)
+            keys = z["keys"]
+            n = int(keys.shape[0])
+            cfg["block_count"] = max(int(cfg["block_count"]), n)
+            m = cls(device=device, initial_block_count=max(n, 16), **cfg)
+            cnt = json.loads(str(z["counters"]))
+            uid_keys = z["uid_keys"]
+            m._uid_keys = torch.zeros((max(16, uid_keys.shape[0]), 3), dtype=torch.int32, device=m._tdev)
+            m._uid_keys[: uid_keys.shape[0]] = torch.from_numpy(uid_keys).to(m._tdev)
+            m._next_uid = int(uid_keys.shape[0])
+            for k, v in cnt.items():
+                setattr(m._c, k, v)
+            if n:
+                hm = m._vbg.hashmap()
+                buf, ok = hm.activate(o3c.Tensor(keys).to(m.device))
+                if not bool(_to_torch(ok).all()):
+                    raise MapInputError(f"{path}: duplicate block keys")
+                buf_t = _to_torch(buf).to(torch.int64)
+                for a in _ATTRS:
+                    _writable(_to_torch(m._vbg.attribute(a)))[buf_t] = _writable(
+                        torch.from_numpy(z[f"attr_{a}"])).to(m._tdev)
+                m._uid[buf_t] = torch.from_numpy(z["uids"]).to(m._tdev)
+        return m

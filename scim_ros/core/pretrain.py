@@ -1,0 +1,486 @@
+"""The base segmentation model: trained from scratch on synthetic scenes without the novel classes.
+
+Why from scratch: no ImageNet / COCO weights may be downloaded. The synthetic scenes
+(:mod:`scim_ros.core.synth`) use seeds disjoint from evaluation (evaluation 0..99, validation
+900+, training 1000+). Novel classes (television, books, towel: ``classes.NOVEL_CLASS_IDS``) are
+mapped to ignore; a share of the training scenes contain them (so the model sees them only as
+"don't care") and the rest do not.
+
+Training: random scale + crop, horizontal flip, brightness / contrast / hue jitter; AdamW with a
+linear warm-up and a poly schedule sized to the real number of iterations; a fixed validation
+split evaluated every ``val_every`` iterations; the best state by validation mIoU over known
+classes is kept; a last-state file (model, optimiser, scheduler, RNG, best) makes ``resume``
+exact. At the end the best state is calibrated (uncertainty ``delta``, see
+:func:`scim_ros.core.uncertainty.calibrate_delta`) and saved atomically with its metadata.
+
+``cached_base_model(config)`` trains once into ``<repo>/cache/models`` under a file lock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from scim_ros.core import classes
+from scim_ros.core import segmentation as seg
+from scim_ros.core import uncertainty as unc
+
+IGNORE_INDEX = 255
+MODEL_DIR = seg.REPO_ROOT / "cache" / "models"
+TRAIN_SEED_BASE = 1000
+VAL_SEED_BASE = 900
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """All knobs of one pretraining run (stored in the checkpoint meta)."""
+
+    name: str = "default"
+    train_seeds: tuple[int, ...] = tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48))
+    val_seeds: tuple[int, ...] = tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4))
+    frames_per_scene: int = 20     # frames taken from each training scene
+    val_frames_per_scene: int = 12
+    width: int = 320               # scene resolution
+    height: int = 240
+    crop: tuple[int, int] = (192, 144)   # (w, h) training crop
+    scale_range: tuple[float, float] = (0.6, 1.1)  # random rescale of the frame before cropping
+    batch_size: int = 8
+    iterations: int = 1400
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 50
+    poly_power: float = 0.9
+    val_every: int = 200
+    seed: int = 0
+    model: dict[str, Any] = field(default_factory=lambda: dict(seg.DEFAULT_LIGHT_CONFIG))
+    file_name: str = seg.DEFAULT_MODEL_FILE
+    num_threads: int = 2
+
+    def to_meta(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["train_seeds"], d["val_seeds"] = list(self.train_seeds), list(self.val_seeds)
+        d["crop"], d["scale_range"] = list(self.crop), list(self.scale_range)
+        return d
+
+
+CONFIGS: dict[str, PretrainConfig] = {
+    "default": PretrainConfig(),
+    # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
+    "test": PretrainConfig(
+        name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 8)),
+        val_seeds=(VAL_SEED_BASE, VAL_SEED_BASE + 1), frames_per_scene=10, val_frames_per_scene=6,
+        width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=220, lr=3e-3,
+        warmup=20, val_every=55, file_name="test_resnet18_v3plus.pt",
+    ),
+}
+
+
+def get_config(config: str | PretrainConfig, **overrides: Any) -> PretrainConfig:
+    if isinstance(config, str):
+        if config not in CONFIGS:
+            raise ValueError(f"pretrain config {config!r} unknown; choose one of {sorted(CONFIGS)}")
+        config = CONFIGS[config]
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return replace(config, **overrides) if overrides else config
+
+
+# ---------------------------------------------------------------------------------------------
+# data
+# ---------------------------------------------------------------------------------------------
+
+
+def labels_to_targets(labels: np.ndarray, num_classes: int = classes.NUM_CLASSES,
+                      ignore_ids: Sequence[int] = classes.NOVEL_CLASS_IDS) -> np.ndarray:
+    """NYU40 ids -> training targets: channel ``id - 1``; 0, novel ids and ids > C -> :data:`IGNORE_INDEX`."""
+    lut = np.full(65536, IGNORE_INDEX, np.uint8)
+    lut[1:num_classes + 1] = np.arange(num_classes, dtype=np.uint8)
+    for i in ignore_ids:
+        lut[int(i)] = IGNORE_INDEX
+    return lut[np.asarray(labels, dtype=np.uint16)]
+
+
+@dataclass
+class FrameSet:
+    """Frames in memory: ``rgb`` N x H x W x 3 uint8, ``labels`` N x H x W uint16 NYU40 ids."""
+
+    rgb: np.ndarray
+    labels: np.ndarray
+    scenes: list[dict[str, Any]]  # per scene: seed, frames, novel classes present
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+
+def novel_for_seed(seed: int, share: float = 0.5) -> tuple[int, ...]:
+    """Novel classes placed in training scene ``seed``: about ``share`` of the scenes get 1-3 of
+    them (so the model sees them only as ignore), the others none. Deterministic in the seed."""
+    rng = np.random.default_rng(int(seed) * 7919 + 17)
+    if rng.random() >= share:
+        return ()
+    k = int(rng.integers(1, len(classes.NOVEL_CLASS_IDS) + 1))
+    return tuple(sorted(int(i) for i in rng.choice(classes.NOVEL_CLASS_IDS, size=k, replace=False)))
+
+
+def _scene_frames(seed: int, n_frames: int, width: int, height: int, novel: Sequence[int]
+                  ) -> tuple[list[np.ndarray], list[np.ndarray], dict[str, Any]]:
+    """(rgb list, label list, info) of the first trajectory of synthetic scene ``seed``."""
+    from scim_ros.core import scene as scene_mod
+    from scim_ros.core import synth
+
+    path = synth.cached_scene(int(seed), novel=tuple(novel), n_frames=n_frames, width=width, height=height,
+                              trajectories=1)[0]
+    sc = scene_mod.Scene.open(path)
+    rgb, lab = [], []
+    for fr in sc.frames():
+        if fr.labels is None:
+            raise ValueError(f"synthetic scene {path} has no labels")
+        rgb.append(fr.color)
+        lab.append(fr.labels)
+    info: dict[str, Any] = {"seed": int(seed), "frames": len(rgb), "novel_requested": list(novel)}
+    meta_path = Path(path) / "scene_meta.json"
+    if meta_path.is_file():
+        m = json.loads(meta_path.read_text())
+        info["novel_present"] = m.get("novel_present")
+        info["generator_version"] = m.get("generator_version")
+    return rgb, lab, info
+
+
+def load_frames(seeds: Sequence[int], frames_per_scene: int, width: int, height: int,
+                novel: Callable[[int], Sequence[int]] = novel_for_seed, progress: bool = False) -> FrameSet:
+    """All frames of the given synthetic scenes (generated / cached by :mod:`scim_ros.core.synth`);
+    ``novel(seed)`` gives the novel classes placed in each scene."""
+    rgbs, labs, infos = [], [], []
+    it: Any = seeds
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(seeds, desc="scenes", unit="scene", leave=False)
+    for s in it:
+        r, lab, info = _scene_frames(int(s), frames_per_scene, width, height, novel(int(s)))
+        rgbs += r
+        labs += lab
+        infos.append(info)
+    if not rgbs:
+        raise ValueError(f"no frames in scenes {list(seeds)}")
+    return FrameSet(np.stack(rgbs), np.stack(labs).astype(np.uint16), infos)
+
+
+# ---------------------------------------------------------------------------------------------
+# augmentation (torch, with an explicit generator so resume is exact)
+# ---------------------------------------------------------------------------------------------
+
+
+def _hue_matrix(theta: torch.Tensor) -> torch.Tensor:
+    """B x 3 x 3 rotation of RGB about the grey axis (a hue shift by ``theta`` radians)."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    k = 1.0 / 3.0
+    sq = math.sqrt(1.0 / 3.0)
+    a = c + (1 - c) * k
+    b = (1 - c) * k - sq * s
+    d = (1 - c) * k + sq * s
+    row0 = torch.stack([a, b, d], -1)
+    row1 = torch.stack([d, a, b], -1)
+    row2 = torch.stack([b, d, a], -1)
+    return torch.stack([row0, row1, row2], 1)
+
+
+def augment_batch(rgb: np.ndarray, targets: np.ndarray, crop: tuple[int, int], scale_range: tuple[float, float],
+                  gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """uint8 frames + targets -> (float RGB in 0..255, B x 3 x h x w; long targets B x h x w).
+
+    Random rescale, random crop (padding with ignore when the scaled frame is smaller), flip,
+    brightness / contrast / hue jitter. Normalisation (meta input) is applied by the caller.
+    """
+    cw, ch = crop
+    xs, ys = [], []
+    for i in range(len(rgb)):
+        x = torch.from_numpy(rgb[i]).permute(2, 0, 1).float()[None]
+        y = torch.from_numpy(targets[i].astype(np.int64))[None, None].float()
+        s = float(scale_range[0] + (scale_range[1] - scale_range[0]) * torch.rand(1, generator=gen))
+        h, w = x.shape[-2:]
+        nh, nw = max(8, round(h * s)), max(8, round(w * s))
+        x = F.interpolate(x, size=(nh, nw), mode="bilinear", align_corners=False)
+        y = F.interpolate(y, size=(nh, nw), mode="nearest")
+        ph, pw = max(0, ch - nh), max(0, cw - nw)
+        if ph or pw:
+            x = F.pad(x, (0, pw, 0, ph), value=0.0)
+            y = F.pad(y, (0, pw, 0, ph), value=float(IGNORE_INDEX))
+        h, w = x.shape[-2:]
+        top = int(torch.randint(0, h - ch + 1, (1,), generator=gen))
+        left = int(torch.randint(0, w - cw + 1, (1,), generator=gen))
+        x, y = x[..., top:top + ch, left:left + cw], y[..., top:top + ch, left:left + cw]
+        if torch.rand(1, generator=gen) < 0.5:
+            x, y = x.flip(-1), y.flip(-1)
+        xs.append(x)
+        ys.append(y)
+    x = torch.cat(xs)
+    y = torch.cat(ys)[:, 0].long()
+    b = len(x)
+    bright = 1.0 + 0.5 * (torch.rand(b, generator=gen) - 0.5)
+    contrast = 1.0 + 0.5 * (torch.rand(b, generator=gen) - 0.5)
+    hue = (torch.rand(b, generator=gen) - 0.5) * (2 * math.pi * 0.1)  # +-0.05 turn
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * contrast.view(b, 1, 1, 1) + mean
+    x = torch.einsum("bij,bjhw->bihw", _hue_matrix(hue), x) * bright.view(b, 1, 1, 1)
+    return x.clamp(0, 255), y
+
+
+def normalise_float(x255: torch.Tensor, meta: dict[str, Any]) -> torch.Tensor:
+    """Float RGB in 0..255 -> network input per ``meta["input"]`` (same as :func:`seg.preprocess`)."""
+    inp = meta["input"]
+    x = x255 * float(inp["scale"])
+    if inp.get("mean") is not None:
+        x = x - torch.tensor(inp["mean"], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    if inp.get("std") is not None:
+        x = x / torch.tensor(inp["std"], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation
+# ---------------------------------------------------------------------------------------------
+
+
+def confusion(pred: np.ndarray, target: np.ndarray, num_classes: int) -> np.ndarray:
+    """C x C confusion (rows = target channel) over pixels whose target is not ignored."""
+    m = target != IGNORE_INDEX
+    idx = target[m].astype(np.int64) * num_classes + pred[m].astype(np.int64)
+    return np.bincount(idx, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+
+
+def miou_known(conf: np.ndarray) -> dict[str, Any]:
+    """mIoU over known classes present in the ground truth (novel channels are ignored targets)."""
+    tp = np.diag(conf).astype(np.float64)
+    gt = conf.sum(1).astype(np.float64)
+    pr = conf.sum(0).astype(np.float64)
+    present = gt > 0
+    iou = np.where(present, tp / np.maximum(gt + pr - tp, 1), np.nan)
+    return {"miou": float(np.nanmean(iou)) if present.any() else 0.0,
+            "pixel_acc": float(tp.sum() / max(gt.sum(), 1)), "classes_present": int(present.sum()),
+            "iou": {int(i + 1): round(float(v), 4) for i, v in enumerate(iou) if present[i]}}
+
+
+def evaluate(segmenter: seg.Segmenter, frames: FrameSet, batch_size: int = 8) -> dict[str, Any]:
+    """Validation mIoU on known classes plus the uncertainty's AUROC novel vs known pixels."""
+    res = segmenter.predict(frames.rgb, batch_size=batch_size, return_logits=False)
+    lut = np.zeros(65536, np.int64)
+    lut[np.asarray(segmenter.class_ids)] = np.arange(segmenter.num_classes)
+    pred = lut[res.labels]
+    target = labels_to_targets(frames.labels, segmenter.num_classes)
+    out = miou_known(confusion(pred, target, segmenter.num_classes))
+    novel = np.isin(frames.labels, classes.NOVEL_CLASS_IDS)
+    known = target != IGNORE_INDEX
+    out["novel_pixels"] = int(novel.sum())
+    if novel.any():
+        out["auroc_sml"] = unc.auroc(res.uncertainty[novel], res.uncertainty[known])
+        out["auroc_entropy"] = unc.auroc(res.entropy[novel], res.entropy[known])
+    out["_uncertainty"] = res.uncertainty  # for calibration (dropped before storing)
+    out["_known"], out["_novel"] = known, novel
+    out["_correct"] = known & (pred == target)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+# ---------------------------------------------------------------------------------------------
+
+
+def poly_lr(it: int, total: int, warmup: int, power: float) -> float:
+    """LR factor: linear warm-up for ``warmup`` iterations, then ``(1 - t)^power`` to 0 at ``total``."""
+    if it < warmup:
+        return (it + 1) / warmup
+    t = min(1.0, (it - warmup) / max(1, total - warmup))
+    return max(0.0, 1.0 - t) ** power
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def last_state_path(out: Path) -> Path:
+    return out.with_name(out.name + ".last")
+
+
+def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] | None = None,
+          resume: bool = False, device: str = "cpu", progress: bool = True,
+          log: Callable[[str], None] | None = print, **overrides: Any) -> Path:
+    """Train the base model; returns the checkpoint path (written atomically, with meta)."""
+    cfg = get_config(config, **overrides)
+    out = Path(out) if out is not None else MODEL_DIR / cfg.file_name
+    say = log or (lambda s: None)
+    seg.set_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    t_data = time.perf_counter()
+    train_set = load_frames(cfg.train_seeds, cfg.frames_per_scene, cfg.width, cfg.height, progress=progress)
+    # validation scenes all contain the novel classes: calibration of delta and AUROC need them
+    val_set = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
+                          novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress)
+    t_data = time.perf_counter() - t_data
+    train_targets = labels_to_targets(train_set.labels)
+    say(f"pretrain[{cfg.name}]: {len(train_set)} train frames from {len(cfg.train_seeds)} scenes, "
+        f"{len(val_set)} val frames, data {t_data:.0f}s")
+
+    model = seg.build_model(num_classes=classes.NUM_CLASSES, **cfg.model).to(device)
+    meta = seg.model_meta(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda it: poly_lr(it, cfg.iterations, cfg.warmup, cfg.poly_power))
+    start, best, best_state, history, train_time = 0, -1.0, None, [], 0.0
+    last = last_state_path(out)
+    if resume and last.is_file():
+        st = torch.load(last, map_location="cpu", weights_only=True)
+        if st["config"] != cfg.to_meta():
+            raise ValueError(f"{last} was written by a different config; delete it or drop --resume")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        gen.set_state(st["gen"])
+        torch.set_rng_state(st["torch_rng"])
+        start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
+        history, train_time = list(st["history"]), float(st["train_time"])
+        say(f"pretrain[{cfg.name}]: resumed at iteration {start}/{cfg.iterations} (best mIoU {best:.3f})")
+
+    def validate(it: int) -> float:
+        nonlocal best, best_state
+        model.eval()
+        r = evaluate(seg.Segmenter(model, meta, device=device), val_set)
+        score = r["miou"]
+        history.append({"iteration": it, "miou": round(score, 4), "pixel_acc": round(r["pixel_acc"], 4),
+                        "auroc_sml": round(r.get("auroc_sml", float("nan")), 4)})
+        if score > best:
+            best = score
+            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        model.train()
+        return score
+
+    def save_last(it: int) -> None:
+        _atomic_torch_save({"config": cfg.to_meta(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+                            "scheduler": sched.state_dict(), "gen": gen.get_state(),
+                            "torch_rng": torch.get_rng_state(), "iteration": it, "best": best,
+                            "best_state": best_state, "history": history, "train_time": train_time}, last)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.iterations, initial=start, desc=f"pretrain[{cfg.name}]", unit="it")
+    model.train()
+    n = len(train_set)
+    order = torch.randperm(n, generator=gen)
+    pos = 0
+    t0 = time.perf_counter()
+    it = start
+    try:
+        for it in range(start, cfg.iterations):
+            if pos + cfg.batch_size > n:
+                order, pos = torch.randperm(n, generator=gen), 0
+            idx = order[pos:pos + cfg.batch_size].numpy()
+            pos += cfg.batch_size
+            x, y = augment_batch(train_set.rgb[idx], train_targets[idx], cfg.crop, cfg.scale_range, gen)
+            x, y = normalise_float(x, meta).to(device), y.to(device)
+            outd = model(x)
+            loss = F.cross_entropy(outd["out"], y, ignore_index=IGNORE_INDEX)
+            if "aux" in outd:
+                loss = loss + 0.4 * F.cross_entropy(outd["aux"], y, ignore_index=IGNORE_INDEX)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(loss):.3f}", best=f"{max(best, 0):.3f}")
+            done = it + 1
+            if done % cfg.val_every == 0 or done == cfg.iterations:
+                train_time += time.perf_counter() - t0
+                score = validate(done)
+                say(f"pretrain[{cfg.name}]: it {done} loss {float(loss):.3f} val mIoU {score:.3f} best {best:.3f}")
+                save_last(done)
+                t0 = time.perf_counter()
+    finally:
+        if bar is not None:
+            bar.close()
+    if best_state is None:  # e.g. iterations == 0
+        validate(cfg.iterations)
+    iters_run = cfg.iterations - start
+
+    model.load_state_dict(best_state)
+    model.eval()
+    segm = seg.Segmenter(model, meta, device=device)
+    r = evaluate(segm, val_set)
+    if r["_novel"].any():
+        cal = unc.calibrate_delta(r["_uncertainty"][r["_known"]], r["_uncertainty"][r["_novel"]])
+    else:
+        cal = unc.calibrate_delta(r["_uncertainty"][r["_known"]], known_correct=r["_correct"][r["_known"]],
+                                  percentile=80.0)
+    cal["calibration_data"] = f"validation scenes {list(cfg.val_seeds)} ({len(val_set)} frames)"
+    meta["uncertainty"] = {"method": "sml", "params": dict(unc.SML_DEFAULTS), **cal}
+    meta["train"] = {
+        "config": cfg.to_meta(), "seed": cfg.seed, "device": device, "torch": torch.__version__,
+        "host": platform.node(), "data": {"train": train_set.scenes, "val": val_set.scenes,
+                                          "train_frames": len(train_set), "val_frames": len(val_set)},
+        "iterations": cfg.iterations, "iterations_this_run": iters_run, "train_time_s": round(train_time, 1),
+        "it_per_s": round(iters_run / max(train_time, 1e-9), 3) if iters_run else None,
+        "data_time_s": round(t_data, 1), "history": history,
+        "val": {k: v for k, v in r.items() if not k.startswith("_")},
+        "novel_class_ids": list(classes.NOVEL_CLASS_IDS), "ignore": "0 and novel ids mapped to ignore",
+    }
+    seg.save_checkpoint(out, model, meta)
+    say(f"pretrain[{cfg.name}]: wrote {out} (val mIoU {r['miou']:.3f}, AUROC {r.get('auroc_sml', float('nan')):.3f},"
+        f" delta {cal['delta']:.3f}, {train_time:.0f}s training)")
+    with contextlib.suppress(FileNotFoundError):
+        last.unlink()
+    return out
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def cached_base_model(config: str = "default", progress: bool = False) -> Path:
+    """Path of the cached base model of ``config`` ("default" | "test"), training it once if absent.
+
+    A file lock makes parallel callers (pytest workers, nodes) wait for one training run. For
+    ``"default"`` the path is :func:`segmentation.default_checkpoint_path` when ``$SCIM_MODEL``
+    is unset.
+    """
+    cfg = get_config(config)
+    out = MODEL_DIR / cfg.file_name
+    if out.is_file():
+        return out
+    with _file_lock(out.with_name(out.name + ".lock")):
+        if not out.is_file():
+            train(cfg, out, resume=True, progress=progress, log=None)
+    return out
+
+

@@ -1,0 +1,337 @@
+"""Each node in-process with rclpy, fed with synthetic messages; bad messages are drops, not crashes."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+
+from scim_ros import conversions as cv  # noqa: E402
+from scim_ros.ros import common  # noqa: E402
+
+pytestmark = pytest.mark.ros
+W, H = 64, 48
+
+
+class Harness:
+    """An rclpy context of its own, a probe node and an executor spun until a condition holds."""
+
+    def __init__(self) -> None:
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.ex = MultiThreadedExecutor(num_threads=3, context=self.ctx)
+        self.probe = rclpy.create_node("probe", context=self.ctx)
+        self.ex.add_node(self.probe)
+        self.nodes: list[Any] = []
+        self.got: dict[str, list[Any]] = {}
+
+    def add(self, node: Any) -> Any:
+        self.nodes.append(node)
+        self.ex.add_node(node)
+        return node
+
+    def listen(self, topic: str, msg_type: Any, qos: Any = None) -> list[Any]:
+        box = self.got.setdefault(topic, [])
+        self.probe.create_subscription(msg_type, topic, box.append, qos or common.make_qos("reliable", 100))
+        return box
+
+    def pub(self, topic: str, msg_type: Any) -> Any:
+        return self.probe.create_publisher(msg_type, topic, common.make_qos("reliable", 100))
+
+    def spin_until(self, cond: Callable[[], bool], timeout: float = 20.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            self.ex.spin_once(timeout_sec=0.02)
+        return cond()
+
+    def wait_matched(self, publisher: Any, n: int = 1, timeout: float = 10.0) -> None:
+        assert self.spin_until(lambda: publisher.get_subscription_count() >= n, timeout), "no subscriber matched"
+
+    def close(self) -> None:
+        for n in self.nodes:
+            if hasattr(n, "close"):
+                n.close()
+            self.ex.remove_node(n)
+            n.destroy_node()
+        self.probe.destroy_node()
+        self.ex.shutdown()
+        rclpy.shutdown(context=self.ctx)
+
+
+@pytest.fixture
+def h():
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+def statuses(box: list[Any], node: str) -> list[dict]:
+    return [d for d in (json.loads(m.data) for m in box) if d["node"] == node]
+
+
+def overrides(**kw: Any) -> list[Parameter]:
+    return [Parameter(k, value=v) for k, v in kw.items()]
+
+
+# ------------------------------------------------------------------ segmentation
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A randomly initialised light model: enough to check shapes, headers, ids and drops."""
+    import torch
+
+    from scim_ros.core import segmentation as seg
+
+    torch.manual_seed(0)
+    model = seg.build_model("deeplabv3plus", "resnet18", num_classes=42, output_stride=16,
+                            aspp_channels=32, decoder_channels=32)
+    meta = seg.model_meta(model, class_ids=list(range(1, 43)))
+    return seg.save_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt", model, meta)
+
+
+def color_msg(stamp_ns: int, enc: str = "rgb8", w: int = W, h: int = H) -> Image:
+    rng = np.random.default_rng(stamp_ns)
+    if enc == "mono16":
+        img = rng.integers(0, 255, (h, w), dtype=np.uint16)
+    else:
+        img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    return cv.numpy_to_image(img, enc, cv.make_header(stamp_ns, "camera", "rclpy"), "rclpy")
+
+
+def test_segmentation_publishes_three_outputs_with_the_colour_header(h, tiny_checkpoint):
+    from scim_ros.ros.segmentation_node import SegmentationNode
+
+    node = h.add(SegmentationNode(context=h.ctx, parameter_overrides=overrides(
+        model_path=str(tiny_checkpoint), feature_every=2, queue_size=8, threads=1, status_period_s=0.2)))
+    labels = h.listen("/scim/semantics/labels", Image)
+    unc = h.listen("/scim/semantics/uncertainty", Image)
+    feats = h.listen("/scim/semantics/features", Image)
+    status = h.listen("/scim/status", String, common.latched_qos())
+    pub = h.pub("/camera/color/image_raw", Image)
+    h.wait_matched(pub)
+    stamps = [1_000_000_000 + i * 33_000_000 for i in range(4)]
+    for s in stamps:
+        pub.publish(color_msg(s))
+    pub.publish(color_msg(5, enc="mono16"))  # wrong encoding: counted, not a crash
+    bad = color_msg(6)
+    bad.data = bad.data[:-7]  # size mismatch
+    pub.publish(bad)
+    assert h.spin_until(lambda: len(labels) == 4 and node.counters.get("drop_bad_image") == 2, 60)
+    assert [cv.stamp_to_ns(m.header.stamp) for m in labels] == stamps
+    assert [cv.stamp_to_ns(m.header.stamp) for m in unc] == stamps
+    assert [cv.stamp_to_ns(m.header.stamp) for m in feats] == stamps[::2]  # every 2nd frame
+    for m in labels + unc + feats:
+        assert m.header.frame_id == "camera"
+    lab = cv.image_to_numpy(labels[0], "mono16")
+    assert lab.shape == (H, W) and lab.min() >= 1 and lab.max() <= 42
+    u = cv.image_to_numpy(unc[0], "32FC1")
+    assert u.shape == (H, W) and np.isfinite(u).all()
+    f = cv.image_to_numpy(feats[0])
+    assert f.shape[:2] == (H // 8, W // 8) and feats[0].encoding == f"32FC{f.shape[2]}"
+    assert h.spin_until(lambda: any(d["counters"].get("drop_bad_image") == 2
+                                    for d in statuses(status, "segmentation")), 10)
+
+
+def test_segmentation_bounded_queue_drops_oldest(h, tiny_checkpoint):
+    from scim_ros.ros.segmentation_node import SegmentationNode
+
+    node = h.add(SegmentationNode(context=h.ctx, parameter_overrides=overrides(
+        model_path=str(tiny_checkpoint), queue_size=1, threads=1, feature_every=0, qos_depth=50)))
+    labels = h.listen("/scim/semantics/labels", Image)
+    pub = h.pub("/camera/color/image_raw", Image)
+    h.wait_matched(pub)
+    n = 30
+    for i in range(n):
+        pub.publish(color_msg(10 + i, w=320, h=240))
+    assert h.spin_until(lambda: node.counters.get("frames_in") == n, 30)
+    assert h.spin_until(lambda: len(labels) + node.counters.get("drop_queue_full") == n, 60)
+    assert node.counters.get("drop_queue_full") > 0 and len(labels) >= 1
+    got = [cv.stamp_to_ns(m.header.stamp) for m in labels]
+    assert got == sorted(got) and got[-1] == 10 + n - 1  # newest wins
+
+
+# ------------------------------------------------------------------ mapping + rendering
+MW, MH = 160, 120  # (the ray caster reads its range map at 1/8: tiny images render poorly)
+K = np.array([[100.0, 0, MW / 2], [0, 100.0, MH / 2], [0, 0, 1.0]])
+
+
+def frame_msgs(stamp_ns: int, x: float = 0.0, depth_m: float = 1.0, label: int = 5, mm: bool = True):
+    """Depth (a wall at depth_m), labels, uncertainty, camera info and pose of one frame."""
+    hdr = cv.make_header(stamp_ns, "camera", "rclpy")
+    if mm:
+        depth = cv.numpy_to_image(np.full((MH, MW), int(depth_m * 1000), np.uint16), "16UC1", hdr, "rclpy")
+    else:
+        depth = cv.numpy_to_image(np.full((MH, MW), depth_m, np.float32), "32FC1", hdr, "rclpy")
+    labels = np.full((MH, MW), label, np.uint16)
+    labels[:, : MW // 4] = 41  # a novel id of an adapted model: does not vote in a 40-class map
+    T = np.eye(4)
+    T[0, 3] = x
+    return {
+        "/camera/depth/image_raw": depth,
+        "/scim/semantics/labels": cv.numpy_to_image(labels, "mono16", hdr, "rclpy"),
+        "/scim/semantics/uncertainty": cv.numpy_to_image(np.full((MH, MW), 0.1, np.float32), "32FC1", hdr, "rclpy"),
+        "/camera/color/camera_info": cv.make_camera_info(K, MW, MH, hdr, "rclpy"),
+        "/camera/pose": cv.matrix_to_pose_stamped(T, cv.make_header(stamp_ns, "map", "rclpy"), "rclpy"),
+    }
+
+
+MAP_OVERRIDES = dict(voxel_size=0.05, block_count=2000, publish_period_s=0.2, status_period_s=0.2,
+                     sync_timeout_s=1.0, pose_type="pose_stamped", threads=1)
+
+
+def start_mapping(h: Harness, **kw: Any):
+    from geometry_msgs.msg import PoseStamped
+
+    from scim_ros.ros.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.rendering_node import RenderingNode
+
+    store = MapStore()
+    mapping = h.add(MappingNode(store, context=h.ctx, parameter_overrides=overrides(**{**MAP_OVERRIDES, **kw})))
+    rendering = h.add(RenderingNode(store, context=h.ctx))
+    types = {"/camera/depth/image_raw": Image, "/scim/semantics/labels": Image,
+             "/scim/semantics/uncertainty": Image, "/camera/color/camera_info": CameraInfo,
+             "/camera/pose": PoseStamped}
+    pubs = {t: h.pub(t, ty) for t, ty in types.items()}
+    for p in pubs.values():
+        h.wait_matched(p)
+    return store, mapping, rendering, pubs
+
+
+def send(pubs: dict, msgs: dict, order: list[str] | None = None) -> None:
+    for t in order or list(msgs):
+        pubs[t].publish(msgs[t])
+
+
+def test_mapping_integrates_and_publishes_voxels(h):
+    from geometry_msgs.msg import PoseStamped
+
+    store, mapping, rendering, pubs = start_mapping(h)
+    voxels = h.listen("/scim/map/voxels", PointCloud2)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    stamps = [2_000_000_000 + i * 100_000_000 for i in range(3)]
+    for i, s in enumerate(stamps):
+        msgs = frame_msgs(s, x=0.02 * i, mm=(i != 1))
+        order = list(msgs)[::-1] if i == 2 else None  # pose + info before the images: any order works
+        send(pubs, msgs, order)
+    assert h.spin_until(lambda: len(keyframes) == 3, 30), mapping.counters.snapshot()
+    assert [cv.stamp_to_ns(m.header.stamp) for m in keyframes] == stamps
+    assert [k.stamp_ns for k in store.keyframes] == stamps and store.map.frames_integrated == 3
+    assert mapping.counters.get("label_pixels_out_of_range") == 3 * MH * (MW // 4)
+    assert h.spin_until(lambda: len(voxels) > 0 and voxels[-1].width > 100, 10)
+    arrays = cv.pointcloud2_to_arrays(voxels[-1])
+    assert set(arrays) == {"x", "y", "z", "label", "uncertainty", "weight"}
+    assert np.all(np.abs(arrays["z"] - 1.0) < 0.11)  # the wall at 1 m
+    assert set(np.unique(arrays["label"])) <= {0, 5}
+    # the rendering of a keyframe sees the wall with its label
+    r = rendering.render_keyframe(store.keyframes[0], publish=False)
+    hit = r.voxel_ids >= 0
+    assert hit.mean() > 0.5 and np.all(np.abs(r.depth[hit] - 1.0) < 0.11)
+    assert np.mean(r.labels[hit] == 5) > 0.9
+
+
+def test_mapping_bad_messages_are_counted_drops(h):
+    from geometry_msgs.msg import PoseStamped
+
+    store, mapping, rendering, pubs = start_mapping(h)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    status = h.listen("/scim/status", String, common.latched_qos())
+    # 1: depth with a wrong encoding
+    m = frame_msgs(10)
+    hdr = m["/camera/depth/image_raw"].header
+    m["/camera/depth/image_raw"] = cv.numpy_to_image(np.zeros((MH, MW, 3), np.uint8), "rgb8", hdr, "rclpy")
+    send(pubs, m)
+    # 2: NaN pose
+    m = frame_msgs(20)
+    m["/camera/pose"].pose.position.x = float("nan")
+    send(pubs, m)
+    # 3: labels of another size
+    m = frame_msgs(30)
+    m["/scim/semantics/labels"] = cv.numpy_to_image(np.ones((MH // 2, MW // 2), np.uint16), "mono16",
+                                                    m["/scim/semantics/labels"].header, "rclpy")
+    send(pubs, m)
+    # 4: no labels at all (times out after sync_timeout_s), 5: a good frame
+    m = frame_msgs(40)
+    del m["/scim/semantics/labels"]
+    send(pubs, m)
+    send(pubs, frame_msgs(50))
+    assert h.spin_until(lambda: len(keyframes) == 1, 20), mapping.counters.snapshot()
+    c = mapping.counters
+    assert h.spin_until(lambda: c.get("drop_bad_frame") == 2 and c.get("drop_bad_pose") == 1, 10), c.snapshot()
+    # frame 40 lacked labels: superseded by the labels of frame 50
+    assert c.get("drop_superseded") == 1 and c.get("missing_labels") == 1, c.snapshot()
+    assert c.get("bad_pose_msgs") == 1
+    assert [k.stamp_ns for k in store.keyframes] == [50] and store.map.frames_integrated == 1
+    assert h.spin_until(lambda: any(d["counters"].get("drop_bad_frame") == 2 and d.get("keyframes") == 1
+                                    for d in statuses(status, "mapping")), 10)
+
+
+def test_mapping_save_load_services(h, tmp_path):
+    from geometry_msgs.msg import PoseStamped
+    from std_srvs.srv import Trigger
+
+    store, mapping, rendering, pubs = start_mapping(h)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    send(pubs, frame_msgs(100))
+    assert h.spin_until(lambda: len(keyframes) == 1, 20)
+
+    def call(name: str):
+        cli = h.probe.create_client(Trigger, name)
+        assert cli.wait_for_service(timeout_sec=5)
+        fut = cli.call_async(Trigger.Request())
+        assert h.spin_until(fut.done, 20)
+        return fut.result()
+
+    r = call("/scim/map/save")
+    assert not r.success and "map_path" in r.message  # no path yet
+    path = tmp_path / "m.npz"
+    mapping.set_parameters([Parameter("map_path", value=str(path))])
+    r = call("/scim/map/save")
+    assert r.success, r.message
+    assert path.is_file() and (tmp_path / "m.npz.keyframes.json").is_file()
+    send(pubs, frame_msgs(200, x=0.05))
+    assert h.spin_until(lambda: len(keyframes) == 2, 20)
+    r = call("/scim/map/load")
+    assert r.success and "1 keyframes" in r.message, r.message
+    assert [k.stamp_ns for k in store.keyframes] == [100] and store.map.frames_integrated == 1
+    mapping.set_parameters([Parameter("map_path", value=str(tmp_path / "missing.npz"))])
+    r = call("/scim/map/load")
+    assert not r.success and "does not exist" in r.message
+    assert [k.stamp_ns for k in store.keyframes] == [100]  # a failed load leaves the map alone
+
+
+def test_render_keyframes_service_publishes_with_source_header(h):
+    from geometry_msgs.msg import PoseStamped
+    from std_srvs.srv import Trigger
+
+    store, mapping, rendering, pubs = start_mapping(h)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    outs = {k: h.listen(f"/scim/render/{k}", Image) for k in ("depth", "labels", "uncertainty", "voxel_ids")}
+    cli = h.probe.create_client(Trigger, "/scim/render/keyframes")
+    assert cli.wait_for_service(timeout_sec=5)
+    fut = cli.call_async(Trigger.Request())
+    assert h.spin_until(fut.done, 10) and not fut.result().success  # nothing integrated yet
+    for s in (300, 400):
+        send(pubs, frame_msgs(s))
+    assert h.spin_until(lambda: len(keyframes) == 2, 20)
+    fut = cli.call_async(Trigger.Request())
+    assert h.spin_until(fut.done, 10) and fut.result().success
+    assert h.spin_until(lambda: all(len(v) == 2 for v in outs.values()), 20)
+    enc = {"depth": "32FC1", "labels": "mono16", "uncertainty": "32FC1", "voxel_ids": "32SC1"}
+    for k, box in outs.items():
+        assert [cv.stamp_to_ns(m.header.stamp) for m in box] == [300, 400]
+        assert all(m.encoding == enc[k] and m.header.frame_id == "camera" for m in box)
+    ids = cv.image_to_numpy(outs["voxel_ids"][0], "32SC1")
+    assert (ids >= 0).mean() > 0.5

@@ -1,0 +1,220 @@
+"""Trainer: last-layer extension, a short fine-tuning run, resume, bag input and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from scim_ros import conversions as cv
+from scim_ros.core import bag as bagio
+from scim_ros.core import segmentation as seg
+from scim_ros.core.training import (
+    PseudoLabelDataset,
+    Trainer,
+    TrainConfig,
+    TrainingError,
+    augment,
+    extend_last_layer,
+    extend_model,
+    heldout_split,
+    load_pseudolabel_bag,
+    parse_classes,
+    state_path,
+    train,
+)
+
+TINY = dict(arch="deeplabv3plus", backbone="resnet18", num_classes=40, output_stride=16, aspp_channels=16,
+            decoder_channels=16)
+
+
+def _tiny_base(aux: bool = False, seed: int = 0) -> tuple[seg.SegmentationModel, dict]:
+    torch.manual_seed(seed)
+    model = seg.build_model(aux=aux, **TINY).eval()
+    return model, seg.model_meta(model, input_norm={"scale": 1 / 255, "mean": [0.5] * 3, "std": [0.25] * 3})
+
+
+def _frames(n: int = 12, H: int = 48, W: int = 64, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Left half class 1 (reddish), right half class 2 (greenish), a blue square = novel 41, a 0 border."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        rgb = np.zeros((H, W, 3), np.uint8)
+        lab = np.zeros((H, W), np.uint16)
+        rgb[:, : W // 2] = (200, 60, 60)
+        lab[:, : W // 2] = 1
+        rgb[:, W // 2:] = (60, 200, 60)
+        lab[:, W // 2:] = 2
+        y, x = rng.integers(4, H - 20), rng.integers(4, W - 20)
+        rgb[y:y + 16, x:x + 16] = (40, 40, 220)
+        lab[y:y + 16, x:x + 16] = 41
+        lab[:2] = 0
+        rgb = np.clip(rgb.astype(int) + rng.integers(-15, 16, rgb.shape), 0, 255).astype(np.uint8)
+        out.append((rgb, lab))
+    return out
+
+
+@pytest.mark.parametrize("aux", [False, True])
+def test_extension_keeps_old_outputs_identical(aux: bool) -> None:
+    model, meta = _tiny_base(aux=aux)
+    x = torch.randn(2, 3, 40, 48)
+    with torch.no_grad():
+        before = model(x)
+    model, meta2 = extend_model(model, meta, [41, 42], seed=3)
+    with torch.no_grad():
+        after = model(x)
+    assert after["out"].shape[1] == 42 and model.config.num_classes == 42
+    assert torch.equal(after["out"][:, :40], before["out"])
+    assert torch.equal(after["features"], before["features"])
+    if aux:
+        assert after["aux"].shape[1] == 42
+        assert torch.equal(after["aux"][:, :40], before["aux"])
+    assert meta2["class_ids"] == list(range(1, 43)) and meta2["class_names"][-2:] == ["c1", "c2"]
+    assert meta["num_classes"] == 40                               # the base meta is untouched
+    new = model.get_last_layer().weight[40:]
+    assert new.abs().max() > 0 and new.std() > 0                  # freshly initialised, not zero
+    # seeded: the same seed gives the same new rows
+    m2, _ = extend_model(_tiny_base(aux=aux)[0], meta, [41, 42], seed=3)
+    assert torch.equal(m2.get_last_layer().weight, model.get_last_layer().weight)
+    small = seg.build_model(**{**TINY, "num_classes": 10})
+    small_meta = {**meta, "class_ids": list(range(1, 11)), "class_names": [str(i) for i in range(10)],
+                  "num_classes": 10}
+    with pytest.raises(TrainingError, match="known ids"):
+        extend_model(small, small_meta, [12])
+    assert extend_last_layer(model, 0) is model
+
+
+def test_heldout_split_is_fixed_blocked_and_disjoint() -> None:
+    tr, va = heldout_split(100, block=5, every=10)
+    assert len(va) == 10 and set(tr).isdisjoint(va) and sorted(tr + va) == list(range(100))
+    assert va == list(range(25, 30)) + list(range(75, 80))       # contiguous blocks, spread out
+    assert heldout_split(100, 5, 10) == (tr, va)
+    tr, va = heldout_split(12, block=5, every=10)                 # too few frames for a held-out block
+    assert len(va) == 1 and len(tr) == 11
+    assert heldout_split(1) == ([0], [])
+
+
+def test_augment_shapes_and_label_alignment() -> None:
+    rgb, lab = _frames(1)[0]
+    rng = np.random.default_rng(0)
+    r, t = augment(rgb, lab, rng, crop=32, brightness=0.0, hue=0.0)
+    assert r.shape == (32, 32, 3) and t.shape == (32, 32)
+    # without colour jitter every crop pixel keeps its (rgb, label) pair
+    blue = (r[..., 2] > 150) & (r[..., 0] < 120)
+    assert (t[blue] == 41).all()
+    r, t = augment(rgb, lab, rng, crop=500, hue=0.1, brightness=0.3)       # crop capped to the image
+    assert r.shape == rgb.shape and r.dtype == np.uint8
+
+
+def test_short_training_lowers_loss_resumes_and_writes_a_loadable_checkpoint(tmp_path: Path) -> None:
+    base = _tiny_base()
+    data = PseudoLabelDataset(_frames(8), parse_classes({"41": {"name": "c1", "kind": "novel"}}))
+    cfg = TrainConfig(epochs=3, lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2)
+    t = Trainer(base, data, tmp_path / "a.pt", cfg, progress=False, log=None)
+    first = t.evaluate(t.train_idx)["loss"]
+    res = t.fit()
+    assert len(t.val_idx) == 2 and set(t.val_idx).isdisjoint(t.train_idx)
+    assert res.history[-1]["train_loss"] < res.history[0]["train_loss"]
+    assert t.evaluate(t.train_idx)["loss"] < first
+    assert res.best_epoch == int(np.nanargmax([h["val_miou"] for h in res.history])) + 1
+    # the adapted checkpoint loads with the extended class table
+    s = seg.load_checkpoint(res.checkpoint)
+    assert s.num_classes == 41 and s.class_ids[-1] == 41 and s.class_names[-1] == "c1"
+    assert s.meta["train"]["novel_ids"] == [41]
+    assert state_path(res.checkpoint).is_file()
+
+    # resume: interrupted after 2 of 3 epochs, then resumed, equals 3 epochs in one go
+    Trainer(base, data, tmp_path / "b.pt", cfg, progress=False, log=None).fit(max_epochs=2)
+    t3 = Trainer(base, data, tmp_path / "b.pt", cfg, progress=False, log=None)
+    assert t3.resume() and t3.epoch == 2
+    res_b = t3.fit()
+    assert [h["epoch"] for h in res_b.history] == [1, 2, 3]
+    assert res_b.history[-1]["train_loss"] == pytest.approx(res.history[-1]["train_loss"], rel=1e-4)
+    for (k, v), v2 in zip(t.model.state_dict().items(), t3.model.state_dict().values()):
+        assert torch.allclose(v.float(), v2.float(), atol=1e-5), k
+    # resuming with other data is refused
+    other = PseudoLabelDataset(_frames(10))
+    with pytest.raises(TrainingError, match="other data"):
+        Trainer(base, other, tmp_path / "b.pt", cfg, progress=False, log=None).resume()
+
+
+def _write_bag(path: Path, frames: list[tuple[np.ndarray | None, np.ndarray | None]], classes: dict | None = None,
+               color_offset_ns: int = 0) -> Path:
+    w = bagio.BagWriter(path).open()
+    w.add_topic("/scim/pseudolabels", "sensor_msgs/msg/Image")
+    w.add_topic("/camera/color/image_raw", "sensor_msgs/msg/Image")
+    for i, (rgb, lab) in enumerate(frames):
+        stamp = (i + 1) * 33_000_000
+        if rgb is not None:
+            hdr = cv.make_header(stamp + color_offset_ns, "camera", backend="rosbags")
+            w.write("/camera/color/image_raw", stamp, cv.numpy_to_image(rgb, "rgb8", hdr, backend="rosbags"))
+        if lab is not None:
+            hdr = cv.make_header(stamp, "camera", backend="rosbags")
+            w.write("/scim/pseudolabels", stamp + 1, cv.numpy_to_image(lab, "mono16", hdr, backend="rosbags"))
+    if classes is not None:
+        w.add_topic("/scim/pseudolabels/classes", "std_msgs/msg/String")
+        w.write("/scim/pseudolabels/classes", 10**10, cv.msg_types("rosbags").String(data=json.dumps(classes)))
+    return w.close()
+
+
+def test_bag_input_matches_stamps_and_reports_unmatched(tmp_path: Path) -> None:
+    fr = _frames(5, 24, 32)
+    items: list[tuple] = [(r, t) for r, t in fr]
+    items[3] = (None, fr[3][1])                                   # a pseudo-label without colour
+    p = _write_bag(tmp_path / "pl", items, classes={"41": {"name": "c1", "kind": "novel"}, "1": {"name": "wall"}})
+    ds = load_pseudolabel_bag(p)
+    assert len(ds) == 4 and ds.report["unmatched_labels"] == [4 * 33_000_000]
+    assert ds.classes[41]["name"] == "c1" and ds.novel_ids() == [41]
+    assert np.array_equal(ds.frames[0][0], fr[0][0]) and np.array_equal(ds.frames[0][1], fr[0][1])
+    # the class table may come from a classes.json beside the bag
+    p2 = _write_bag(tmp_path / "pl2", fr[:2])
+    (tmp_path / "pl2" / "classes.json").write_text(json.dumps({"41": "c1"}))
+    assert load_pseudolabel_bag(p2).classes[41]["name"] == "c1"
+
+
+def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
+    fr = _frames(3, 24, 32)
+    no_colour = _write_bag(tmp_path / "nocol", [(None, t) for _, t in fr])
+    with pytest.raises(TrainingError, match="no colour frames"):
+        load_pseudolabel_bag(no_colour)
+    empty = _write_bag(tmp_path / "empty", [])
+    with pytest.raises(TrainingError, match="no pseudo-labels"):
+        load_pseudolabel_bag(empty)
+    shifted = _write_bag(tmp_path / "shift", fr, color_offset_ns=5)
+    with pytest.raises(TrainingError, match="none of the 3 pseudo-labels"):
+        load_pseudolabel_bag(shifted)
+    bad_size = _write_bag(tmp_path / "size", [(r, t[:-2]) for r, t in fr])
+    with pytest.raises(TrainingError, match="colour frame is"):
+        load_pseudolabel_bag(bad_size)
+    with pytest.raises(TrainingError, match="does not exist"):
+        load_pseudolabel_bag(tmp_path / "missing")
+    with pytest.raises(TrainingError, match="differ in size"):
+        PseudoLabelDataset([(fr[0][0], fr[0][1][:5])])
+    with pytest.raises(TrainingError, match="empty"):
+        PseudoLabelDataset([])
+    # a checkpoint whose weights are of another architecture than its meta says
+    m, meta = _tiny_base()
+    ck = tmp_path / "v3.pt"
+    torch.save({"state_dict": m.state_dict(), "meta": {**meta, "arch": "deeplabv3"}}, ck)
+    with pytest.raises(TrainingError, match="base model"):
+        train(fr, ck, tmp_path / "out.pt", TrainConfig(epochs=1), progress=False, log=None)
+    # a resume state of another architecture
+    good = tmp_path / "good.pt"
+    seg.save_checkpoint(good, m, meta)
+    t = Trainer(good, PseudoLabelDataset(fr), tmp_path / "r.pt", TrainConfig(epochs=1, crop=16), progress=False,
+                log=None)
+    other = seg.build_model(**{**TINY, "decoder_channels": 8})
+    st = t._state()
+    st["model"] = other.state_dict()
+    torch.save(st, state_path(tmp_path / "r.pt"))
+    with pytest.raises(TrainingError, match="does not fit this model"):
+        t.resume()
+    # pseudo-labels with ids the model cannot output
+    lab = fr[0][1].copy()
+    lab[0, 0] = 300
+    with pytest.raises(TrainingError, match="outside"):
+        Trainer(good, PseudoLabelDataset([(fr[0][0], fr[0][1]), (fr[1][0], lab)]), tmp_path / "x.pt",
+                progress=False, log=None)
