@@ -192,3 +192,88 @@ def test_uhlemeyer_pseudolabels_take_the_largest_cluster() -> None:
     assert set(res.classes) == {1, 2, 41}
     with pytest.raises(BaselineError, match="equal"):
         uhlemeyer_pseudolabels(labels, unc[:2], feats, delta=0.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Both baselines on a tiny synthetic trajectory, through the real map and rendering. The
+# "network" is derived from the ground truth (fast and known): the television (novel) is predicted
+# as otherfurniture with high uncertainty / entropy; features are one-hot ground truth + noise.
+TV = 25
+
+
+def _gt_predict_fn(frames):
+    from scim_ros.core.segmentation import SegmentationResult
+
+    rng = np.random.default_rng(0)
+    out = {k: [] for k in ("features", "labels", "uncertainty", "entropy")}
+    for f in frames:
+        g = f.labels.astype(np.int64)
+        tv = g == TV
+        H, W = g.shape
+        h, w = -(-H // 8), -(-W // 8)
+        small = g[::8, ::8][:h, :w]
+        feats = np.zeros((16, h, w), np.float32)
+        feats[small % 16, np.arange(h)[:, None], np.arange(w)[None, :]] = 1.0
+        out["features"].append(feats + 0.05 * rng.standard_normal(feats.shape).astype(np.float32))
+        out["labels"].append(np.where(tv, 39, g).astype(np.uint16))
+        out["uncertainty"].append(np.where(tv, 5.0, 0.5).astype(np.float32))
+        out["entropy"].append(np.where(tv, 3.0, 0.2).astype(np.float32))
+    return SegmentationResult(None, *(np.stack(out[k]) for k in ("features", "labels", "uncertainty", "entropy")))
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    from scim_ros.core.discovery import build_records
+    from scim_ros.core.mapping import SemanticMap
+    from scim_ros.core.scene import Scene
+    from scim_ros.core.synth import cached_scene
+
+    frames = list(Scene.open(cached_scene(0, n_frames=20, width=160, height=120)[0]).frames())
+    smap = SemanticMap(voxel_size=0.05)
+    records = build_records(frames, None, smap, feature_step=1, predict_fn=_gt_predict_fn)
+    return frames, records, smap
+
+
+def test_baselines_on_a_mapped_trajectory(trajectory) -> None:
+    from scim_ros.core.baselines import nakajima_discover, uhlemeyer_from_records
+    from scim_ros.core.evaluation import Evaluator
+
+    frames, records, smap = trajectory
+    # Uhlemeyer + map: the television's uncertain segments become novel class 41 (eps opened up: the
+    # paper's 3.5 is tuned for thousands of segments, this trajectory has a few dozen)
+    res = uhlemeyer_from_records(records, delta=2.0, use_map=True, eps=40.0, min_samples=3, min_segment_pixels=10)
+    assert res.chosen_cluster is not None and 41 in res.classes
+    ev = Evaluator()
+    for f, p in zip(frames, res.pseudolabels):
+        ev.update(f.labels, p)
+    r = ev.result(novel_class_ids=(TV,))
+    assert r["matching"].get(41) == TV and r["out_iou"] > 0.5
+    with pytest.raises(BaselineError, match="segmenter"):
+        uhlemeyer_from_records(records, delta=2.0, use_map=False)
+    # Nakajima, segmentation only and with geometry: a dense clustering of every frame
+    for geometry in (False, True):
+        nk = nakajima_discover(records, delta=2.0, surface=smap.surface() if geometry else None,
+                               use_geometry=geometry, n_calls=5, frame_step=5, samples_per_frame=40, seed=0)
+        assert len(nk.clusters) == len(frames) and nk.clusters[0].shape == frames[0].labels.shape
+        assert len(nk.optimisation["history"]) == 5
+        ev = Evaluator(supervised_ids=())
+        for f, c in zip(frames, nk.clusters):
+            ev.update(f.labels, np.where(c < 0, 0, c + 1))
+        r = ev.result(novel_class_ids=(TV,))
+        assert r["miou"] > 0.3, (geometry, r["miou"])
+    with pytest.raises(BaselineError, match="surface"):
+        nakajima_discover(records, delta=2.0, use_geometry=True)
+
+
+def test_nakajima_sample_positions() -> None:
+    from types import SimpleNamespace
+
+    from scim_ros.core.baselines import sample_positions
+
+    recs = [SimpleNamespace(features=np.zeros(1) if i % 5 == 0 else None) for i in range(45)]
+    assert sample_positions(recs, 20) == [0, 20, 40]            # every 20th although features every 5th
+    assert sample_positions(recs, 20, can_compute_features=True) == [0, 20, 40]
+    recs = [SimpleNamespace(features=np.zeros(1) if i % 5 == 3 else None) for i in range(45)]
+    assert sample_positions(recs, 20) == [3, 23, 43]
+    with pytest.raises(BaselineError, match="no frame record has features"):
+        sample_positions([SimpleNamespace(features=None)], 5)

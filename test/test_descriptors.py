@@ -7,10 +7,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from test_samples import make_record
 
 from scim_ros.core import descriptors as ds
 from scim_ros.core import samples as sm
-from test_samples import make_record
 
 
 def _plane_and_sphere(seed: int = 0) -> SimpleNamespace:

@@ -183,3 +183,71 @@ def test_bad_input_is_rejected() -> None:
         ev.update(np.zeros((2, 2), np.uint16), np.zeros((2, 2), np.uint16), valid=np.ones((3, 3), bool))
     res = Evaluator().result()
     assert res["per_class_iou"] == {} and res["miou"] != res["miou"]   # NaN when nothing is labelled
+
+
+# ---------------------------------------------------------------------------------------------
+# scim evaluate on a tiny synthetic scene
+def _scene():
+    from scim_ros.core.synth import cached_scene
+
+    return cached_scene(0, n_frames=20, width=160, height=120)[0]
+
+
+def test_scim_evaluate_png_and_bag_sources(tmp_path) -> None:
+    import json
+
+    from PIL import Image
+
+    from scim_ros import conversions as cv
+    from scim_ros.cli import main as scim
+    from scim_ros.core import bag as bagio
+    from scim_ros.core.scene import Scene
+
+    scene = _scene()
+    frames = list(Scene.open(scene).frames())
+    pred_dir = tmp_path / "pred"
+    pred_dir.mkdir()
+    w = bagio.BagWriter(tmp_path / "clusters").open()
+    for k, fr in enumerate(frames):
+        if k == 3:
+            continue                                     # one frame without prediction: reported
+        pred = fr.labels.copy()
+        pred[pred == 25] = 41                            # the novel class is found as cluster 41
+        Image.fromarray(pred.astype(np.uint16)).save(pred_dir / f"{fr.index:06d}.png")
+        hdr = cv.make_header(fr.stamp_ns, "camera", backend="rosbags")
+        clusters = fr.labels.astype(np.int32) - 1        # a perfect clustering, -1 = noise on unlabelled
+        w.write("/scim/clusters", fr.stamp_ns, cv.numpy_to_image(clusters, "32SC1", hdr, backend="rosbags"))
+    w.close()
+    out = tmp_path / "res.json"
+    rc = scim(["evaluate", str(scene), "--pred", f"perfect={pred_dir}",
+               "--pred-bag", f"clusters={tmp_path / 'clusters'}:/scim/clusters", "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())["results"]
+    assert res["perfect"]["miou"] == pytest.approx(1.0) and res["perfect"]["out_iou"] == pytest.approx(1.0)
+    assert res["perfect"]["matching"]["41"] == 25
+    assert res["perfect"]["frames_without_prediction"] == 1 and res["perfect"]["frames"] == 19
+    assert res["clusters"]["unsupervised"] is True
+    assert res["clusters"]["miou"] == pytest.approx(1.0) and res["clusters"]["v_measure"] == pytest.approx(1.0)
+    assert res["perfect"]["novel_class_ids"] == [25]          # from scene_meta.json
+    # bad input: a prediction of another size, a folder without PNGs, no source
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    Image.fromarray(np.zeros((10, 10), np.uint16)).save(bad / "0.png")
+    assert scim(["evaluate", str(scene), "--pred", str(bad)]) == 1
+    assert scim(["evaluate", str(scene), "--pred", str(tmp_path)]) == 1
+    assert scim(["evaluate", str(scene)]) == 2
+
+
+def test_scim_evaluate_ground_truth_from_a_bag(tmp_path) -> None:
+    import json
+
+    from scim_ros.cli import main as scim
+    from scim_ros.core.bag import convert_scene
+
+    bag = convert_scene(_scene(), tmp_path / "gt", max_frames=4).path
+    out = tmp_path / "r.json"
+    assert scim(["evaluate", str(bag), "--pred-bag", f"self={bag}:/scim/gt/labels", "--json", str(out),
+                 "--ignore-gt", "1"]) == 0
+    res = json.loads(out.read_text())["results"]["self"]
+    assert res["frames"] == 4 and res["miou"] == pytest.approx(1.0) and "1" not in res["per_class_iou"]
+    assert scim(["evaluate", str(bag), "--pred-bag", f"{bag}:/nope"]) == 1

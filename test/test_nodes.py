@@ -23,6 +23,7 @@ from scim_ros.ros import common  # noqa: E402
 
 pytestmark = pytest.mark.ros
 W, H = 64, 48
+STATUS_QOS = common.make_qos("reliable", 100, "transient_local")
 
 
 class Harness:
@@ -119,7 +120,7 @@ def test_segmentation_publishes_three_outputs_with_the_colour_header(h, tiny_che
     labels = h.listen("/scim/semantics/labels", Image)
     unc = h.listen("/scim/semantics/uncertainty", Image)
     feats = h.listen("/scim/semantics/features", Image)
-    status = h.listen("/scim/status", String, common.latched_qos())
+    status = h.listen("/scim/status", String, STATUS_QOS)
     pub = h.pub("/camera/color/image_raw", Image)
     h.wait_matched(pub)
     stamps = [1_000_000_000 + i * 33_000_000 for i in range(4)]
@@ -239,7 +240,9 @@ def test_mapping_integrates_and_publishes_voxels(h):
     r = rendering.render_keyframe(store.keyframes[0], publish=False)
     hit = r.voxel_ids >= 0
     assert hit.mean() > 0.5 and np.all(np.abs(r.depth[hit] - 1.0) < 0.11)
-    assert np.mean(r.labels[hit] == 5) > 0.9
+    right = hit.copy()
+    right[:, : MW // 2] = False  # the left quarter had novel ids that did not vote: label 0 there
+    assert np.mean(r.labels[right] == 5) > 0.95 and np.mean(r.labels[:, :10][hit[:, :10]] == 0) > 0.9
 
 
 def test_mapping_bad_messages_are_counted_drops(h):
@@ -247,7 +250,7 @@ def test_mapping_bad_messages_are_counted_drops(h):
 
     store, mapping, rendering, pubs = start_mapping(h)
     keyframes = h.listen("/scim/map/keyframes", PoseStamped)
-    status = h.listen("/scim/status", String, common.latched_qos())
+    status = h.listen("/scim/status", String, STATUS_QOS)
     # 1: depth with a wrong encoding
     m = frame_msgs(10)
     hdr = m["/camera/depth/image_raw"].header
@@ -335,3 +338,200 @@ def test_render_keyframes_service_publishes_with_source_header(h):
         assert all(m.encoding == enc[k] and m.header.frame_id == "camera" for m in box)
     ids = cv.image_to_numpy(outs["voxel_ids"][0], "32SC1")
     assert (ids >= 0).mean() > 0.5
+
+
+# ------------------------------------------------------------------ discovery (mapper composition)
+@pytest.fixture(scope="module")
+def tiny_scene():
+    from scim_ros.core.scene import Scene
+    from scim_ros.core.synth import cached_scene
+
+    path = cached_scene(0, novel=("television",), n_frames=20, width=160, height=120)[0]
+    return list(Scene.open(path).frames())[:12]
+
+
+DISCOVERY_OVERRIDES = dict(delta=1.0, frame_step=2, samples_per_frame=40, n_calls=6, descriptors=["segmentation", "visual"],
+                           min_novel_pixels=200, threads=1, ack_timeout_s=1.0)
+
+
+def oracle_semantics(fr: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A perfect base model: ground truth for known classes, the novel TV predicted as wall with
+    high uncertainty (what the paper's uncertainty is for)."""
+    novel = fr.labels == 25
+    labels = np.where(novel, 1, fr.labels).astype(np.uint16)
+    unc = np.where(novel, 5.0, 0.1).astype(np.float32)
+    return labels, unc
+
+
+def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tiny_scene):
+    from geometry_msgs.msg import PoseStamped
+    from std_srvs.srv import Trigger
+
+    from scim_ros.core import segmentation as seg
+    from scim_ros.ros.discovery_node import DiscoveryNode
+    from scim_ros.ros.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.rendering_node import RenderingNode
+
+    segmenter = seg.load_checkpoint(tiny_checkpoint)
+    store = MapStore()
+    mapping = h.add(MappingNode(store, context=h.ctx, parameter_overrides=overrides(**MAP_OVERRIDES)))
+    rendering = h.add(RenderingNode(store, context=h.ctx))
+    disc = h.add(DiscoveryNode(store, rendering, mapping, segmenter=segmenter, context=h.ctx,
+                               parameter_overrides=overrides(**DISCOVERY_OVERRIDES)))
+    pseudo = h.listen("/scim/pseudolabels", Image)
+    clusters = h.listen("/scim/clusters", Image)
+    classes = h.listen("/scim/pseudolabels/classes", String, common.latched_qos())
+    status = h.listen("/scim/status", String, STATUS_QOS)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    cli = h.probe.create_client(Trigger, "/scim/finalize")
+    assert cli.wait_for_service(timeout_sec=5)
+
+    def finalize():
+        fut = cli.call_async(Trigger.Request())
+        assert h.spin_until(fut.done, 10)
+        return fut.result()
+
+    r = finalize()
+    assert not r.success and "no frame" in r.message
+    topics = {"/camera/color/image_raw": Image, "/camera/depth/image_raw": Image, "/scim/semantics/labels": Image,
+              "/scim/semantics/uncertainty": Image, "/scim/semantics/features": Image,
+              "/camera/color/camera_info": CameraInfo, "/camera/pose": PoseStamped}
+    pubs = {t: h.pub(t, ty) for t, ty in topics.items()}
+    for p in pubs.values():
+        h.wait_matched(p)
+    stamps = []
+    for fr in tiny_scene:
+        hdr = cv.make_header(fr.stamp_ns, "camera", "rclpy")
+        labels, unc = oracle_semantics(fr)
+        pubs["/camera/color/image_raw"].publish(cv.numpy_to_image(fr.color, "rgb8", hdr, "rclpy"))
+        pubs["/camera/depth/image_raw"].publish(cv.numpy_to_image(
+            np.round(fr.depth * 1000).astype(np.uint16), "16UC1", hdr, "rclpy"))
+        pubs["/camera/color/camera_info"].publish(cv.make_camera_info(fr.K, fr.color.shape[1], fr.color.shape[0],
+                                                                      hdr, "rclpy"))
+        pubs["/camera/pose"].publish(cv.matrix_to_pose_stamped(fr.pose, hdr, "rclpy"))
+        if fr.index == tiny_scene[0].index:  # features of one frame come from the stream, the rest are recomputed
+            f = segmenter.predict(fr.color, return_logits=False).features[0]
+            pubs["/scim/semantics/features"].publish(cv.numpy_to_image(
+                np.ascontiguousarray(f.transpose(1, 2, 0)), f"32FC{f.shape[0]}", hdr, "rclpy"))
+        pubs["/scim/semantics/uncertainty"].publish(cv.numpy_to_image(unc, "32FC1", hdr, "rclpy"))
+        pubs["/scim/semantics/labels"].publish(cv.numpy_to_image(labels, "mono16", hdr, "rclpy"))
+        stamps.append(fr.stamp_ns)
+        assert h.spin_until(lambda n=len(stamps): len(keyframes) == n, 30), mapping.counters.snapshot()
+    assert h.spin_until(lambda: disc.counters.get("color_in") == len(stamps) and disc.counters.get("features_in") == 1)
+    r = finalize()
+    assert r.success and "started" in r.message, r.message
+    r2 = finalize()
+    assert not r2.success and "already running" in r2.message
+    done = lambda: [d for d in statuses(status, "discovery") if d["stage"] in ("done", "failed")]  # noqa: E731
+    assert h.spin_until(lambda: bool(done()), 240), statuses(status, "discovery")[-3:]
+    final = done()[-1]
+    assert final["stage"] == "done", final
+    assert h.spin_until(lambda: len(pseudo) == len(stamps) and len(classes) == 1, 20)
+    assert [cv.stamp_to_ns(m.header.stamp) for m in pseudo] == stamps
+    assert [cv.stamp_to_ns(m.header.stamp) for m in clusters] == stamps
+    assert final["frames"] == len(stamps) and final["counters"]["pseudolabels_out"] == len(stamps)
+    stages = [d["stage"] for d in statuses(status, "discovery")]
+    assert {"rendering", "search", "assignment"} <= set(stages)
+    table = json.loads(classes[0].data)
+    novel = [int(k) for k, c in table.items() if c["kind"] == "novel"]
+    assert final["novel"] == len(novel)
+    # the oracle marked the TV uncertain: a novel id covers it
+    assert novel and min(novel) >= 41
+    gt = np.concatenate([(fr.labels == 25).ravel() for fr in tiny_scene])
+    pl = np.concatenate([cv.image_to_numpy(m, "mono16").ravel() for m in pseudo])
+    best = max(((pl == n) & gt).sum() / max(((pl == n) | gt).sum(), 1) for n in novel)
+    assert best >= 0.5, best
+    assert sum(1 for s in stages if s == "done") == 1
+
+
+def test_mapping_accepts_odometry_poses_auto_typed(h):
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Odometry
+
+    from scim_ros.ros.mapping_node import MappingNode, MapStore
+
+    store = MapStore()
+    odom = h.pub("/camera/pose", Odometry)  # advertised first: pose_type auto finds Odometry in the graph
+    mapping = h.add(MappingNode(store, context=h.ctx, parameter_overrides=overrides(
+        **{**MAP_OVERRIDES, "pose_type": "auto"})))
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    assert h.spin_until(lambda: mapping.pose_source.pose_type == "odometry", 10)
+    pubs = {t: h.pub(t, ty) for t, ty in (("/camera/depth/image_raw", Image), ("/scim/semantics/labels", Image),
+                                          ("/scim/semantics/uncertainty", Image),
+                                          ("/camera/color/camera_info", CameraInfo))}
+    pubs["/camera/pose"] = odom
+    for p in pubs.values():
+        h.wait_matched(p)
+    m = frame_msgs(700, x=0.3)
+    T = cv.pose_to_matrix(m["/camera/pose"])
+    m["/camera/pose"] = cv.matrix_to_odometry(T, m["/camera/pose"].header, backend="rclpy")
+    send(pubs, m)
+    assert h.spin_until(lambda: len(keyframes) == 1, 20), mapping.counters.snapshot()
+    assert abs(store.keyframes[0].pose[0, 3] - 0.3) < 1e-9
+
+
+def test_pose_source_tf_without_tf2_fails_clearly(h):
+    from scim_ros.ros.common import tf2_available
+    from scim_ros.ros.mapping_node import MappingNode, MapStore
+
+    if tf2_available():
+        pytest.skip("tf2_ros is installed here")
+    with pytest.raises(RuntimeError, match="tf2_ros"):
+        MappingNode(MapStore(), context=h.ctx, parameter_overrides=overrides(pose_source="tf", voxel_size=0.05))
+
+
+def test_topics_are_remappable(h, tiny_checkpoint):
+    from scim_ros.ros.segmentation_node import SegmentationNode
+
+    h.add(SegmentationNode(context=h.ctx, cli_args=["--ros-args", "-r", "/camera/color/image_raw:=/cam/rgb",
+                                                    "-r", "/scim/semantics/labels:=/seg/labels"],
+                           parameter_overrides=overrides(model_path=str(tiny_checkpoint), threads=1)))
+    labels = h.listen("/seg/labels", Image)
+    pub = h.pub("/cam/rgb", Image)
+    h.wait_matched(pub)
+    pub.publish(color_msg(77))
+    assert h.spin_until(lambda: len(labels) == 1, 30)
+    assert cv.stamp_to_ns(labels[0].header.stamp) == 77
+
+
+# ------------------------------------------------------------------ trainer
+def test_trainer_node_trains_on_a_bag_and_exits(h, tiny_checkpoint, tmp_path):
+    from scim_ros.core import bag as bagmod
+    from scim_ros.core import segmentation as seg
+    from scim_ros.ros.trainer_node import TrainerNode
+
+    bag = tmp_path / "pl"
+    rng = np.random.default_rng(0)
+    with bagmod.BagWriter(bag) as w:
+        for t, ty in (("/camera/color/image_raw", "sensor_msgs/msg/Image"), ("/scim/pseudolabels", "sensor_msgs/msg/Image"),
+                      ("/scim/pseudolabels/classes", "std_msgs/msg/String")):
+            w.add_topic(t, ty)
+        for i in range(6):
+            s = 1_000 + i
+            hdr = cv.make_header(s, "camera", "rosbags")
+            w.write("/camera/color/image_raw", s, cv.numpy_to_image(
+                rng.integers(0, 255, (H, W, 3), dtype=np.uint8), "rgb8", hdr, "rosbags"))
+            pl = np.full((H, W), 5, np.uint16)
+            pl[: H // 2] = 43
+            w.write("/scim/pseudolabels", s, cv.numpy_to_image(pl, "mono16", hdr, "rosbags"))
+        classes = '{"5": {"name": "bed", "kind": "known"}, "43": {"name": "c1", "kind": "novel"}}'
+        w.write("/scim/pseudolabels/classes", 2_000, cv.msg_types("rosbags").String(data=classes))
+    out = tmp_path / "adapted.pt"
+    status = h.listen("/scim/status", String, STATUS_QOS)
+    node = h.add(TrainerNode(context=h.ctx, parameter_overrides=overrides(
+        bag=str(bag), base_model=str(tiny_checkpoint), out=str(out), epochs=2, batch_size=2, crop=32,
+        max_iters_per_epoch=1, threads=1)))
+    assert h.spin_until(node.done.is_set, 120)
+    assert node.exit_code == 0, statuses(status, "trainer")
+    assert h.spin_until(lambda: any(d["stage"] == "done" for d in statuses(status, "trainer")), 10)
+    stages = [d["stage"] for d in statuses(status, "trainer")]
+    assert stages.count("training") == 2 and stages[-1] == "done"
+    adapted = seg.load_checkpoint(out)
+    assert 43 in adapted.class_ids
+
+
+def test_trainer_node_needs_bag_and_out(h):
+    from scim_ros.ros.trainer_node import TrainerNode
+
+    with pytest.raises(ValueError, match="'bag' is required"):
+        TrainerNode(context=h.ctx)

@@ -142,3 +142,19 @@ def test_labeler_requires_fit_and_valid_delta():
         lab.label(np.array([1]), np.array([0.1]), np.array([0]))
     with pytest.raises(pl.PseudoLabelError, match="delta"):
         pl.PseudoLabeler(n_clusters=1, delta=float("nan"))
+
+
+def test_second_round_ids_continue_after_existing_novel_classes():
+    # the fine-tuned model already renders c1 = 41; a new cluster over classes 2, 3 and 41 becomes 42
+    lab = np.array([[1, 1, 41, 41, 2, 3]], np.uint16)
+    unc = np.array([[0.1, 0.1, 0.1, 0.9, 0.9, 0.9]])
+    cl = np.array([[0, 0, 2, 1, 1, 1]])
+    p = pl.PseudoLabeler(n_clusters=3, delta=0.5, n_labels=42, first_novel_id=42)
+    p.update(lab, unc, cl)
+    p.fit()
+    out = p.label(lab, unc, cl)
+    np.testing.assert_array_equal(out, [[1, 1, 41, 42, 42, 42]])
+    t = p.classes()
+    assert t[41]["kind"] == "known" and t[42] == {"name": "c2", "kind": "novel", "cluster": 1, "pixels": 3}
+    with pytest.raises(pl.PseudoLabelError, match="first_novel_id"):
+        pl.PseudoLabeler(n_clusters=1, delta=0.5, n_labels=45, first_novel_id=41)

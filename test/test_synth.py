@@ -109,7 +109,8 @@ def test_depth_agrees_with_geometry(all_novel):
     """Back-projected depth of two frames lands on the same world surfaces (poses and K are consistent)."""
     sc, frames = _load(all_novel[0])
     K = sc.K
-    a, b = frames[0], frames[3]
+    i = int(np.argmax([np.dot(f.pose[:3, 2], g.pose[:3, 2]) for f, g in zip(frames, frames[1:])]))
+    a, b = frames[i], frames[i + 1]
     v, u = np.nonzero(a.depth > 0)
     z = a.depth[v, u]
     pc = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
@@ -130,3 +131,28 @@ def test_bad_novel_name_is_an_error(tmp_path):
         generate_scene(tmp_path, 0, novel=("chair",), n_frames=2, width=32, height=24)
     with pytest.raises(KeyError):
         parse_novel(["unicorn"])
+
+
+def test_trajectory_rotation_is_smooth_at_full_length():
+    """300-frame trajectories (poses only, no rendering): small per-frame turns and moves, free space."""
+    from scim_ros.core.synth import _free, build_room, make_trajectory
+
+    for seed in (0, 3):
+        room = build_room(seed, [23, 25, 27])
+        for traj, kind in enumerate(("orbit", "wander")):
+            P = make_trajectory(room, np.random.default_rng([seed, 1, traj]), 300, kind)
+            fwd = P[:, :3, 2]
+            ang = np.degrees(np.arccos(np.clip(np.sum(fwd[1:] * fwd[:-1], 1), -1, 1)))
+            step = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
+            assert ang.max() < 12 and ang.mean() < 3, (seed, kind, ang.max(), ang.mean())
+            assert step.max() < 0.1
+            assert np.mean([_free(room, p, margin=0.0) for p in P[:, :3, 3]]) > 0.9
+
+
+def test_parallel_workers_give_the_same_files(tmp_path):
+    a = generate_scene(tmp_path / "a", 21, novel=("towel",), n_frames=4, width=64, height=48, workers=1)
+    b = generate_scene(tmp_path / "b", 21, novel=("towel",), n_frames=4, width=64, height=48, workers=2, threads=1)
+    for fa, fb in zip(a, b):
+        for p in sorted(fa.rglob("*")):
+            if p.is_file():
+                assert p.read_bytes() == (fb / p.relative_to(fa)).read_bytes(), p

@@ -39,7 +39,7 @@ import numpy as np
 __all__ = [
     "BagError", "IncompleteBagError", "BagExistsError", "STORAGES", "TOPICS", "typestore", "default_qos",
     "BagWriter", "RecordingWriter", "recover", "RecoveryReport", "read_messages", "read_raw", "bag_info",
-    "BagInfo", "convert_scene", "ConvertReport", "header_stamp_ns", "partial_path",
+    "BagInfo", "convert_scene", "ConvertReport", "header_stamp_ns", "has_header", "partial_path",
 ]
 
 STORAGES = ("mcap", "sqlite3")
@@ -105,7 +105,7 @@ def header_stamp_ns(raw: bytes | memoryview) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-def _has_header(msgtype: str) -> bool:
+def has_header(msgtype: str) -> bool:
     try:
         first = typestore().get_msgdef(msgtype).fields[0]
     except Exception:  # unknown type or no fields

@@ -39,6 +39,7 @@ from .evaluation import iou_from_matching, locked_hungarian
 __all__ = [
     "BaselineError", "markov_cluster", "normalised_entropy", "nakajima_embedding", "nakajima_distance",
     "NakajimaClustering", "optimise_nakajima", "matched_miou_fallback", "nakajima_on_samples",
+    "NakajimaResult", "nakajima_discover", "sample_positions",
     "Segments", "label_segments", "segment_features", "UhlemeyerResult", "uhlemeyer_pseudolabels",
     "uhlemeyer_from_records",
 ]
@@ -242,12 +243,16 @@ def matched_miou_fallback(clusters: np.ndarray, labels: np.ndarray) -> float:
 
 
 def _objective_fn() -> Callable[[np.ndarray, np.ndarray], float]:
-    """SCIM's objective when ``clustering.matched_miou`` exists (same objective), else the fallback."""
+    """SCIM's objective ``clustering.matched_miou`` (same objective as SCIM), else the fallback."""
     try:
-        from .clustering import matched_miou  # type: ignore[attr-defined]
+        from .clustering import matched_miou
     except ImportError:
         return matched_miou_fallback
-    return matched_miou
+
+    def score(clusters: np.ndarray, labels: np.ndarray) -> float:
+        return float(matched_miou(clusters, labels, np.ones(len(labels), bool)))
+
+    return score
 
 
 def optimise_nakajima(seg: np.ndarray, h: np.ndarray, geo: np.ndarray | None, target: np.ndarray,
@@ -322,6 +327,88 @@ def nakajima_on_samples(samples: Any, delta: float, use_geometry: bool = True, s
     a, b = model._embed(seg, h, geo)
     model._a, model._b, model.labels_ = a, b, np.asarray(rec["labels"])
     return model, rec
+
+
+@dataclass
+class NakajimaResult:
+    """Dense clustering per frame (int32, -1 = no map hit) + the fitted model and its optimisation."""
+
+    clusters: list[np.ndarray]
+    model: NakajimaClustering
+    optimisation: dict[str, Any]
+    n_samples: int
+    stamps_ns: list[int]
+
+
+def _cell_entropy(record: Any, cells: Any, num_classes: int) -> np.ndarray:
+    from .samples import _at
+
+    return normalised_entropy(_at(record.entropy, cells.v, cells.u, record.height, record.width, np.nan), num_classes)
+
+
+def sample_positions(records: Sequence[Any], frame_step: int, can_compute_features: bool = False) -> list[int]:
+    """Record positions Nakajima samples from: the first frame of every ``frame_step`` window.
+
+    Only frames with features qualify unless ``can_compute_features`` (a ``features_fn`` is given);
+    unlike ``samples.select_sample_frames`` this keeps the stronger subsampling when the
+    segmentation node published features on every k-th frame only.
+    """
+    if frame_step < 1:
+        raise BaselineError(f"frame_step must be >= 1, got {frame_step}")
+    ok = [can_compute_features or getattr(r, "features", None) is not None for r in records]
+    if not any(ok):
+        raise BaselineError("no frame record has features and no features_fn was given")
+    out, last = [], None
+    for p, good in enumerate(ok):
+        if good and p // frame_step != last:
+            out.append(p)
+            last = p // frame_step
+    return out
+
+
+def nakajima_discover(records: Sequence[Any], delta: float, surface: Any = None, use_geometry: bool = True,
+                      n_calls: int = 100, frame_step: int = 20, samples_per_frame: int = 100, seed: int = 0,
+                      features_fn: Callable[[Any], np.ndarray] | None = None, num_classes: int = NUM_CLASSES,
+                      progress: Callable[[str, int, int], None] | None = None) -> NakajimaResult:
+    """Nakajima et al. over a finished trajectory (``core.samples.FrameRecord`` s and the map surface).
+
+    Samples every ``frame_step``-th frame (stronger subsampling than SCIM: MCL is slower than
+    HDBSCAN), optimises ``eta`` / inflation, then assigns every feature cell with a map hit to its
+    nearest sample's cluster. ``features_fn(record)`` supplies features of frames without them.
+    """
+    from . import descriptors as ds
+    from .samples import draw_samples, frame_cells, pixel_cells
+
+    if not records:
+        raise BaselineError("no frame records for the Nakajima baseline")
+    names = ["segmentation"] + (["geometric"] if use_geometry else [])
+    if use_geometry and surface is None:
+        raise BaselineError("the seg + geometry variant of Nakajima needs the map surface")
+    chosen = sample_positions(records, frame_step, features_fn is not None)
+    sample_records = [records[p] for p in chosen]
+    samples = draw_samples(sample_records, 1, samples_per_frame, seed)
+    if len(samples) < 10:
+        raise BaselineError(f"too few samples ({len(samples)}) for the Nakajima baseline; use a smaller frame_step")
+    ctx = ds.DescriptorContext(surface=surface, features_fn=features_fn)
+    samples.descriptors = ds.compute_descriptors(names, sample_records, samples, context=ctx)
+    model, rec = nakajima_on_samples(samples, delta, use_geometry, n_calls=n_calls, seed=seed,
+                                     num_classes=num_classes)
+    out: list[np.ndarray] = []
+    for pos, r in enumerate(records):
+        h, w = r.grid_shape()
+        grid = np.full((h, w), -1, np.int32)
+        cells = frame_cells(r, pos)
+        if len(cells):
+            q = ds.compute_descriptors(names, records, cells, context=ctx)
+            lab = model.predict(q["segmentation"], _cell_entropy(r, cells, num_classes), q.get("geometric"))
+            grid[cells.row, cells.col] = lab
+        rows, cols = pixel_cells((h, w), r.height, r.width)
+        dense = grid[rows[:, None], cols[None, :]]
+        dense[np.asarray(r.rendering.voxel_ids) < 0] = -1
+        out.append(dense)
+        if progress is not None:
+            progress("assignment", pos + 1, len(records))
+    return NakajimaResult(out, model, rec, len(samples), [int(r.stamp_ns) for r in records])
 
 
 # =============================================================================================

@@ -28,6 +28,7 @@ union of ``k`` but never in an intersection (a miss). Cluster ids are ``0..K-1``
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import os
@@ -138,13 +139,24 @@ def _iter_self_blocks(x: np.ndarray, block: int = _BLOCK):
         yield r0, r1, d
 
 
-def _pair_distances(x: np.ndarray, i: np.ndarray, j: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
-    """Exact ``||x[i] - x[j]||`` per pair (float64), exactly symmetric in (i, j)."""
+def _pair_distances(x: np.ndarray, i: np.ndarray, j: np.ndarray, chunk: int = 1 << 15) -> np.ndarray:
+    """``||x[i] - x[j]||`` per pair from direct differences (no Gram cancellation), symmetric in (i, j)."""
     out = np.empty(i.shape[0], dtype=np.float64)
     for s in range(0, i.shape[0], chunk):
-        diff = x[i[s:s + chunk]].astype(np.float64) - x[j[s:s + chunk]]
-        out[s:s + chunk] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-    return out
+        diff = x[i[s:s + chunk]] - x[j[s:s + chunk]]
+        out[s:s + chunk] = np.einsum("ij,ij->i", diff, diff)
+    return np.sqrt(out, out=out)
+
+
+def _project(x: np.ndarray, dims: int | None) -> np.ndarray:
+    """PCA projection to ``dims`` components (float32) for neighbour search; ``x`` itself if narrow."""
+    if dims is None or x.shape[1] <= dims:
+        return x
+    mu = x.mean(0, dtype=np.float64)
+    xc = (x - mu.astype(np.float32))
+    cov = (xc.T @ xc).astype(np.float64)
+    _, vec = np.linalg.eigh(cov)
+    return np.ascontiguousarray(xc @ vec[:, ::-1][:, :dims].astype(np.float32))
 
 
 @dataclass
@@ -371,13 +383,158 @@ def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
 
 # --------------------------------------------------------------------------------------------- HDBSCAN
 def _labels_from_tree(slt: np.ndarray, min_cluster_size: int) -> np.ndarray:
-    """EoM selection on a single-linkage tree, exactly as ``hdbscan._tree_to_labels`` does it."""
+    """EoM selection on a single-linkage tree with hdbscan's own ``condense_tree``/``get_clusters``."""
     from hdbscan._hdbscan_tree import compute_stability, condense_tree, get_clusters
 
     condensed = condense_tree(slt, int(min_cluster_size))
     stability = compute_stability(condensed)
     labels, _, _ = get_clusters(condensed, stability, "eom", False, False, 0.0, 0, float("inf"))
     return np.asarray(labels, dtype=np.int64)
+
+
+def _single_linkage_from_mst(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """scipy-format single-linkage tree from MST edges (what ``hdbscan._hdbscan_linkage.label`` does
+    after sorting, but ~10x faster: hdbscan's union-find indexes a numpy array per step)."""
+    order = np.argsort(w, kind="stable")
+    a, b, w = a[order], b[order], w[order]
+    n = a.size + 1
+    parent = list(range(2 * n - 1))
+    size = [1] * n + [0] * (n - 1)
+    ra = np.empty(n - 1, dtype=np.int64)
+    rb = np.empty(n - 1, dtype=np.int64)
+    rs = np.empty(n - 1, dtype=np.int64)
+    al, bl = a.tolist(), b.tolist()
+    for k in range(n - 1):
+        x = al[k]
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        y = bl[k]
+        while parent[y] != y:
+            parent[y] = parent[parent[y]]
+            y = parent[y]
+        new = n + k
+        parent[x] = new
+        parent[y] = new
+        sz = size[x] + size[y]
+        size[new] = sz
+        ra[k], rb[k], rs[k] = x, y, sz
+    return np.stack([ra.astype(np.float64), rb.astype(np.float64), w, rs.astype(np.float64)], 1)
+
+
+def _pointer_jump(nxt: np.ndarray) -> np.ndarray:
+    """Follow ``nxt`` to its fixed points (log-depth doubling)."""
+    while True:
+        nn = nxt[nxt]
+        if np.array_equal(nn, nxt):
+            return nxt
+        nxt = nn
+
+
+def _eom_labels(slt: np.ndarray, min_cluster_size: int) -> np.ndarray:
+    """HDBSCAN condensed tree + excess-of-mass selection + labelling, vectorised.
+
+    Same semantics as hdbscan 0.8.44 ``condense_tree`` -> ``compute_stability`` -> ``get_clusters``
+    (eom, allow_single_cluster=False, no epsilon): a node whose two children both have
+    ``>= min_cluster_size`` points splits into two clusters; points of a smaller child leave their
+    cluster at the parent's lambda = 1/distance; the EoM pass runs bottom-up with hdbscan's float32
+    subtree sums. Cluster ids are numbered differently (the partition is the same).
+    """
+    mcs = int(min_cluster_size)
+    n = slt.shape[0] + 1
+    root = 2 * n - 2
+    left = slt[:, 0].astype(np.int64)
+    right = slt[:, 1].astype(np.int64)
+    dist = slt[:, 2]
+    with np.errstate(divide="ignore"):
+        lam_node = np.where(dist > 0, 1.0 / np.where(dist > 0, dist, 1.0), np.inf)  # lambda of node n + k
+    size = np.ones(2 * n - 1, dtype=np.int64)
+    size[n:] = slt[:, 3].astype(np.int64)
+    parent = np.full(2 * n - 1, root, dtype=np.int64)
+    internal = np.arange(n, 2 * n - 1)
+    parent[left] = internal
+    parent[right] = internal
+    big = size >= mcs
+    big[root] = True
+    split = big[left] & big[right]  # per internal node
+    new_cluster = np.zeros(2 * n - 1, dtype=bool)
+    new_cluster[left[split]] = True
+    new_cluster[right[split]] = True
+    # condensed ids: root = n, new clusters n+1.. in descending hierarchy id (topological: parents first)
+    nodes_new = np.flatnonzero(new_cluster)[::-1]
+    cid = np.full(2 * n - 1, -1, dtype=np.int64)
+    cid[root] = n
+    cid[nodes_new] = n + 1 + np.arange(nodes_new.size)
+    # big nodes inherit the id of their nearest new-cluster ancestor-or-self
+    anc = np.where(new_cluster | (np.arange(2 * n - 1) == root), np.arange(2 * n - 1), parent)
+    anc[~big] = np.arange(2 * n - 1)[~big]
+    anc = _pointer_jump(anc)
+    label_of = cid[anc]  # valid for big nodes
+    # points: the highest small ancestor-or-self s(p); they leave at parent(s(p))
+    small = ~big
+    up = np.where(small & small[parent], parent, np.arange(2 * n - 1))
+    up[root] = root
+    up = _pointer_jump(up)
+    fall = parent[up[:n]]  # big node (or root) where point p leaves
+    p_parent = label_of[fall]
+    p_lambda = lam_node[fall - n]
+    # cluster rows: each new cluster c (hierarchy node) is child of label_of[parent[c]] at lam of parent
+    c_parent = label_of[parent[nodes_new]]
+    c_child = cid[nodes_new]
+    c_lambda = lam_node[parent[nodes_new] - n]
+    c_size = size[nodes_new]
+    n_cl = nodes_new.size + 1
+    # stability: sum over rows with parent c of (lambda - birth(c)) * child_size
+    birth = np.zeros(n_cl)
+    birth[c_child - n] = c_lambda
+    with np.errstate(invalid="ignore"):
+        contrib_p = p_lambda - birth[p_parent - n]
+        contrib_c = (c_lambda - birth[c_parent - n]) * c_size
+    stability = np.bincount(p_parent - n, weights=contrib_p, minlength=n_cl)
+    stability += np.bincount(c_parent - n, weights=contrib_c, minlength=n_cl)
+    if n_cl == 1:
+        return np.full(n, -1, dtype=np.int64)
+    # EoM bottom-up (descending id), hdbscan's float32 subtree sums
+    par_cl = np.full(n_cl, -1, dtype=np.int64)
+    par_cl[c_child - n] = c_parent - n
+    order = np.argsort(c_parent - n, kind="stable")
+    kids_p = (c_parent - n)[order]
+    kids_c = (c_child - n)[order]
+    starts = np.searchsorted(kids_p, np.arange(n_cl + 1))
+    stab = stability.tolist()
+    keep = [False] * n_cl
+    kc = kids_c.tolist()
+    st = starts.tolist()
+    f32 = np.float32
+    for c in range(n_cl - 1, 0, -1):
+        sub = f32(0.0)
+        for j in range(st[c], st[c + 1]):
+            sub = f32(float(sub) + stab[kc[j]])
+        if float(sub) > stab[c]:
+            stab[c] = float(sub)
+        else:
+            keep[c] = True
+    keep_arr = np.array(keep)
+    # selected = kept with no kept proper ancestor below the root (top-down: ids ascending)
+    selected = keep_arr.copy()
+    blocked = np.zeros(n_cl, dtype=bool)
+    pc = par_cl.tolist()
+    for c in range(1, n_cl):
+        p = pc[c]
+        if p > 0 and (blocked[p] or keep_arr[p]):
+            blocked[c] = True
+            selected[c] = False
+    # point label: nearest selected ancestor-or-self of its leaving cluster; root -> noise
+    hop = np.where(selected, np.arange(n_cl), np.maximum(par_cl, 0))
+    hop[0] = 0
+    top = _pointer_jump(hop)
+    cl_top = top[p_parent - n]
+    sel_ids = np.flatnonzero(selected)
+    remap = np.full(n_cl, -1, dtype=np.int64)
+    remap[sel_ids] = np.arange(sel_ids.size)
+    out = remap[cl_top]
+    out[cl_top == 0] = -1
+    return out
 
 
 def _plain_hdbscan(descs: Mapping[str, np.ndarray], fused: FusedDistance, min_cluster_size: int,
@@ -401,7 +558,7 @@ class FusedGraph:
 
     def __init__(self, descs: Mapping[str, np.ndarray], alphas: Mapping[str, float],
                  n_neighbors: int | None = 16, link_points: int = 256, seed: int = 0,
-                 progress: Callable[[str], None] | None = None) -> None:
+                 candidate_dims: int | None = None, progress: Callable[[str], None] | None = None) -> None:
         self.descs = _check_descs(descs)
         self.names = list(self.descs)
         if set(alphas) != set(self.names):
@@ -415,6 +572,7 @@ class FusedGraph:
             raise ClusteringInputError(f"n_neighbors must be >= 1, got {n_neighbors}")
         self.n_neighbors = self.n - 1 if self.complete else int(n_neighbors)
         self._log = progress or (lambda s: None)
+        self.candidate_dims = candidate_dims
         t0 = time.perf_counter()
         if self.complete:
             self._build_complete()
@@ -441,7 +599,7 @@ class FusedGraph:
         import torch
 
         n, nd, k = self.n, len(self.names), self.n_neighbors
-        xs = [torch.from_numpy(self.descs[name]) for name in self.names]
+        xs = [torch.from_numpy(_project(self.descs[name], self.candidate_dims)) for name in self.names]
         norms = [(x * x).sum(1) for x in xs]
         n_anchor = nd + (1 if nd > 1 else 0)
         block = max(64, min(1024, (1 << 24) // max(n, 1)))
@@ -591,8 +749,6 @@ class FusedGraph:
         (plus the linking edges; if that graph falls apart, every candidate edge between its pieces is
         added) -- about ``K / mst_neighbors`` times fewer edges to sort. ``None``: all candidate edges.
         """
-        from hdbscan._hdbscan_linkage import label
-
         coef = self._coef(weights)
         n = self.n
         rows = self._row_fused(coef)
@@ -639,9 +795,7 @@ class FusedGraph:
         if mst.row.size != n - 1:
             raise RuntimeError(f"mutual-reachability graph is not connected ({mst.row.size} MST edges for {n})")
         w = np.where(mst.data == tiny, 0.0, mst.data)
-        edges = np.stack([mst.row.astype(np.float64), mst.col.astype(np.float64), w], 1)
-        edges = edges[np.argsort(w, kind="stable")]
-        return label(edges)
+        return _single_linkage_from_mst(mst.row.astype(np.int64), mst.col.astype(np.int64), w)
 
     def _mst_coo(self, ri: np.ndarray, ci: np.ndarray, w: np.ndarray, tiny: float):
         """MST of an edge list (duplicates of an undirected edge carry equal weights; keep one)."""
@@ -656,7 +810,7 @@ class FusedGraph:
     def cluster(self, weights, min_cluster_size: int, min_samples: int,
                 mst_neighbors: int | None = None) -> np.ndarray:
         """HDBSCAN (EoM) labels, ``-1`` = noise."""
-        return _labels_from_tree(self.single_linkage(weights, min_samples, mst_neighbors), min_cluster_size)
+        return _eom_labels(self.single_linkage(weights, min_samples, mst_neighbors), min_cluster_size)
 
 
 def cluster_once(descs: Mapping[str, np.ndarray], alphas: Mapping[str, float], weights: Mapping[str, float],
@@ -699,7 +853,7 @@ def _frozen_gp(model):
     from skopt.learning.gaussian_process.gpr import _param_for_white_kernel_in_Sum
     from skopt.learning.gaussian_process.kernels import WhiteKernel
 
-    kernel = model.kernel_.clone_with_theta(model.kernel_.theta)
+    kernel = copy.deepcopy(model.kernel_)
     present, param = _param_for_white_kernel_in_Sum(kernel)
     if present and model.noise_ is not None:
         kernel.set_params(**{param: WhiteKernel(noise_level=float(model.noise_), noise_level_bounds="fixed")})
@@ -858,7 +1012,7 @@ class ClusterSearch:
                 self._trees.popitem(last=False)
         else:
             self._trees.move_to_end(key)
-        return _labels_from_tree(slt, mcs)
+        return _eom_labels(slt, mcs)
 
     def _evaluate(self, w: np.ndarray, mcs: int, ms: int) -> tuple[float, dict]:
         key = (tuple(np.round(w, 12)), ms, mcs)

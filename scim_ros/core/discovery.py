@@ -60,7 +60,7 @@ class DiscoveryConfig:
     iou_threshold: float = 0.5           # cluster merges into a class above this IoU (paper: .5)
     min_cluster_size: tuple[int, int] = (2, 100)   # HDBSCAN search range
     min_samples: tuple[int, int] = (1, 5)          # HDBSCAN search range
-    n_neighbors: int | None = 24         # candidate graph of the fast HDBSCAN path (None: complete)
+    n_neighbors: int | None = None       # candidate graph of the fast HDBSCAN path (None: clustering's default)
     min_total_samples: int = 20          # fewer samples than this is an error
     include_noise: bool = True           # dense assignment searches noise samples too (-> ignore)
     seed: int = 0
@@ -212,11 +212,12 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     if not confident.any():
         raise DiscoveryError(f"no sample is confident (rendered uncertainty < delta={delta:g} with a class): "
                              "the search has nothing to optimise against; check delta")
+    extra = {"n_neighbors": int(config.n_neighbors)} if config.n_neighbors is not None else {}
     search = clustering.ClusterSearch(
         n_calls=config.n_calls, min_cluster_size=tuple(config.min_cluster_size),
-        min_samples=tuple(config.min_samples), seed=config.seed, n_neighbors=config.n_neighbors,
+        min_samples=tuple(config.min_samples), seed=config.seed,
         trace_csv=(out_path / "trace.csv") if out_path is not None else None,
-        progress=lambda i, n, best: _emit(progress, "search", i, n, best=float(best)))
+        progress=lambda i, n, best: _emit(progress, "search", i, n, best=float(best)), **extra)
     try:
         search.fit(samples.descriptors, confident, labels)
     except clustering.ClusteringInputError as exc:
@@ -228,7 +229,11 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
         timings[f"search_{k}"] = float(v)
 
     t0 = time.perf_counter()
-    labeler = pl.PseudoLabeler(n_clusters, delta, config.iou_threshold, config.max_novel, config.min_novel_pixels)
+    # after a class-incremental round the map may already render ids 41..: new novel ids come after them
+    max_label = max(int(np.max(r.rendering.labels)) if np.size(r.rendering.labels) else 0 for r in records)
+    n_labels = max(pl.FIRST_NOVEL_ID, max_label + 1)
+    labeler = pl.PseudoLabeler(n_clusters, delta, config.iou_threshold, config.max_novel, config.min_novel_pixels,
+                               n_labels=n_labels, first_novel_id=n_labels)
     clusters: list[np.ndarray] = []
     for pos, rec in enumerate(records):
         cl = assign_frame(rec, pos, records, ctx, names, samples.descriptors, sample_clusters, search.weights_,
@@ -324,8 +329,9 @@ def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feat
             kept.append(FrameRecord(
                 index=int(f.index), stamp_ns=int(f.stamp_ns), color=np.asarray(f.color), pose=np.asarray(f.pose),
                 K=np.asarray(f.K), rendering=None, pred_labels=res.labels[i],
-                entropy=res.entropy[i] if keep_entropy else None,
-                features=res.features[i].copy() if pos % feature_step == 0 else None, frame_id=frame_id))
+                entropy=res.entropy[i].astype(np.float16) if keep_entropy else None,
+                features=res.features[i].copy() if pos % feature_step == 0 else None,
+                frame_id=str(getattr(f, "frame_id", None) or frame_id)))
         _emit(progress, "mapping", len(kept), 0)
         batch.clear()
 
@@ -337,6 +343,175 @@ def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feat
     if not kept:
         raise DiscoveryError("no frames to build the map from")
     for i, rec in enumerate(kept):
-        rec.rendering = semantic_map.render(rec.K, rec.pose, rec.width, rec.height)
+        r = semantic_map.render(rec.K, rec.pose, rec.width, rec.height)
+        if hasattr(r, "voxel_ids_int32"):  # ids are < 2**31: halve the memory of the longest-lived array
+            r.voxel_ids = r.voxel_ids_int32()
+        rec.rendering = r
         _emit(progress, "rendering", i + 1, len(kept))
     return kept
+
+
+# ------------------------------------------------------------------------------------------------
+# offline I/O: frames from a bag, pseudo-labels to PNGs + a bag for the trainer
+# ------------------------------------------------------------------------------------------------
+
+BAG_TOPICS = {
+    "color": "/camera/color/image_raw",
+    "camera_info": "/camera/color/camera_info",
+    "depth": "/camera/depth/image_raw",
+    "pose": "/camera/pose",
+}
+
+
+def _color_array(msg: Any) -> np.ndarray:
+    from scim_ros import conversions as cv
+
+    img = cv.image_to_numpy(msg, expect=("rgb8", "bgr8", "rgba8", "bgra8"))
+    if msg.encoding.startswith("bgr"):
+        img = img[..., 2::-1] if img.shape[2] == 4 else img[..., ::-1]
+    return np.ascontiguousarray(img[..., :3])
+
+
+def _depth_array(msg: Any) -> np.ndarray:
+    from scim_ros import conversions as cv
+
+    d = cv.image_to_numpy(msg, expect=("16UC1", "mono16", "32FC1"))
+    d = d.astype(np.float32) / 1000.0 if d.dtype == np.uint16 else d.astype(np.float32)
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    return d
+
+
+def bag_frames(bag: str | os.PathLike, topics: dict[str, str] | None = None, max_frames: int | None = None,
+               stats: dict[str, int] | None = None) -> Iterable[Any]:
+    """Frames (``index, stamp_ns, color, depth, pose, K, frame_id``) of a bag, paired by header stamp.
+
+    Colour, depth and pose with one header stamp make a frame; the intrinsics are the latest camera
+    info. Stamps that stay incomplete are dropped and counted in ``stats["incomplete"]``.
+    """
+    from scim_ros import conversions as cv
+    from scim_ros.core.bag import read_messages
+
+    t = {**BAG_TOPICS, **(topics or {})}
+    by_topic = {v: k for k, v in t.items()}
+    stats = stats if stats is not None else {}
+    stats.setdefault("incomplete", 0)
+    stats.setdefault("bad", 0)
+    pending: dict[int, dict[str, Any]] = {}
+    K: np.ndarray | None = None
+    n = 0
+    for topic, _typ, _t, msg in read_messages(bag, list(t.values())):
+        kind = by_topic[topic]
+        if kind == "camera_info":
+            K, _, _ = cv.camera_info_to_intrinsics(msg)
+            continue
+        stamp = cv.stamp_to_ns(msg.header.stamp)
+        entry = pending.setdefault(stamp, {})
+        try:
+            if kind == "color":
+                entry["color"] = _color_array(msg)
+                entry["frame_id"] = str(msg.header.frame_id)
+            elif kind == "depth":
+                entry["depth"] = _depth_array(msg)
+            else:
+                entry["pose"] = cv.pose_to_matrix(msg)
+        except (cv.ConversionError, ValueError):
+            stats["bad"] += 1
+            pending.pop(stamp, None)
+            continue
+        if K is not None and {"color", "depth", "pose"} <= set(entry):
+            del pending[stamp]
+            if entry["depth"].shape != entry["color"].shape[:2]:
+                stats["bad"] += 1
+                continue
+            yield SimpleFrame(index=n, stamp_ns=stamp, color=entry["color"], depth=entry["depth"], pose=entry["pose"],
+                              K=K.copy(), frame_id=entry["frame_id"])
+            n += 1
+            if max_frames is not None and n >= max_frames:
+                return
+        while len(pending) > 64:  # a stamp that never completed
+            pending.pop(min(pending))
+            stats["incomplete"] += 1
+    stats["incomplete"] += len(pending)
+
+
+@dataclass
+class SimpleFrame:
+    index: int
+    stamp_ns: int
+    color: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    K: np.ndarray
+    frame_id: str = "camera"
+    labels: np.ndarray | None = None
+
+
+def _atomic_png(path: Path, arr: np.ndarray) -> None:
+    from PIL import Image
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        Image.fromarray(np.ascontiguousarray(arr)).save(tmp, format="PNG")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_pseudolabel_png(path: str | os.PathLike) -> np.ndarray:
+    """A pseudo-label PNG back as ``H x W`` uint16."""
+    from PIL import Image
+
+    return np.asarray(Image.open(path)).astype(np.uint16)
+
+
+def write_outputs(result: DiscoveryResult, records: Sequence[FrameRecord], out_dir: str | os.PathLike,
+                  storage: str = "mcap", force: bool = False, write_bag: bool = True) -> dict[str, Any]:
+    """``pseudolabels/<stamp>.png`` (uint16), ``classes.json`` and the trainer's bag ``pseudolabels_bag``.
+
+    The bag holds ``/scim/pseudolabels`` (mono16), ``/scim/clusters`` (32SC1), ``/camera/color/image_raw``,
+    ``/camera/color/camera_info`` (each with its source frame's header) and ``/scim/pseudolabels/classes``
+    (std_msgs/String JSON, transient-local).
+    """
+    out = Path(out_dir)
+    pdir = out / "pseudolabels"
+    pdir.mkdir(parents=True, exist_ok=True)
+    if len(records) != len(result.pseudolabels):
+        raise DiscoveryError(f"{len(records)} records but {len(result.pseudolabels)} pseudo-labels")
+    for rec, p in zip(records, result.pseudolabels):
+        _atomic_png(pdir / f"{int(rec.stamp_ns)}.png", p.astype(np.uint16))
+    _atomic_write_text(out / "classes.json", json.dumps({str(k): v for k, v in sorted(result.classes.items())},
+                                                        indent=1, sort_keys=True))
+    report: dict[str, Any] = {"pngs": len(records), "pseudolabels_dir": str(pdir)}
+    if write_bag:
+        from scim_ros import conversions as cv
+        from scim_ros.core.bag import BagWriter, default_qos
+
+        bag_path = out / "pseudolabels_bag"
+        w = BagWriter(bag_path, storage=storage, force=force, custom_data={"scim.kind": "pseudolabels"}).open()
+        try:
+            w.add_topic("/scim/pseudolabels", "sensor_msgs/msg/Image")
+            w.add_topic("/scim/clusters", "sensor_msgs/msg/Image")
+            w.add_topic("/camera/color/image_raw", "sensor_msgs/msg/Image")
+            w.add_topic("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo")
+            w.add_topic("/scim/pseudolabels/classes", "std_msgs/msg/String", qos=default_qos(1, transient_local=True))
+            t = cv.msg_types("rosbags")
+            first = int(records[0].stamp_ns) if records else 0
+            w.write("/scim/pseudolabels/classes", first, t.String(data=result.classes_json()))
+            for rec, p, c in zip(records, result.pseudolabels, result.clusters):
+                hdr = cv.make_header(int(rec.stamp_ns), rec.frame_id, backend="rosbags")
+                s = int(rec.stamp_ns)
+                w.write("/camera/color/image_raw", s, cv.numpy_to_image(rec.color, "rgb8", hdr, backend="rosbags"))
+                w.write("/camera/color/camera_info", s,
+                        cv.make_camera_info(rec.K, rec.width, rec.height, hdr, backend="rosbags"))
+                w.write("/scim/pseudolabels", s, cv.numpy_to_image(p.astype(np.uint16), "mono16", hdr,
+                                                                  backend="rosbags"))
+                w.write("/scim/clusters", s, cv.numpy_to_image(c.astype(np.int32), "32SC1", hdr, backend="rosbags"))
+            w.close()
+        except BaseException:
+            w.abort()
+            raise
+        report["bag"] = str(bag_path)
+    return report

@@ -83,8 +83,10 @@ CONFIGS: dict[str, PretrainConfig] = {
     "test": PretrainConfig(
         name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 8)),
         val_seeds=(VAL_SEED_BASE, VAL_SEED_BASE + 1), frames_per_scene=10, val_frames_per_scene=6,
-        width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=220, lr=3e-3,
-        warmup=20, val_every=55, file_name="test_resnet18_v3plus.pt",
+        width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=200, lr=4e-3,
+        warmup=15, val_every=50, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
+                                        "decoder_channels": 64},
+        file_name="test_resnet18w16_v3plus_v2.pt", num_threads=1,
     ),
 }
 
@@ -412,12 +414,12 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             sched.step()
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{float(loss):.3f}", best=f"{max(best, 0):.3f}")
+                bar.set_postfix(loss=f"{float(loss.detach()):.3f}", best=f"{max(best, 0):.3f}")
             done = it + 1
             if done % cfg.val_every == 0 or done == cfg.iterations:
                 train_time += time.perf_counter() - t0
                 score = validate(done)
-                say(f"pretrain[{cfg.name}]: it {done} loss {float(loss):.3f} val mIoU {score:.3f} best {best:.3f}")
+                say(f"pretrain[{cfg.name}]: it {done} loss {float(loss.detach()):.3f} val mIoU {score:.3f} best {best:.3f}")
                 save_last(done)
                 t0 = time.perf_counter()
     finally:
@@ -439,7 +441,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     cal["calibration_data"] = f"validation scenes {list(cfg.val_seeds)} ({len(val_set)} frames)"
     meta["uncertainty"] = {"method": "sml", "params": dict(unc.SML_DEFAULTS), **cal}
     meta["train"] = {
-        "config": cfg.to_meta(), "seed": cfg.seed, "device": device, "torch": torch.__version__,
+        "config": cfg.to_meta(), "seed": cfg.seed, "device": device, "torch": str(torch.__version__),
         "host": platform.node(), "data": {"train": train_set.scenes, "val": val_set.scenes,
                                           "train_frames": len(train_set), "val_frames": len(val_set)},
         "iterations": cfg.iterations, "iterations_this_run": iters_run, "train_time_s": round(train_time, 1),

@@ -29,6 +29,12 @@ import numpy as np
 
 from scim_ros.core.classes import FIRST_NOVEL_ID, IGNORE_ID, NUM_CLASSES, class_name
 
+__all__ = [
+    "PseudoLabelError", "hit_mask", "contingency", "iou_table", "match_clusters", "select_novel",
+    "cluster_label_lut", "pseudolabel_image", "class_table", "classes_json", "PseudoLabeler",
+    "compile_pseudolabels", "IGNORE_ID", "FIRST_NOVEL_ID",
+]
+
 
 class PseudoLabelError(ValueError):
     """Inputs to pseudo-label compilation are inconsistent (shapes, ids)."""
@@ -95,12 +101,12 @@ def cluster_label_lut(n_clusters: int, merged: dict[int, int], novel: dict[int, 
 
 
 def select_novel(candidate_pixels: np.ndarray, merged: dict[int, int], max_novel: int = 10,
-                 min_novel_pixels: int = 1) -> dict[int, int]:
+                 min_novel_pixels: int = 1, first_novel_id: int = FIRST_NOVEL_ID) -> dict[int, int]:
     """``{cluster: novel id}`` for the largest unmerged clusters (41 = largest, at most ``max_novel``)."""
     counts = np.asarray(candidate_pixels, dtype=np.int64)
     cand = [k for k in range(counts.size) if k not in merged and counts[k] >= max(1, min_novel_pixels)]
     cand.sort(key=lambda k: (-counts[k], k))
-    return {k: FIRST_NOVEL_ID + i for i, k in enumerate(cand[:max(0, max_novel)])}
+    return {k: first_novel_id + i for i, k in enumerate(cand[:max(0, max_novel)])}
 
 
 def pseudolabel_image(labels: np.ndarray, uncertainty: np.ndarray, clusters: np.ndarray, lut: np.ndarray,
@@ -129,7 +135,10 @@ def class_table(merged: dict[int, int], novel: dict[int, int], pixel_counts: np.
     """``{id: {"name", "kind", "cluster(s)", "pixels"}}`` for every id that occurs in the pseudo-labels."""
     counts = np.asarray(pixel_counts, dtype=np.int64)
     table: dict[int, dict[str, Any]] = {}
-    for i in range(1, min(counts.size, FIRST_NOVEL_ID)):
+    novel_ids = set(novel.values())
+    for i in range(1, counts.size):
+        if i in novel_ids:
+            continue
         if counts[i] > 0:
             table[i] = {"name": class_name(i), "kind": "known", "pixels": int(counts[i]),
                         "clusters": sorted(int(k) for k, c in merged.items() if c == i)}
@@ -156,6 +165,8 @@ class PseudoLabeler:
     iou_threshold: float = 0.5
     max_novel: int = 10
     min_novel_pixels: int = 1
+    n_labels: int = NUM_CLASSES + 1      # rendered ids are < n_labels (more after class-incremental rounds)
+    first_novel_id: int = FIRST_NOVEL_ID  # novel ids start here (after the ids the model already has)
     cont: np.ndarray = field(init=False)
     candidate_pixels: np.ndarray = field(init=False)
     merged: dict[int, int] = field(init=False, default_factory=dict)
@@ -168,9 +179,12 @@ class PseudoLabeler:
             raise PseudoLabelError(f"n_clusters must be >= 0, got {self.n_clusters}")
         if not np.isfinite(self.delta):
             raise PseudoLabelError(f"delta must be finite, got {self.delta}")
-        self.cont = np.zeros((NUM_CLASSES + 1, self.n_clusters + 1), np.int64)
+        if self.first_novel_id < FIRST_NOVEL_ID or self.n_labels > self.first_novel_id:
+            raise PseudoLabelError(f"first_novel_id ({self.first_novel_id}) must be >= {FIRST_NOVEL_ID} and >= "
+                                   f"n_labels ({self.n_labels})")
+        self.cont = np.zeros((self.n_labels, self.n_clusters + 1), np.int64)
         self.candidate_pixels = np.zeros(self.n_clusters, np.int64)
-        self.pixel_counts = np.zeros(FIRST_NOVEL_ID + self.max_novel, np.int64)
+        self.pixel_counts = np.zeros(self.first_novel_id + self.max_novel, np.int64)
 
     def update(self, labels: np.ndarray, uncertainty: np.ndarray, clusters: np.ndarray,
                hit: np.ndarray | None = None) -> None:
@@ -179,7 +193,7 @@ class PseudoLabeler:
         if hit is None:
             hit = np.isfinite(uncertainty)
         labels = np.where(hit, labels, 0)
-        self.cont += contingency(labels, clusters, self.n_clusters)
+        self.cont += contingency(labels, clusters, self.n_clusters, self.n_labels)
         unc = hit & ~(uncertainty < self.delta)
         cl = np.asarray(clusters)[unc].astype(np.int64)
         cl = cl[cl >= 0]
@@ -190,7 +204,8 @@ class PseudoLabeler:
 
     def fit(self) -> PseudoLabeler:
         self.merged = match_clusters(self.cont, self.iou_threshold)
-        self.novel = select_novel(self.candidate_pixels, self.merged, self.max_novel, self.min_novel_pixels)
+        self.novel = select_novel(self.candidate_pixels, self.merged, self.max_novel, self.min_novel_pixels,
+                                  self.first_novel_id)
         self.lut = cluster_label_lut(self.n_clusters, self.merged, self.novel)
         return self
 
@@ -217,10 +232,3 @@ def compile_pseudolabels(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarr
     pl.fit()
     out = [pl.label(*f) for f in frames]
     return out, pl.classes()
-
-
-__all__ = [
-    "PseudoLabelError", "hit_mask", "contingency", "iou_table", "match_clusters", "select_novel",
-    "cluster_label_lut", "pseudolabel_image", "class_table", "classes_json", "PseudoLabeler",
-    "compile_pseudolabels", "IGNORE_ID",
-]

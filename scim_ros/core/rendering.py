@@ -77,6 +77,59 @@ def frustum_blocks(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: in
     return _to_o3d(keys[keep].to(torch.int32))
 
 
+_FRAG = 16  # open3d's range-map fragment size (range-map pixels)
+_DOWN = 8   # range_map_down_factor
+
+
+def _needed_fragments(smap: SemanticMap, keys: torch.Tensor, K: np.ndarray, E: np.ndarray, w: int, h: int) -> int:
+    """Range-map fragments open3d's ray_cast will need for these blocks (mirrors its pass 0)."""
+    if keys.shape[0] == 0:
+        return 0
+    tdev = keys.device
+    bsize = smap.voxel_size * smap.block_resolution
+    off = torch.tensor([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=torch.float64, device=tdev)
+    corners = (keys.to(torch.float64)[:, None, :] + off[None]) * bsize                     # (n, 8, 3)
+    c = corners @ torch.as_tensor(E[:3, :3], dtype=torch.float64, device=tdev).T + torch.as_tensor(
+        E[:3, 3], dtype=torch.float64, device=tdev)
+    zc = c[..., 2]
+    front = zc > 0
+    zs = torch.where(front, zc, torch.ones_like(zc))
+    u = (K[0, 0] * c[..., 0] / zs + K[0, 2]) / _DOWN
+    v = (K[1, 1] * c[..., 1] / zs + K[1, 2]) / _DOWN
+    hd, wd = h // _DOWN, w // _DOWN
+    big = torch.full_like(u, 1e9)
+    u_min = torch.minimum(torch.where(front, torch.floor(u), big).amin(1), torch.tensor(wd - 1.0)).clamp(min=0)
+    v_min = torch.minimum(torch.where(front, torch.floor(v), big).amin(1), torch.tensor(hd - 1.0)).clamp(min=0)
+    u_max = torch.maximum(torch.where(front, torch.ceil(u), -big).amax(1), torch.tensor(0.0)).clamp(max=wd - 1)
+    v_max = torch.maximum(torch.where(front, torch.ceil(v), -big).amax(1), torch.tensor(0.0)).clamp(max=hd - 1)
+    z_min = torch.minimum(torch.where(front, zc, big).amin(1), torch.tensor(smap.depth_max))
+    z_max = torch.maximum(torch.where(front, zc, -big).amax(1), torch.tensor(smap.depth_min))
+    ok = (v_min < v_max) & (u_min < u_max) & (z_min < z_max)
+    f = torch.ceil((v_max - v_min + 1) / _FRAG) * torch.ceil((u_max - u_min + 1) / _FRAG)
+    return int(f[ok].sum())
+
+
+def _ensure_fragments(smap: SemanticMap, needed: int) -> None:
+    """Grow open3d's range-map fragment buffer *before* a ray cast needs it.
+
+    In this open3d build a ray cast whose fragments overflow the grid's (persistent) buffer
+    reallocates it but renders an incomplete range map that one time (holes in the depth, and
+    renders that depend on the call history).  A throw-away ray cast of many copies of one block
+    (4 fragments each) grows the buffer; later casts that fit are complete and deterministic.
+    """
+    have = getattr(smap, "_frag_capacity", 0)
+    if needed < 0.8 * have:
+        return
+    target = 2 * needed + 4096
+    copies = -(-target // 4)
+    S = 256  # 32 x 32 range-map pixels: 2 x 2 fragments per copy of block (0, 0, 1)
+    keys = o3c.Tensor(np.tile(np.array([[0, 0, 1]], np.int32), (copies, 1))).to(smap.device)
+    Kf = o3c.Tensor(np.array([[S, 0, 0], [0, S, 0], [0, 0, 1.0]]))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        smap.grid.ray_cast(keys, Kf, o3c.Tensor(np.eye(4)), S, S, ["depth"], 1.0, 0.01, 100.0, 1.0, 1.0, _DOWN)
+    smap._frag_capacity = copies * 4
+
+
 def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int, *,
            weight_threshold: float | None = None, normals: bool = False) -> Rendering:
     """Ray-cast ``smap`` into the camera ``K`` (3x3) at ``pose`` (4x4 camera-to-world)."""
@@ -88,10 +141,12 @@ def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heigh
     blocks = frustum_blocks(smap, K, pose, width, height)
     if blocks.shape[0] == 0:
         return _empty(width, height, normals)
+    E = np.linalg.inv(pose)
+    _ensure_fragments(smap, _needed_fragments(smap, _to_torch(blocks), K, E, width, height))
     wt = smap.render_weight_threshold if weight_threshold is None else float(weight_threshold)
     attrs = ["depth", "index", "mask"] + (["normal"] if normals else [])
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        out = smap.grid.ray_cast(blocks, o3c.Tensor(K), o3c.Tensor(np.linalg.inv(pose)), width, height, attrs,
+        out = smap.grid.ray_cast(blocks, o3c.Tensor(K), o3c.Tensor(E), width, height, attrs,
                                  1.0, smap.depth_min, smap.depth_max, wt, smap.trunc_voxels, 8)
     depth = _to_torch(out["depth"]).reshape(height, width).clone()
     index = _to_torch(out["index"]).reshape(-1, 8)

@@ -121,9 +121,10 @@ class ResNetBackbone(nn.Module):
 
     ``output_stride=8`` is torchvision's ``replace_stride_with_dilation=[False, True, True]``
     (layer3 dilation 2, layer4 dilation 4); ``16`` dilates only layer4 (dilation 2).
+    ``base_width`` (64 = torchvision) scales every stage's channels, for tiny test models.
     """
 
-    def __init__(self, name: str = "resnet50", output_stride: int = 8) -> None:
+    def __init__(self, name: str = "resnet50", output_stride: int = 8, base_width: int = 64) -> None:
         super().__init__()
         if name not in BACKBONES:
             raise ValueError(f"backbone {name!r} unknown; choose one of {sorted(BACKBONES)}")
@@ -132,19 +133,22 @@ class ResNetBackbone(nn.Module):
         kind, layers = BACKBONES[name]
         block: type[BasicBlock] | type[Bottleneck] = BasicBlock if kind == "basic" else Bottleneck
         replace = {8: (False, True, True), 16: (False, False, True), 32: (False, False, False)}[output_stride]
-        self.inplanes = 64
+        if base_width < 4:
+            raise ValueError(f"base_width must be >= 4, got {base_width}")
+        w = int(base_width)
+        self.inplanes = w
         self.dilation = 1
-        self.conv1 = nn.Conv2d(3, 64, kernel_size=7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.conv1 = nn.Conv2d(3, w, kernel_size=7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(w)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
-        self.layer1 = self._make_layer(block, 64, layers[0])
-        self.layer2 = self._make_layer(block, 128, layers[1], stride=2, dilate=replace[0])
-        self.layer3 = self._make_layer(block, 256, layers[2], stride=2, dilate=replace[1])
-        self.layer4 = self._make_layer(block, 512, layers[3], stride=2, dilate=replace[2])
-        self.low_channels = 64 * block.expansion
-        self.aux_channels = 256 * block.expansion
-        self.out_channels = 512 * block.expansion
+        self.layer1 = self._make_layer(block, w, layers[0])
+        self.layer2 = self._make_layer(block, 2 * w, layers[1], stride=2, dilate=replace[0])
+        self.layer3 = self._make_layer(block, 4 * w, layers[2], stride=2, dilate=replace[1])
+        self.layer4 = self._make_layer(block, 8 * w, layers[3], stride=2, dilate=replace[2])
+        self.low_channels = w * block.expansion
+        self.aux_channels = 4 * w * block.expansion
+        self.out_channels = 8 * w * block.expansion
         del self.inplanes, self.dilation
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
@@ -270,6 +274,7 @@ class ModelConfig:
     output_stride: int = 8
     aspp_channels: int = 256
     decoder_channels: int = 256  # v3+ only
+    base_width: int = 64         # backbone width (64 = torchvision)
 
     @property
     def rates(self) -> tuple[int, int, int]:
@@ -292,7 +297,7 @@ class SegmentationModel(nn.Module):
         if config.num_classes < 1:
             raise ValueError(f"num_classes must be >= 1, got {config.num_classes}")
         self.config = config
-        self.backbone = ResNetBackbone(config.backbone, config.output_stride)
+        self.backbone = ResNetBackbone(config.backbone, config.output_stride, config.base_width)
         b = self.backbone
         if config.arch == "deeplabv3":
             self.classifier: nn.Module = DeepLabHead(b.out_channels, config.num_classes, config.rates,
@@ -343,10 +348,11 @@ class SegmentationModel(nn.Module):
 
 
 def build_model(arch: str = "deeplabv3", backbone: str = "resnet50", num_classes: int = 40, aux: bool = False,
-                *, output_stride: int = 8, aspp_channels: int = 256, decoder_channels: int = 256) -> SegmentationModel:
+                *, output_stride: int = 8, aspp_channels: int = 256, decoder_channels: int = 256,
+                base_width: int = 64) -> SegmentationModel:
     """A freshly initialised model. Defaults give torchvision's ``deeplabv3_resnet50`` layout."""
     return SegmentationModel(ModelConfig(arch, backbone, int(num_classes), bool(aux), int(output_stride),
-                                         int(aspp_channels), int(decoder_channels)))
+                                         int(aspp_channels), int(decoder_channels), int(base_width)))
 
 
 # default light model for CPU robots (chosen by bench/bench_segmentation.py, see docs in there)
@@ -374,7 +380,7 @@ def model_meta(model: SegmentationModel, class_ids: Sequence[int] | None = None,
     meta: dict[str, Any] = {
         "arch": c.arch, "backbone": c.backbone, "num_classes": c.num_classes, "aux": c.aux,
         "output_stride": c.output_stride, "aspp_channels": c.aspp_channels, "decoder_channels": c.decoder_channels,
-        "class_ids": ids, "class_names": names, "input": dict(SCIM_INPUT if input_norm is None else input_norm),
+        "base_width": c.base_width, "class_ids": ids, "class_names": names, "input": dict(SCIM_INPUT if input_norm is None else input_norm),
     }
     meta.update(extra)
     validate_meta(meta)
@@ -410,7 +416,8 @@ def config_from_meta(meta: Mapping[str, Any]) -> ModelConfig:
     return ModelConfig(arch=meta["arch"], backbone=meta["backbone"], num_classes=int(meta["num_classes"]),
                        aux=bool(meta.get("aux", False)), output_stride=int(meta.get("output_stride", 8)),
                        aspp_channels=int(meta.get("aspp_channels", 256)),
-                       decoder_channels=int(meta.get("decoder_channels", 256)))
+                       decoder_channels=int(meta.get("decoder_channels", 256)),
+                       base_width=int(meta.get("base_width", 64)))
 
 
 def preprocess(rgb: np.ndarray | torch.Tensor, meta: Mapping[str, Any], device: str | torch.device = "cpu",
@@ -437,7 +444,7 @@ def scim_convention_meta(num_classes: int, backbone: str, aux: bool) -> dict[str
     """Meta of a bare torchvision state dict (released SCIM convention: NYU40, RGB / 256)."""
     ids = list(range(1, num_classes + 1))
     return {"arch": "deeplabv3", "backbone": backbone, "num_classes": num_classes, "aux": aux, "output_stride": 8,
-            "aspp_channels": 256, "decoder_channels": 256, "class_ids": ids,
+            "aspp_channels": 256, "decoder_channels": 256, "base_width": 64, "class_ids": ids,
             "class_names": [classes.class_name(i) for i in ids], "input": dict(SCIM_INPUT),
             "source": "torchvision state dict (SCIM release convention)"}
 
@@ -516,17 +523,36 @@ def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu")
     return model.to(device).eval(), meta
 
 
+def plain(obj: Any) -> Any:
+    """Meta -> only dict / list / str / int / float / bool / None, so ``weights_only`` loading accepts it."""
+    if isinstance(obj, Mapping):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, (bool, type(None))):
+        return obj
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist())
+    if isinstance(obj, torch.Tensor):
+        return plain(obj.tolist())
+    return str(obj)
+
+
 def save_checkpoint(path: str | os.PathLike[str], model: SegmentationModel, meta: Mapping[str, Any]) -> Path:
     """Atomically write ``{"state_dict", "meta"}`` (temp file in the same folder + ``os.replace``)."""
     path = Path(path)
-    meta = dict(meta)
+    meta = plain(meta)
     c = model.config
     for key, val in (("arch", c.arch), ("backbone", c.backbone), ("num_classes", c.num_classes)):
         if meta.get(key, val) != val:
             raise CheckpointError(f"meta {key}={meta[key]!r} does not match the model ({val!r})")
     meta.update({"arch": c.arch, "backbone": c.backbone, "num_classes": c.num_classes, "aux": c.aux,
                  "output_stride": c.output_stride, "aspp_channels": c.aspp_channels,
-                 "decoder_channels": c.decoder_channels})
+                 "decoder_channels": c.decoder_channels, "base_width": c.base_width})
     validate_meta(meta)
     path.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().cpu() for k, v in model.state_dict().items()}

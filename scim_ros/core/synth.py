@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import colorsys
 import fcntl
+import functools
 import json
 import math
 import os
@@ -38,19 +39,19 @@ from scim_ros.core.scene import Frame, begin_export, finish_export, write_frame_
 __all__ = ["GENERATOR_VERSION", "generate_scene", "cached_scene", "cache_root", "intrinsics", "parse_novel",
            "build_room", "Room", "Renderer"]
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 3
 MAX_RANGE_M = 5.0
 MIN_RANGE_M = 0.35
 
 # class ids used by the generator
 WALL, FLOOR, CABINET, BED, CHAIR, SOFA, TABLE, DOOR, WINDOW, BOOKSHELF = 1, 2, 3, 4, 5, 6, 7, 8, 9, 10
 PICTURE, COUNTER, DESK, SHELVES, CURTAIN, PILLOW, CEILING, BOOKS = 11, 12, 14, 15, 16, 18, 22, 23
-TELEVISION, TOWEL, WHITEBOARD, NIGHTSTAND, LAMP, OTHERPROP = 25, 27, 30, 32, 35, 40
+TELEVISION, TOWEL, WHITEBOARD, NIGHTSTAND, LAMP, OTHERPROP, BOX = 25, 27, 30, 32, 35, 40, 29
 
 # materials (procedural albedo functions in Renderer._albedo)
 (M_PAINT, M_CEIL, M_PLANKS, M_TILES, M_CARPET, M_WOOD, M_LAMINATE, M_FABRIC, M_PLASTIC, M_METAL, M_CABINET,
  M_WHITEBOARD, M_PICTURE, M_GRANITE, M_DOOR, M_WINDOW, M_CURTAIN, M_SHADE, M_BEZEL, M_SCREEN, M_BOOK, M_TOWEL,
- M_SHEET, M_PILLOW) = range(24)
+ M_SHEET, M_PILLOW, M_BOXBOARD) = range(25)
 EMISSIVE = {M_WINDOW: 0.9, M_SHADE: 0.6, M_SCREEN: 1.0}  # share of colour that ignores shading
 
 
@@ -84,6 +85,7 @@ class Room:
     footprints: list[tuple[float, float, float, float, float]]  # xmin, ymin, xmax, ymax, top z
     focus: list[tuple[np.ndarray, int]]  # (point, class) camera targets
     novel: list[int]
+    tint: np.ndarray = field(default_factory=lambda: np.ones(3))  # light colour (white balance) of the room
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:
@@ -482,6 +484,45 @@ def _bed(lay: _Layout) -> None:
             break
 
 
+def _props(lay: _Layout, pose: tuple, top_z: float, half: tuple[float, float], n_max: int = 3) -> None:
+    """A few small things (cups, bottles, boxes: otherprop) standing on a surface of half-size ``half``."""
+    rng, b = lay.rng, lay.b
+    spots: list[tuple[float, float]] = []
+    for _ in range(int(rng.integers(0, n_max + 1))):
+        x, y = rng.uniform(-half[0] + 0.1, half[0] - 0.1), rng.uniform(-half[1] + 0.1, half[1] - 0.1)
+        if any(abs(x - a) < 0.15 and abs(y - c) < 0.15 for a, c in spots):
+            continue
+        spots.append((x, y))
+        inst = b.new_instance(OTHERPROP)
+        col = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.8), rng.uniform(0.3, 0.95))
+        if rng.random() < 0.6:  # cup / bottle
+            r, h = rng.uniform(0.03, 0.05), rng.uniform(0.08, 0.25)
+            b.box(OTHERPROP, inst, M_PLASTIC, pose, (x, y, top_z + h / 2), (2 * r, 2 * r, h), col, sides=10)
+        else:
+            w, d, h = rng.uniform(0.08, 0.25), rng.uniform(0.06, 0.2), rng.uniform(0.03, 0.12)
+            b.box(OTHERPROP, inst, M_PLASTIC, pose, (x, y, top_z + h / 2), (w, d, h), col,
+                  yaw_offset=float(rng.uniform(-0.5, 0.5)))
+
+
+def _boxes(lay: _Layout) -> None:
+    """Cardboard boxes (class box) stacked against a wall."""
+    rng, b = lay.rng, lay.b
+    w, d, h = rng.uniform(0.3, 0.6), rng.uniform(0.3, 0.5), rng.uniform(0.25, 0.45)
+    got = lay.place_on_wall(w, d, h * 2)
+    if got is None:
+        return
+    _, _, pose = got
+    col = _hsv(rng.uniform(0.07, 0.1), rng.uniform(0.35, 0.55), rng.uniform(0.5, 0.75))
+    z = 0.0
+    for _ in range(int(rng.integers(1, 3))):
+        inst = b.new_instance(BOX)
+        ww, dd = w * rng.uniform(0.8, 1.0), d * rng.uniform(0.8, 1.0)
+        b.box(BOX, inst, M_BOXBOARD, pose, (rng.uniform(-0.03, 0.03), d / 2, z + h / 2), (ww, dd, h), col,
+              np.clip(col * 1.25, 0, 1), yaw_offset=float(rng.uniform(-0.1, 0.1)))
+        z += h
+        h *= rng.uniform(0.6, 0.9)
+
+
 def _table(lay: _Layout, pose: tuple | None = None, size: tuple | None = None, chairs: bool = True,
            cls: int = TABLE) -> None:
     rng, b = lay.rng, lay.b
@@ -515,6 +556,7 @@ def _table(lay: _Layout, pose: tuple | None = None, size: tuple | None = None, c
             b.box(cls, inst, M_WOOD, pose, (sx * (wdt / 2 - leg), sy * (dep / 2 - leg), (hgt - 0.04) / 2),
                   (leg, leg, hgt - 0.04), c2, c2)
     lay.focus_at(pose, (0, 0, hgt), cls)
+    _props(lay, pose, hgt, (wdt / 2, dep / 2), n_max=2 if chairs else 1)
     if not chairs:
         return
     chair_c = _hsv(rng.uniform(0, 1), rng.uniform(0.3, 0.85), rng.uniform(0.25, 0.8))
@@ -561,6 +603,7 @@ def _desk(lay: _Layout) -> None:
               (0.03, dep, hgt - 0.03), c * 0.92)
     b.box(DESK, inst, M_LAMINATE, pose, (0, 0.1, hgt * 0.6), (wdt - 0.06, 0.02, hgt * 0.5), c * 0.9)
     lay.focus_at(pose, (0, dep / 2, hgt), DESK)
+    _props(lay, lay.walls.pose(w, s - 0.1 * wdt, dep / 2), hgt, (wdt / 3, dep / 2 - 0.05), n_max=2)
     cc = _hsv(rng.uniform(0, 1), rng.uniform(0.2, 0.8), rng.uniform(0.15, 0.6))
     x, y, yaw = lay.walls.pose(w, s + rng.uniform(-0.2, 0.2), dep + 0.15)
     _chair(lay, (x, y, yaw + math.pi + rng.uniform(-0.4, 0.4)), cc)
@@ -583,6 +626,7 @@ def _counter(lay: _Layout) -> None:
     b.box(CABINET, ci, M_CABINET, pose, (0, dep / 2 - 0.03, (hgt - 0.04) / 2 + 0.05), (wdt - 0.04, dep - 0.06,
           hgt - 0.14), c1, c1 * 0.55, prm=(max(1, round(wdt / 0.5)), 1, 0, 0))
     lay.focus_at(pose, (0, dep / 2, hgt), COUNTER)
+    _props(lay, lay.walls.pose(w, s, dep / 2), hgt, (wdt / 2, dep / 2 - 0.05), n_max=3)
 
 
 def _lamp(lay: _Layout, pose: tuple, table: bool, base_z: float = 0.0, local: tuple = (0.0, 0.0)) -> None:
@@ -650,7 +694,7 @@ def _television(lay: _Layout) -> None:
 
 def _towel(lay: _Layout) -> None:
     rng, b = lay.rng, lay.b
-    wdt, hgt = rng.uniform(0.4, 0.6), rng.uniform(0.6, 0.9)
+    wdt, hgt = rng.uniform(0.5, 0.7), rng.uniform(0.75, 1.0)
     door = getattr(lay, "door", None)
     pose = None
     if door is not None and rng.random() < 0.4:  # over the door, on a hook rail
@@ -719,7 +763,7 @@ def build_room(seed: int, novel: Sequence[int] = (TELEVISION,)) -> Room:
     if BOOKS not in novel and rng.random() < 0.6:
         _bookshelf(lay, books=False)
     # a mix of everything else so that every room shows many classes
-    extras = [_table, _cabinet, _shelves, _sofa, _desk, _counter, _bed, _floor_lamp]
+    extras = [_table, _cabinet, _shelves, _sofa, _desk, _counter, _bed, _floor_lamp, _boxes]
     for f in rng.permutation(len(extras))[: int(rng.integers(2, 5))]:
         extras[f](lay)
     if rng.random() < 0.5:
@@ -733,7 +777,10 @@ def build_room(seed: int, novel: Sequence[int] = (TELEVISION,)) -> Room:
         lights = np.array([[L * 0.3, W * rng.uniform(0.35, 0.65), H - 0.2], [L * 0.7, W * rng.uniform(0.35, 0.65),
                                                                               H - 0.2]])
     present = sorted({p.cls for p in lay.b.parts} & set(NOVEL_CLASS_IDS))
-    return Room(np.array([L, W, H]), lay.b.parts, lay.b.objects, lights, lay.footprints, lay.focus, present)
+    warm = rng.random() < 0.6
+    tint = _hsv(rng.uniform(0.07, 0.12) if warm else rng.uniform(0.55, 0.62), rng.uniform(0.0, 0.12), 1.0)
+    return Room(np.array([L, W, H]), lay.b.parts, lay.b.objects, lights, lay.footprints, lay.focus, present,
+                tint / tint.mean())
 
 
 # ------------------------------------------------------------------------------------------ noise
@@ -750,26 +797,56 @@ def _hash(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray) -> np.ndarray:
     return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
-def _vnoise(x: np.ndarray, y: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Smooth value noise in [0, 1)."""
+def _vnoise_exact(x: np.ndarray, y: np.ndarray, seed: np.ndarray, period: int = 0) -> np.ndarray:
+    """Smooth value noise in [0, 1) on an integer lattice (periodic with ``period`` cells if > 0)."""
     fx, fy = np.floor(x), np.floor(y)
     tx, ty = (x - fx).astype(np.float32), (y - fy).astype(np.float32)
     tx = tx * tx * (3 - 2 * tx)
     ty = ty * ty * (3 - 2 * ty)
     ix, iy = fx.astype(np.int64), fy.astype(np.int64)
-    a, b2 = _hash(ix, iy, seed), _hash(ix + 1, iy, seed)
-    c, d = _hash(ix, iy + 1, seed), _hash(ix + 1, iy + 1, seed)
+    ix1, iy1 = ix + 1, iy + 1
+    if period:
+        ix, iy, ix1, iy1 = ix % period, iy % period, ix1 % period, iy1 % period
+    a, b2 = _hash(ix, iy, seed), _hash(ix1, iy, seed)
+    c, d = _hash(ix, iy1, seed), _hash(ix1, iy1, seed)
     return (a + (b2 - a) * tx) * (1 - ty) + (c + (d - c) * tx) * ty
 
 
+# Noise is looked up in precomputed periodic tables (TEX texels per lattice cell, PERIOD cells):
+# one gather per call instead of four hashes, which makes texturing several times cheaper.
+_TEX, _PERIOD = 32, 32
+_SIZE = _TEX * _PERIOD
+_TABLES: dict[int, np.ndarray] = {}
+
+
+def _noise_table(octaves: int) -> np.ndarray:
+    if octaves not in _TABLES:
+        g = ((np.arange(_SIZE, dtype=np.float32) + 0.5) / _TEX).astype(np.float32)
+        x, y = np.meshgrid(g, g)
+        layers = [_vnoise_exact(x * 2**o, y * 2**o, np.int64(12345 + 7919 * o), _PERIOD * 2**o) for o in range(3)]
+        for n in (1, 2, 3):
+            amps = [0.5**o for o in range(n)]
+            _TABLES[n] = (sum(a * lay for a, lay in zip(amps, layers)) / np.float32(sum(amps))).astype(np.float32).ravel()
+    return _TABLES[octaves]
+
+
+def _lookup(x: np.ndarray, y: np.ndarray, seed: np.ndarray, octaves: int) -> np.ndarray:
+    s = np.asarray(seed, np.int64)
+    ox = (s * 0x9E3779B1 >> 7) & (_SIZE - 1)
+    oy = (s * 0x85EBCA77 >> 11) & (_SIZE - 1)
+    ix = (np.floor(x * np.float32(_TEX)).astype(np.int64) + ox) & (_SIZE - 1)
+    iy = (np.floor(y * np.float32(_TEX)).astype(np.int64) + oy) & (_SIZE - 1)
+    return _noise_table(octaves)[iy * _SIZE + ix]
+
+
+def _vnoise(x: np.ndarray, y: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Smooth value noise in [0, 1), about one cycle per unit (seeded, table lookup)."""
+    return _lookup(x, y, seed, 1)
+
+
 def _fbm(x: np.ndarray, y: np.ndarray, seed: np.ndarray, octaves: int = 3) -> np.ndarray:
-    out = np.zeros(np.shape(x), np.float32)
-    amp, tot = 1.0, 0.0
-    for o in range(octaves):
-        out += np.float32(amp) * _vnoise(x * (2**o), y * (2**o), seed + 7919 * o)
-        tot += amp
-        amp *= 0.5
-    return out / np.float32(tot)
+    """Fractal (octave-summed) value noise in [0, 1), seeded, table lookup."""
+    return _lookup(x, y, seed, octaves)
 
 
 # ------------------------------------------------------------------------------------------ rendering
@@ -806,72 +883,93 @@ class Renderer:
         self.p_cls = np.array([p.cls for p in P], np.uint16)
         self.p_inst = np.array([p.inst for p in P], np.uint16)
         self.p_mat = np.array([p.mat for p in P], np.int16)
-        self.p_center = np.array([p.center for p in P], np.float32)
-        self.p_cos = np.array([math.cos(p.yaw) for p in P], np.float32)
-        self.p_sin = np.array([math.sin(p.yaw) for p in P], np.float32)
-        self.p_size = np.array([p.size for p in P], np.float32)
-        self.p_c1 = np.array([p.c1 for p in P], np.float32)
-        self.p_c2 = np.array([p.c2 for p in P], np.float32)
+        # packed per-part arrays so that each pixel needs one gather: geometry and material parameters
+        self.p_geo = np.array([[*p.center, math.cos(p.yaw), math.sin(p.yaw), *p.size] for p in P], np.float32)
+        look = np.array([[*p.c1, *p.c2, *p.prm] for p in P], np.float32)
+        self.p_look_cols = [np.ascontiguousarray(look[:, k]) for k in range(look.shape[1])]
+        self.p_geo_cols = [np.ascontiguousarray(self.p_geo[:, k]) for k in range(self.p_geo.shape[1])]
         self.p_seed = np.array([p.seed for p in P], np.int64)
-        self.p_prm = np.array([p.prm for p in P], np.float32)
+        self.p_emit = np.array([EMISSIVE.get(p.mat, 0.0) for p in P], np.float32)
+        self.p_glass = np.array([p.mat == M_WINDOW for p in P], bool)
         u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
         Kinv = np.linalg.inv(self.K)
-        self.dirs_cam = (np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ Kinv.T).astype(np.float32)
+        dc = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ Kinv.T
+        self.dirs_cam = dc.astype(np.float32)
+        self.inv_dir_norm = (1.0 / np.linalg.norm(dc, axis=1)).astype(np.float32)
         yy, xx = np.mgrid[0:height, 0:width]
         r2 = ((xx - width / 2) ** 2 + (yy - height / 2) ** 2) / ((width / 2) ** 2 + (height / 2) ** 2)
         self.vignette = (1.0 - 0.25 * r2).astype(np.float32).ravel()
+        # display gamma as a lookup table on 12-bit linear values (cheaper than pow per pixel)
+        cell = 6.0 * width / 320.0  # dropout blobs of ~6 px at 320x240
+        self._px, self._py = xx / cell, yy / cell
+        self.gamma_lut = (np.linspace(0, 1, 4096) ** (1 / 1.1) * 255 + 0.5).astype(np.uint8)
 
     # ---- geometry
     def cast(self, poses: np.ndarray) -> dict[str, np.ndarray]:
         """Cast all pixels of a batch of camera-to-world poses; arrays flattened per frame (B, H*W)."""
         B, N = len(poses), self.dirs_cam.shape[0]
         R = poses[:, :3, :3].astype(np.float32)
-        dirs = np.einsum("nj,bij->bni", self.dirs_cam, R)
-        org = np.broadcast_to(poses[:, None, :3, 3].astype(np.float32), (B, N, 3))
-        rays = np.concatenate([org, dirs], axis=2).reshape(-1, 6)
-        ans = self.scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays)), nthreads=self.threads)
+        rays = np.empty((B, N, 6), np.float32)
+        np.matmul(self.dirs_cam[None], R.transpose(0, 2, 1), out=rays[:, :, 3:])
+        rays[:, :, :3] = poses[:, None, :3, 3].astype(np.float32)
+        ans = self.scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)), nthreads=self.threads)
         t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy()
         nrm = ans["primitive_normals"].numpy()
         hit = np.isfinite(t)
-        part = np.where(hit, self.tri_part[np.where(hit, prim, 0).astype(np.int64)], -1)
-        return {"t": np.where(hit, t, 0).reshape(B, N).astype(np.float32), "part": part.reshape(B, N),
-                "normal": nrm.reshape(B, N, 3), "dirs": dirs, "origin": poses[:, :3, 3]}
+        if hit.all():
+            part = self.tri_part[prim]
+        else:
+            part = np.where(hit, self.tri_part[np.where(hit, prim, 0)], -1)
+            t = np.where(hit, t, 0)
+        return {"t": t.reshape(B, N), "part": part.reshape(B, N), "normal": nrm.reshape(B, N, 3),
+                "dirs": rays[:, :, 3:].reshape(B, N, 3), "origin": poses[:, :3, 3]}
 
     # ---- appearance
-    def _albedo(self, part: np.ndarray, pts: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Albedo (N, 3) and emissive share (N,) from per-part procedural materials."""
+    def _albedo(self, part: np.ndarray, pts: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+        """Albedo (N, 3) from per-part procedural materials evaluated in the part's own frame.
+
+        Pixels are sorted by material once so that every material works on contiguous slices
+        (fancy-index gathers/scatters per material were the dominant cost).
+        """
         N = len(part)
-        rgb = np.zeros((N, 3), np.float32)
-        emit = np.zeros(N, np.float32)
-        # local coordinates in the part frame, offset to the lower corner
-        d = pts - self.p_center[part]
-        c, s = self.p_cos[part], self.p_sin[part]
-        lx = c * d[:, 0] + s * d[:, 1]
-        ly = -s * d[:, 0] + c * d[:, 1]
-        lz = d[:, 2]
-        nx = c * nrm[:, 0] + s * nrm[:, 1]
-        ny = -s * nrm[:, 0] + c * nrm[:, 1]
-        nz = nrm[:, 2]
-        size = self.p_size[part]
-        ax = np.argmax(np.abs(np.stack([nx, ny, nz], 1)), 1)
-        # face coordinates (metres from the face's lower-left corner)
-        u = np.where(ax == 0, ly + size[:, 1] / 2, lx + size[:, 0] / 2)
-        v = np.where(ax == 2, ly + size[:, 1] / 2, lz + size[:, 2] / 2)
-        su = np.where(ax == 0, size[:, 1], size[:, 0])
-        sv = np.where(ax == 2, size[:, 1], size[:, 2])
-        front = (ax == 1) & (ny > 0)
-        top = (ax == 2) & (nz > 0)
         mats = self.p_mat[part]
-        for m in np.unique(mats):
-            idx = np.nonzero(mats == m)[0]
-            pi = part[idx]
-            rgb[idx] = _MATERIALS[int(m)](
-                _Ctx(u[idx], v[idx], su[idx], sv[idx], front[idx], top[idx], ax[idx], self.p_c1[pi], self.p_c2[pi],
-                     self.p_seed[pi], self.p_prm[pi], lx[idx], ly[idx], lz[idx]))
-            if int(m) in EMISSIVE:
-                emit[idx] = EMISSIVE[int(m)]
-        return np.clip(rgb, 0, 1), emit
+        order = np.argsort(mats, kind="stable")
+        ms = mats[order]
+        part = part[order]
+        pts = np.take(pts, order, axis=0)
+        nrm = np.take(nrm, order, axis=0)
+        gc = self.p_geo_cols
+        d0, d1, lz = pts[:, 0] - gc[0][part], pts[:, 1] - gc[1][part], pts[:, 2] - gc[2][part]
+        c, s = gc[3][part], gc[4][part]
+        lx = c * d0 + s * d1
+        ly = c * d1 - s * d0
+        nx = np.abs(c * nrm[:, 0] + s * nrm[:, 1])
+        nys = c * nrm[:, 1] - s * nrm[:, 0]
+        ny = np.abs(nys)
+        nz = nrm[:, 2]
+        anz = np.abs(nz)
+        ax0 = (nx >= ny) & (nx >= anz)
+        ax2 = ~ax0 & (anz > ny)
+        ax = np.where(ax0, 0, np.where(ax2, 2, 1)).astype(np.int8)
+        sx, sy, sz = gc[5][part], gc[6][part], gc[7][part]
+        # face coordinates (metres from the face's lower-left corner) and face extents
+        u = np.where(ax0, ly + sy / 2, lx + sx / 2)
+        v = np.where(ax2, ly + sy / 2, lz + sz / 2)
+        su = np.where(ax0, sy, sx)
+        sv = np.where(ax2, sy, sz)
+        front = (ax == 1) & (nys > 0)
+        top = ax2 & (nz > 0)
+        out = np.empty((N, 3), np.float32)
+        cuts = np.flatnonzero(np.diff(ms)) + 1
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, N]):
+            sl = slice(int(lo), int(hi))
+            out[sl] = _MATERIALS[int(ms[lo])](
+                _Ctx(self, part[sl], u[sl], v[sl], su[sl], sv[sl], front[sl], top[sl], ax[sl], lx[sl], ly[sl], lz[sl]))
+        np.clip(out, 0, 1, out=out)
+        rgb = np.empty_like(out)
+        rgb[order] = out
+        return rgb
 
     def render(self, poses: np.ndarray, rngs: Sequence[np.random.Generator], exposure: Sequence[float]) -> list[dict]:
         """Render a batch of frames; ``rngs`` (one per frame) drive the sensor noise."""
@@ -880,53 +978,64 @@ class Renderer:
         part = g["part"].reshape(-1)
         t = g["t"].reshape(-1)
         dirs = g["dirs"].reshape(-1, 3)
-        org = np.repeat(g["origin"].astype(np.float32), N, axis=0)
         nrm = g["normal"].reshape(-1, 3)
+        dot = np.einsum("ij,ij->i", nrm, dirs)
+        nrm = nrm * np.where(dot > 0, np.float32(-1), np.float32(1))[:, None]
+        cos_inc = (np.abs(dot).reshape(B, N) * self.inv_dir_norm[None]).reshape(B, N)
+        pts = dirs * t[:, None]
+        pts.reshape(B, N, 3)[:] += g["origin"].astype(np.float32)[:, None, :]
         hit = part >= 0
-        flip = np.sum(nrm * dirs, 1) > 0
-        nrm = np.where(flip[:, None], -nrm, nrm)
-        pts = org + dirs * t[:, None]
-        rgb = np.zeros((B * N, 3), np.float32)
-        hi = np.nonzero(hit)[0]
-        alb, emit = self._albedo(part[hi], pts[hi], nrm[hi])
+        all_hit = bool(hit.all())
+        hi = slice(None) if all_hit else np.nonzero(hit)[0]
+        ph, nh, pp = (pts, nrm, part) if all_hit else (pts[hi], nrm[hi], part[hi])
+        alb = self._albedo(pp, ph, nh)
         # Lambertian shading from the ceiling lights + ambient, mild distance falloff
-        shade = np.full(len(hi), 0.38, np.float32)
-        ph, nh = pts[hi], nrm[hi]
+        shade = np.full(len(pp), 0.38, np.float32)
+        k = np.float32(0.75 / len(self.room.lights) ** 0.5)
         for lp in self.room.lights.astype(np.float32):
             ldir = lp - ph
-            dist2 = np.sum(ldir * ldir, 1)
-            ldir /= np.sqrt(dist2)[:, None] + 1e-6
-            shade += 0.75 * np.maximum(0, np.sum(nh * ldir, 1)) / (1.0 + 0.06 * dist2) / len(self.room.lights) ** 0.5
+            dist2 = np.einsum("ij,ij->i", ldir, ldir)
+            lam = np.einsum("ij,ij->i", nh, ldir) / np.sqrt(dist2)
+            shade += k * np.maximum(lam, 0) / (1.0 + 0.06 * dist2)
         # glossy bezel highlight (Blinn-Phong towards the camera)
-        bez = self.p_mat[part[hi]] == M_BEZEL
-        if np.any(bez):
+        bez = np.nonzero(self.p_mat[pp] == M_BEZEL)[0]
+        if len(bez):
             lp = self.room.lights[0].astype(np.float32)
-            vdir = -dirs[hi][bez] / np.linalg.norm(dirs[hi][bez], axis=1, keepdims=True)
+            db = (dirs if all_hit else dirs[hi])[bez]
+            vdir = -db / np.linalg.norm(db, axis=1, keepdims=True)
             ldir = lp - ph[bez]
             ldir /= np.linalg.norm(ldir, axis=1, keepdims=True)
             h = vdir + ldir
             h /= np.linalg.norm(h, axis=1, keepdims=True)
-            spec = np.maximum(0, np.sum(nh[bez] * h, 1)) ** 30
+            spec = np.maximum(0, np.einsum("ij,ij->i", nh[bez], h)) ** 30
             alb[bez] += 0.5 * spec[:, None]
-        col = alb * (shade * (1 - emit) + emit)[:, None]
-        rgb[hi] = col
-        rgb = rgb.reshape(B, N, 3) * self.vignette[None, :, None]
+        emit = self.p_emit[pp]
+        alb *= (shade * (1 - emit) + emit)[:, None]
+        if all_hit:
+            rgb = alb
+        else:
+            rgb = np.zeros((B * N, 3), np.float32)
+            rgb[hi] = alb
+        rgb = rgb.reshape(B, N, 3)
+        rgb *= self.vignette[None, :, None]
+        rgb *= self.room.tint.astype(np.float32)
         depth_z = t.reshape(B, N)
+        pb_all = part.reshape(B, N)
+        safe = np.maximum(pb_all, 0)
+        glass = self.p_glass[safe] & (pb_all >= 0)
+        labels_all = np.where(pb_all >= 0, self.p_cls[safe], 0).astype(np.uint16)
+        inst_all = np.where(pb_all >= 0, self.p_inst[safe], 0).astype(np.uint16)
         out = []
-        cos_inc = np.abs(np.sum(nrm * dirs, 1) / np.linalg.norm(dirs, axis=1)).reshape(B, N)
-        glass = (self.p_mat[np.maximum(part, 0)] == M_WINDOW).reshape(B, N) & hit.reshape(B, N)
         for b in range(B):
             rng = rngs[b]
-            img = rgb[b] * np.float32(exposure[b])
-            img = img + rng.normal(0, 0.012, img.shape).astype(np.float32)
-            color = (np.clip(img, 0, 1) ** (1 / 1.1) * 255 + 0.5).astype(np.uint8).reshape(self.height, self.width, 3)
+            img = rgb[b] * np.float32(exposure[b] * 4095)
+            img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(0.012 * 4095)
+            np.clip(img, 0, 4095, out=img)
+            color = self.gamma_lut[img.astype(np.int16)].reshape(self.height, self.width, 3)
             depth = self._depth_noise(depth_z[b], cos_inc[b], glass[b], rng)
-            pb = part.reshape(B, N)[b]
-            labels = np.where(pb >= 0, self.p_cls[np.maximum(pb, 0)], 0).astype(np.uint16)
-            inst = np.where(pb >= 0, self.p_inst[np.maximum(pb, 0)], 0).astype(np.uint16)
             out.append({"color": color, "depth": depth,
-                        "labels": labels.reshape(self.height, self.width),
-                        "instances": inst.reshape(self.height, self.width)})
+                        "labels": labels_all[b].reshape(self.height, self.width),
+                        "instances": inst_all[b].reshape(self.height, self.width)})
         return out
 
     def _depth_noise(self, z: np.ndarray, cos_inc: np.ndarray, glass: np.ndarray, rng: np.random.Generator
@@ -950,11 +1059,9 @@ class Renderer:
         # glass lets the IR through: mostly invalid
         bad |= glass.reshape(H, W) & (rng.random(z.shape) < 0.7)
         # random blob dropouts (upsampled coarse noise), about 1-2 % of pixels
-        gh, gw = max(2, H // 8), max(2, W // 8)
-        coarse = rng.random((gh, gw)).astype(np.float32)
-        ys = np.minimum((np.arange(H) * gh) // H, gh - 1)
-        xs = np.minimum((np.arange(W) * gw) // W, gw - 1)
-        bad |= (coarse[ys[:, None], xs[None, :]] > 0.985) & (rng.random(z.shape) < 0.8)
+        off = rng.integers(0, 1 << 20, 3)
+        blob = _vnoise_exact(self._px + off[0], self._py + off[1], np.int64(off[2]))
+        bad |= blob > 0.93
         bad |= rng.random(z.shape) < 0.003
         d = np.round(d * 1000.0) / 1000.0
         bad |= (d < MIN_RANGE_M) | (d > MAX_RANGE_M)
@@ -972,22 +1079,36 @@ def _accepts_nthreads(o3d) -> bool:
 
 # ------------------------------------------------------------------------------------------ materials
 
-@dataclass
 class _Ctx:
-    u: np.ndarray
-    v: np.ndarray
-    su: np.ndarray
-    sv: np.ndarray
-    front: np.ndarray
-    top: np.ndarray
-    ax: np.ndarray
-    c1: np.ndarray
-    c2: np.ndarray
-    seed: np.ndarray
-    prm: np.ndarray
-    lx: np.ndarray
-    ly: np.ndarray
-    lz: np.ndarray
+    """Per-pixel inputs of one material: face coordinates plus per-part colours/parameters.
+
+    Part parameters (``c1``, ``c2``, ``prm``, ``seed``) are gathered lazily, column by column, because
+    most materials need only some of them and row gathers of wide arrays are slow.
+    """
+
+    def __init__(self, r: Renderer, part: np.ndarray, u, v, su, sv, front, top, ax, lx, ly, lz):
+        self._r, self._part = r, part
+        self.u, self.v, self.su, self.sv, self.front, self.top, self.ax = u, v, su, sv, front, top, ax
+        self.lx, self.ly, self.lz = lx, ly, lz
+
+    def _cols(self, lo: int, hi: int) -> np.ndarray:
+        return np.stack([self._r.p_look_cols[k][self._part] for k in range(lo, hi)], 1)
+
+    @functools.cached_property
+    def c1(self) -> np.ndarray:
+        return self._cols(0, 3)
+
+    @functools.cached_property
+    def c2(self) -> np.ndarray:
+        return self._cols(3, 6)
+
+    @functools.cached_property
+    def prm(self) -> np.ndarray:
+        return self._cols(6, 10)
+
+    @functools.cached_property
+    def seed(self) -> np.ndarray:
+        return self._r.p_seed[self._part]
 
 
 def _mix(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -1230,12 +1351,19 @@ def _m_pillow(c: _Ctx) -> np.ndarray:
     return c.c1 * _col(puff * (0.92 + 0.1 * _vnoise(c.u * 90, c.v * 90, c.seed)))
 
 
+def _m_boxboard(c: _Ctx) -> np.ndarray:
+    """Cardboard: corrugation noise and a strip of tape over the top and front."""
+    base = c.c1 * _col(0.9 + 0.12 * _vnoise(c.u * 60, c.v * 8, c.seed))
+    tape = (np.abs(c.u - c.su / 2) < 0.025) & (c.top | (c.front & (c.v > c.sv - 0.08)))
+    return np.where(tape[:, None], c.c2, base)
+
+
 _MATERIALS = {
     M_PAINT: _m_paint, M_CEIL: _m_ceil, M_PLANKS: _m_planks, M_TILES: _m_tiles, M_CARPET: _m_carpet, M_WOOD: _m_wood,
     M_LAMINATE: _m_laminate, M_FABRIC: _m_fabric, M_PLASTIC: _m_plastic, M_METAL: _m_metal, M_CABINET: _m_cabinet,
     M_WHITEBOARD: _m_whiteboard, M_PICTURE: _m_picture, M_GRANITE: _m_granite, M_DOOR: _m_door,
     M_WINDOW: _m_window, M_CURTAIN: _m_curtain, M_SHADE: _m_shade, M_BEZEL: _m_bezel, M_SCREEN: _m_screen,
-    M_BOOK: _m_book, M_TOWEL: _m_towel, M_SHEET: _m_sheet, M_PILLOW: _m_pillow,
+    M_BOOK: _m_book, M_TOWEL: _m_towel, M_SHEET: _m_sheet, M_PILLOW: _m_pillow, M_BOXBOARD: _m_boxboard,
 }
 
 
@@ -1254,6 +1382,18 @@ def _catmull(P: np.ndarray, s: np.ndarray, closed: bool) -> np.ndarray:
         idx = [np.clip(i - 1, 0, n - 1), i, np.clip(i + 1, 0, n - 1), np.clip(i + 2, 0, n - 1)]
     p0, p1, p2, p3 = (P[k] for k in idx)
     return 0.5 * (2 * p1 + (-p0 + p2) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * t**3)
+
+
+def _spline_angle(a: np.ndarray, s: np.ndarray, closed: bool) -> np.ndarray:
+    """Catmull-Rom through angles, each step taken the short way round (no seam for closed loops)."""
+    steps = (np.diff(a) + np.pi) % (2 * np.pi) - np.pi
+    u = np.concatenate([[a[0]], a[0] + np.cumsum(steps)])
+    if not closed:
+        return _catmull(u[:, None], s, False)[:, 0]
+    close = (a[0] - u[-1] + np.pi) % (2 * np.pi) - np.pi
+    turn = u[-1] + close - u[0]  # whole turns made by the loop
+    ext = np.concatenate([[u[-1] - turn], u, [u[0] + turn, u[1] + turn]])
+    return _catmull(ext[:, None], s + 1.0, False)[:, 0]
 
 
 def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
@@ -1342,33 +1482,54 @@ def make_trajectory(room: Room, rng: np.random.Generator, n_frames: int, kind: s
     arc = np.concatenate([[0], np.cumsum(seg)])
     s_frames = np.interp(np.linspace(0, arc[-1], n_frames, endpoint=not closed), arc, dense_s)
     pos = _catmull(P, s_frames, closed)
-    # targets: one per waypoint, alternating novel objects and other room content
+    # targets: one per waypoint; novel objects get half of them (70 % with several novel classes),
+    # cycling through the classes so that each is seen from several viewpoints
     novel_focus = [f for f in room.focus if f[1] in room.novel]
     other_focus = [f for f in room.focus if f[1] not in room.novel]
-    T = []
+    novel_classes = sorted({c for _, c in novel_focus})
+    pattern = (True, False) if len(novel_classes) <= 1 else (True, True, False)
+    yaws, pitches, used = [], [], 0
+    prev_yaw: float | None = None
     for k, p in enumerate(P):
-        pool = novel_focus if (novel_focus and (k % 2 == 0 or not other_focus)) else other_focus
-        choice = None
-        for j in rng.permutation(len(pool)) if pool else []:
-            q = pool[int(j)][0]
-            dist = np.linalg.norm(q[:2] - p[:2])
-            if 1.0 < dist < 4.5:
-                choice = q
-                break
-        if choice is None:
-            choice = np.array([L / 2, W / 2, 0.9]) if not pool else pool[int(rng.integers(len(pool)))][0]
-            if np.linalg.norm(choice[:2] - p[:2]) < 0.6:
-                choice = np.array([L - p[0], W - p[1], 0.9])
-        T.append(choice + rng.normal(0, 0.08, 3))
-    T = np.array(T)
-    tgt = _catmull(T, s_frames, closed)
+        want_novel = bool(novel_focus) and (pattern[k % len(pattern)] or not other_focus)
+        if want_novel:
+            cls = novel_classes[used % len(novel_classes)]
+            used += 1
+            pool = [f for f in novel_focus if f[1] == cls]
+        else:
+            pool = other_focus
+        # among targets at a sensible distance prefer small turns (hand-held scans pan smoothly)
+        best_q, best_cost = None, np.inf
+        for _, (q, _c) in enumerate(pool):
+            dist = float(np.linalg.norm(q[:2] - p[:2]))
+            if not 1.0 < dist < 4.5:
+                continue
+            yaw = math.atan2(q[1] - p[1], q[0] - p[0])
+            turn = 0.0 if prev_yaw is None else abs((yaw - prev_yaw + math.pi) % (2 * math.pi) - math.pi)
+            cost = turn + rng.uniform(0, 0.8)
+            if cost < best_cost:
+                best_q, best_cost = q, cost
+        if best_q is None:
+            best_q = pool[int(rng.integers(len(pool)))][0] if pool else np.array([L / 2, W / 2, 0.9])
+            if np.linalg.norm(best_q[:2] - p[:2]) < 0.6:
+                best_q = np.array([L - p[0], W - p[1], 0.9])
+        q = best_q + rng.normal(0, 0.08, 3)
+        h = max(float(np.linalg.norm(q[:2] - p[:2])), 0.3)
+        yaw = math.atan2(q[1] - p[1], q[0] - p[0])
+        yaws.append(yaw)
+        # pitch between 50 degrees down and 25 degrees up, like a hand-held scan
+        pitches.append(float(np.clip(math.atan2(q[2] - p[2], h), math.radians(-50), math.radians(25))))
+        prev_yaw = yaw
+    # view angles are splined (unwrapped yaw; the loop closes on a whole number of turns): smooth
+    # turns, and the view never swings through the camera as interpolated target points can
+    yaw_f = _spline_angle(np.array(yaws), s_frames, closed)
+    pitch_f = _catmull(np.array(pitches)[:, None], s_frames, closed)[:, 0]
+    fwd = np.c_[np.cos(pitch_f) * np.cos(yaw_f), np.cos(pitch_f) * np.sin(yaw_f), np.sin(pitch_f)]
     roll_ph, roll_f = rng.uniform(0, 2 * np.pi), rng.uniform(1, 3)
     poses = np.empty((n_frames, 4, 4))
     for i in range(n_frames):
-        if np.linalg.norm(tgt[i] - pos[i]) < 0.3:
-            tgt[i] = pos[i] + np.array([L / 2 - pos[i][0], W / 2 - pos[i][1], -0.5])
         roll = 0.04 * math.sin(roll_ph + 2 * np.pi * roll_f * i / max(n_frames, 1))
-        poses[i] = look_at(pos[i], tgt[i], roll)
+        poses[i] = look_at(pos[i], pos[i] + fwd[i], roll)
     return poses
 
 
@@ -1402,41 +1563,67 @@ def _threads(threads: int | None) -> int:
 def generate_scene(out_root: str | os.PathLike, seed: int, novel: Sequence[str | int] = ("television",),
                    n_frames: int = 300, width: int = 320, height: int = 240, trajectories: int = 2,
                    threads: int | None = None, batch: int = 8, jpeg_quality: int = 92,
-                   overwrite: bool = False, pipeline: bool = True) -> list[Path]:
+                   overwrite: bool = False, pipeline: bool = True, workers: int | None = None) -> list[Path]:
     """Generate room ``seed`` and its trajectories as ScanNet export folders ``synth_<seed>_<kk>``.
 
     Returns the trajectory folders. Each is built under a temporary name and renamed when complete.
     ``threads``: Open3D ray-casting threads (default ``OMP_NUM_THREADS``, 0 = all). ``pipeline``
-    encodes/writes frames in a background thread while the next batch renders.
+    encodes/writes frames in a background thread while the next batch renders. ``workers``: processes
+    rendering trajectories in parallel (default: up to 2 for scenes big enough to repay the start-up).
+    Output does not depend on ``threads``, ``batch``, ``pipeline`` or ``workers``.
     """
     out_root = Path(out_root)
     ids = parse_novel(novel)
-    if n_frames < 1 or width < 8 or height < 8 or trajectories < 1:
+    if n_frames < 1 or width < 8 or height < 8 or trajectories < 1 or batch < 1:
         raise ValueError(f"bad scene size: n_frames={n_frames} width={width} height={height} "
-                         f"trajectories={trajectories}")
+                         f"trajectories={trajectories} batch={batch}")
     room = build_room(seed, ids)
     missing = sorted(set(ids) - set(room.novel))
     if missing:
         raise RuntimeError(f"synth seed {seed}: could not place novel classes {missing} in the room")
-    renderer = Renderer(room, width, height, threads=_threads(threads))
-    folders = []
-    for traj in range(trajectories):
-        kind = "orbit" if traj % 2 == 0 else "wander"
-        rng = np.random.default_rng([int(seed), 1, traj])
-        poses = make_trajectory(room, rng, n_frames, kind)
-        e_ph, e_f = rng.uniform(0, 2 * np.pi, 2), rng.uniform(0.5, 2.0, 2)
-        tt = np.arange(n_frames) / max(n_frames, 1)
-        exposure = 1.0 + 0.07 * np.sin(e_ph[0] + 2 * np.pi * e_f[0] * tt) + 0.04 * np.sin(e_ph[1] + 2 * np.pi * 3 * e_f[1] * tt)
-        folder = out_root / f"synth_{seed}_{traj:02d}"
-        if folder.exists():
-            if not overwrite:
-                raise FileExistsError(f"{folder} exists (pass overwrite=True / --overwrite to replace it)")
-            shutil.rmtree(folder)
-        tmp = begin_export(folder)
-        stats = {c: [0, 0.0] for c in ids}
-        hist = np.zeros(NUM_LABELS, np.int64)
-        try:
-            pool = ThreadPoolExecutor(1) if pipeline else None
+    folders = [out_root / f"synth_{seed}_{traj:02d}" for traj in range(trajectories)]
+    for folder in folders:
+        if folder.exists() and not overwrite:
+            raise FileExistsError(f"{folder} exists (pass overwrite=True / --overwrite to replace it)")
+    nthreads = _threads(threads)
+    if workers is None:
+        big = n_frames * width * height >= 60 * 320 * 240
+        workers = min(trajectories, 2, os.cpu_count() or 1) if big else 1
+    jobs = [(folder, int(seed), ids, traj, n_frames, width, height, nthreads, batch, jpeg_quality, pipeline)
+            for traj, folder in enumerate(folders)]
+    if workers <= 1:
+        for job in jobs:
+            _render_trajectory(*job, room=room)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        per = max(1, (nthreads or (os.cpu_count() or 1)) // workers)
+        jobs = [(*job[:7], per, *job[8:]) for job in jobs]
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            for f in [ex.submit(_render_trajectory, *job) for job in jobs]:
+                f.result()
+    return folders
+
+
+def _render_trajectory(folder: Path, seed: int, ids: list[int], traj: int, n_frames: int, width: int, height: int,
+                       threads: int, batch: int, jpeg_quality: int, pipeline: bool, room: Room | None = None) -> Path:
+    """Render one trajectory of room ``seed`` into ``folder`` (a worker-process entry point too)."""
+    room = build_room(seed, ids) if room is None else room
+    renderer = Renderer(room, width, height, threads=threads)
+    kind = "orbit" if traj % 2 == 0 else "wander"
+    rng = np.random.default_rng([int(seed), 1, traj])
+    poses = make_trajectory(room, rng, n_frames, kind)
+    e_ph, e_f = rng.uniform(0, 2 * np.pi, 2), rng.uniform(0.5, 2.0, 2)
+    tt = np.arange(n_frames) / max(n_frames, 1)
+    exposure = 1.0 + 0.07 * np.sin(e_ph[0] + 2 * np.pi * e_f[0] * tt) + 0.04 * np.sin(e_ph[1] + 6 * np.pi * e_f[1] * tt)
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp = begin_export(folder)
+    stats = {c: [0, 0.0] for c in ids}
+    hist = np.zeros(NUM_LABELS, np.int64)
+    try:
+        with ThreadPoolExecutor(1) as pool:
             pending = []
             for b0 in range(0, n_frames, batch):
                 idx = list(range(b0, min(n_frames, b0 + batch)))
@@ -1445,44 +1632,39 @@ def generate_scene(out_root: str | os.PathLike, seed: int, novel: Sequence[str |
                 for i, o in zip(idx, outs):
                     fr = Frame(index=i, stamp_ns=int(round(i * 1e9 / 30.0)), color=o["color"], depth=o["depth"],
                                pose=poses[i], K=renderer.K, labels=o["labels"], instances=o["instances"])
-                    hist += np.bincount(o["labels"].ravel(), minlength=NUM_LABELS)[:NUM_LABELS]
+                    counts = np.bincount(o["labels"].ravel(), minlength=NUM_LABELS)[:NUM_LABELS]
+                    hist += counts
                     for c in ids:
-                        share = float(np.mean(o["labels"] == c))
-                        if share > 0:
-                            stats[c][0] += share >= 0.02
-                            stats[c][1] += share
-                    if pool is not None:
+                        share = counts[c] / o["labels"].size
+                        stats[c][0] += int(share >= 0.02)
+                        stats[c][1] += float(share)
+                    if pipeline:
                         pending.append(pool.submit(write_frame_files, tmp, fr, jpeg_quality))
                     else:
                         write_frame_files(tmp, fr, jpeg_quality)
-                if len(pending) > 4 * batch:
-                    for f in pending[: len(pending) - 2 * batch]:
-                        f.result()
-                    pending = pending[len(pending) - 2 * batch:]
+                while len(pending) > 2 * batch:  # bounded queue: memory stays flat
+                    pending.pop(0).result()
             for f in pending:
                 f.result()
-            if pool is not None:
-                pool.shutdown()
-            meta = {
-                "generator": "scim_ros.core.synth", "generator_version": GENERATOR_VERSION, "seed": int(seed),
-                "trajectory": traj, "trajectory_kind": kind, "role": "train" if traj == 0 else "new",
-                "n_frames": n_frames, "width": width, "height": height,
-                "novel_requested": ids, "novel_present": room.novel,
-                "novel_names": [class_name(c) for c in room.novel],
-                "novel_visibility": {str(c): {"frames_ge_2pct": stats[c][0] / n_frames,
-                                              "mean_pixel_share": stats[c][1] / n_frames} for c in ids},
-                "classes_present": [int(c) for c in np.nonzero(hist)[0] if c > 0],
-                "pixel_share": {str(c): float(hist[c] / hist.sum()) for c in np.nonzero(hist)[0]},
-                "room_size": [float(x) for x in room.size],
-                "objects": room.objects,
-            }
-            (tmp / "scene_meta.json").write_text(json.dumps(meta, indent=1, default=_json_default))
-            finish_export(tmp, folder, renderer.K, renderer.K, identity_label_map=True)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        folders.append(folder)
-    return folders
+        meta = {
+            "generator": "scim_ros.core.synth", "generator_version": GENERATOR_VERSION, "seed": int(seed),
+            "trajectory": traj, "trajectory_kind": kind, "role": "train" if traj == 0 else "new",
+            "n_frames": n_frames, "width": width, "height": height,
+            "novel_requested": ids, "novel_present": room.novel,
+            "novel_names": [class_name(c) for c in room.novel],
+            "novel_visibility": {str(c): {"frames_ge_2pct": stats[c][0] / n_frames,
+                                          "mean_pixel_share": stats[c][1] / n_frames} for c in ids},
+            "classes_present": [int(c) for c in np.nonzero(hist)[0] if c > 0],
+            "pixel_share": {str(c): float(hist[c] / hist.sum()) for c in np.nonzero(hist)[0]},
+            "room_size": [float(x) for x in room.size],
+            "objects": room.objects,
+        }
+        (tmp / "scene_meta.json").write_text(json.dumps(meta, indent=1, default=_json_default))
+        finish_export(tmp, folder, renderer.K, renderer.K, identity_label_map=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
 
 
 NUM_LABELS = 41

@@ -85,6 +85,7 @@ class TrainConfig:
     device: str = "cpu"
     threads: int | None = None
     freeze_bn: bool = False         # keep BatchNorm statistics of the base model
+    train_backbone: bool = True     # False: fine-tune the heads only (much cheaper on a CPU)
     max_iters_per_epoch: int | None = None   # cap (e.g. for smoke tests); None = one pass over the data
 
     def __post_init__(self) -> None:
@@ -245,6 +246,7 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
         frames.append((colours[s], labels[s]))
     report = {"bag": str(path), "labels": len(labels), "colour_frames": counts[color_topic],
               "matched": len(matched), "unmatched_labels": unmatched, "duplicate_labels": int(duplicates),
+              "colour_without_label": int(counts[color_topic] - len(colours)),
               "classes_source": "bag" if counts.get(classes_topic, 0) else ("file" if classes else "none")}
     return PseudoLabelDataset(frames, classes, matched, report)
 
@@ -445,7 +447,11 @@ class Trainer:
         self.train_idx, self.val_idx = heldout_split(len(dataset), c.val_block, c.val_every, c.min_val_frames)
         self.iters_per_epoch = self._iters_per_epoch()
         self.total_iters = self.iters_per_epoch * c.epochs
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        if not c.train_backbone:
+            for p in self.model.backbone.parameters():
+                p.requires_grad_(False)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(params, lr=c.lr, weight_decay=c.weight_decay)
         total = max(1, self.total_iters)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda it: max(0.0, 1.0 - it / total) ** c.poly_power)
@@ -518,6 +524,8 @@ class Trainer:
 
     def _train_bn_mode(self) -> None:
         self.model.train()
+        if not self.config.train_backbone:
+            self.model.backbone.eval()
         if self.config.freeze_bn:
             for m in self.model.modules():
                 if isinstance(m, nn.modules.batchnorm._BatchNorm):

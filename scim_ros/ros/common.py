@@ -29,7 +29,7 @@ from scim_ros.ros.params import Param
 __all__ = [
     "QOS_PARAMS", "BAD_POSE", "parse_qos", "make_qos", "qos_from_params", "PoseBuffer", "PoseSource", "POSE_PARAMS",
     "StampSynchronizer", "SyncGroup", "BoundedQueue", "Counters", "StatusPublisher", "STATUS_TOPIC",
-    "run_node", "tf2_available",
+    "run_node", "tf2_available", "guarded", "latched_qos",
 ]
 
 STATUS_TOPIC = "/scim/status"
@@ -460,8 +460,8 @@ class PoseSource:
         else:
             from geometry_msgs.msg import PoseStamped as T
         self.pose_type = kind
-        self._sub = self.node.create_subscription(T, self.topic, self._on_msg, self._qos,
-                                                  callback_group=self._cbg)
+        self._sub = self.node.create_subscription(T, self.topic, guarded(self.node, self.counters, "pose", self._on_msg),
+                                                  self._qos, callback_group=self._cbg)
 
     def _resolve_type(self) -> None:
         """``pose_type: auto``: subscribe with the type the graph advertises on the topic."""
@@ -564,6 +564,24 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     return str(o)
+
+
+# ---------------------------------------------------------------------------------------------
+# callbacks that never take the node down
+def guarded(node: Any, counters: Counters, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Wrap a timer / subscription callback: an exception is logged (throttled) and counted as
+    ``error_<name>`` instead of escaping into the executor (which would end ``spin``)."""
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except Exception as e:
+            counters.inc(f"error_{name}")
+            node.get_logger().error(f"{name} failed: {type(e).__name__}: {e}", throttle_duration_sec=5.0)
+            return None
+
+    wrapper.__name__ = getattr(fn, "__name__", name)
+    return wrapper
 
 
 # ---------------------------------------------------------------------------------------------

@@ -45,7 +45,7 @@ from std_srvs.srv import Trigger
 
 from scim_ros import conversions as cv
 from scim_ros.ros import common
-from scim_ros.ros.mapping_node import MapStore, MappingNode
+from scim_ros.ros.mapping_node import MappingNode, MapStore
 from scim_ros.ros.params import Param, declare
 from scim_ros.ros.rendering_node import RenderingNode
 
@@ -158,15 +158,16 @@ class DiscoveryNode(Node):
         self.frames = FrameBuffer(int(v["max_frames"]), self.counters)
         cbg = ReentrantCallbackGroup()
         qos = common.qos_from_params(v)
-        self.create_subscription(Image, COLOR_TOPIC, self._on_color, qos, callback_group=cbg)
-        self.create_subscription(Image, LABELS_TOPIC, self._on_labels, qos, callback_group=cbg)
-        self.create_subscription(Image, FEATURES_TOPIC, self._on_features, qos, callback_group=cbg)
+        g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+        self.create_subscription(Image, COLOR_TOPIC, g("color_in", self._on_color), qos, callback_group=cbg)
+        self.create_subscription(Image, LABELS_TOPIC, g("labels_in", self._on_labels), qos, callback_group=cbg)
+        self.create_subscription(Image, FEATURES_TOPIC, g("features_in", self._on_features), qos, callback_group=cbg)
         out_qos = common.make_qos("reliable", 100)
         self.pub_pseudo = self.create_publisher(Image, PSEUDO_TOPIC, out_qos)
         self.pub_clusters = self.create_publisher(Image, CLUSTERS_TOPIC, out_qos)
         self.pub_classes = self.create_publisher(String, CLASSES_TOPIC, common.latched_qos())
         self.status = common.StatusPublisher(self, counters=self.counters)
-        self.create_service(Trigger, FINALIZE_SERVICE, self._on_finalize,
+        self.create_service(Trigger, FINALIZE_SERVICE, g("finalize", self._on_finalize),
                             callback_group=MutuallyExclusiveCallbackGroup())
         self._run_lock = threading.Lock()
         self._job: threading.Thread | None = None
@@ -251,6 +252,10 @@ class DiscoveryNode(Node):
                             classes={str(k): c for k, c in result.classes.items()},
                             seconds=round(time.perf_counter() - t0, 2), timings=result.timings)
 
+    def _has_color(self, stamp_ns: int) -> bool:
+        fr = self.frames.get(stamp_ns)
+        return fr is not None and fr.color is not None
+
     def discover(self) -> tuple[Any, list[Any]]:
         """Render every keyframe, build the records, run discovery (no publishing of results)."""
         from scim_ros.core.discovery import run_discovery, segmenter_features_fn
@@ -262,7 +267,11 @@ class DiscoveryNode(Node):
             if not self.mapping.drain(float(v["drain_timeout_s"])):
                 self.get_logger().warn("mapping queue did not drain in time; using the frames integrated so far")
         kfs = self.store.snapshot_keyframes()
-        records, headers = [], []
+        # the colour of the last frames may still be in this node's subscription queue
+        end = time.monotonic() + float(v["drain_timeout_s"])
+        while time.monotonic() < end and not all(self._has_color(k.stamp_ns) for k in kfs[-5:]):
+            time.sleep(0.05)
+        records: list[Any] = []
         for i, kf in enumerate(kfs):
             fr = self.frames.get(kf.stamp_ns)
             if fr is None or fr.color is None:

@@ -219,12 +219,14 @@ class MappingNode(Node):
         self._work_lock = threading.Lock()
         self._unfinished = 0  # synchronised frames not integrated (or dropped) yet
         sub = self.create_subscription
-        sub(Image, DEPTH_TOPIC, lambda m: self._add("depth", m), qos, callback_group=self.cbg)
-        sub(Image, LABELS_TOPIC, lambda m: self._add("labels", m), qos, callback_group=self.cbg)
-        sub(Image, UNCERTAINTY_TOPIC, lambda m: self._add("uncertainty", m), qos, callback_group=self.cbg)
+        g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+        sub(Image, DEPTH_TOPIC, g("depth_in", lambda m: self._add("depth", m)), qos, callback_group=self.cbg)
+        sub(Image, LABELS_TOPIC, g("labels_in", lambda m: self._add("labels", m)), qos, callback_group=self.cbg)
+        sub(Image, UNCERTAINTY_TOPIC, g("uncertainty_in", lambda m: self._add("uncertainty", m)), qos,
+            callback_group=self.cbg)
         if v["integrate_color"]:
-            sub(Image, COLOR_TOPIC, lambda m: self._add("color", m), qos, callback_group=self.cbg)
-        sub(CameraInfo, INFO_TOPIC, self._on_info, qos, callback_group=self.cbg)
+            sub(Image, COLOR_TOPIC, g("color_in", lambda m: self._add("color", m)), qos, callback_group=self.cbg)
+        sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos, callback_group=self.cbg)
         self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, common.make_qos("reliable", 1))
         self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, common.make_qos("reliable", 100))
         self.status = common.StatusPublisher(self, counters=self.counters)
@@ -234,9 +236,10 @@ class MappingNode(Node):
         self._published_version = -1
         self._voxel_cbg = MutuallyExclusiveCallbackGroup()
         if float(v["publish_period_s"]) > 0:
-            self.create_timer(float(v["publish_period_s"]), self.publish_voxels, callback_group=self._voxel_cbg)
-        self.create_timer(0.5, self._poll, callback_group=self.cbg)  # expire waiting frames
-        self.create_timer(float(v["status_period_s"]), self.publish_status, callback_group=self.cbg)
+            self.create_timer(float(v["publish_period_s"]), g("voxels", self.publish_voxels),
+                              callback_group=self._voxel_cbg)
+        self.create_timer(0.5, g("sync", self._poll), callback_group=self.cbg)  # expire waiting frames
+        self.create_timer(float(v["status_period_s"]), g("status", self.publish_status), callback_group=self.cbg)
         self._stop = threading.Event()
         self.worker = threading.Thread(target=self._work, name="mapping-worker", daemon=True)
         self.worker.start()

@@ -29,7 +29,10 @@ def declare(node: Any, params: list[Param]) -> dict[str, Any]:
             dynamic = isinstance(p.default, (list, tuple)) and len(p.default) == 0
             node.declare_parameter(p.name, p.default,
                                    ParameterDescriptor(description=p.description, dynamic_typing=dynamic))
-        values[p.name] = node.get_parameter(p.name).value
+        value = node.get_parameter(p.name).value
+        if value is None and isinstance(p.default, (list, tuple)):
+            value = list(p.default)  # `name: []` in a params file arrives unset
+        values[p.name] = value
     return values
 
 

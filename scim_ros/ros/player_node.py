@@ -123,6 +123,7 @@ class Player:
         self.wait_topics: list[str] = []
         self._wait_specs = [split_topic_spec(s) for s in cfg["wait_for_topics"]] if cfg["mode"] == "lossless" else []
         self._echo_subs: list[Any] = []
+        self.finished = False  # the latched status keeps the final summary once set
         self._status_timer = node.create_timer(max(0.05, float(cfg["status_period_s"])), self._report)
 
     # -- acknowledgements
@@ -223,7 +224,7 @@ class Player:
             pass
 
     def _report(self) -> None:
-        if not self.stop.is_set():
+        if not self.stop.is_set() and not self.finished:
             self._publish_status("playing")
 
     # -- playback
@@ -302,6 +303,7 @@ class Player:
                 summary["finalize"] = ("ok" if res.success else "failed: " + res.message) if res else "timeout"
                 self.log.info(f"finalize: {summary['finalize']}")
         summary["state"] = "interrupted" if self.stop.is_set() else "done"
+        self.finished = True
         self.status_pub.publish(self._String(data=json.dumps(summary)))
         self.done_pub.publish(self._Bool(data=True))
         self.log.info(f"{summary['state']}: {summary['frames']} frames in {summary['seconds']} s "
@@ -347,7 +349,9 @@ def main(argv: list[str] | None = None) -> int:
         node.get_logger().error(f"player failed: {exc}")
         code = 1
     finally:
-        executor.shutdown(timeout_sec=1.0)
+        executor.shutdown(timeout_sec=2.0)
+        if spin.is_alive():
+            spin.join(timeout=2.0)
         node.destroy_node()
         rclpy.try_shutdown()
     return code

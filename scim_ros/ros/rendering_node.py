@@ -77,8 +77,11 @@ class RenderingNode(Node):
         self._latest_info: tuple[np.ndarray, int, int] | None = None
         if v["render_requests"]:
             qos = common.qos_from_params(v)
-            self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, qos, callback_group=self._cbg)
-            self.create_subscription(PoseStamped, REQUEST_TOPIC, self._on_request, qos, callback_group=self._cbg)
+            g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+            self.create_subscription(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
+                                     callback_group=self._cbg)
+            self.create_subscription(PoseStamped, REQUEST_TOPIC, g("request", self._on_request), qos,
+                                     callback_group=self._cbg)
         self._job: threading.Thread | None = None
 
     # ------------------------------------------------------------------ API (any thread)

@@ -80,9 +80,11 @@ class SegmentationNode(Node):
         self.pub_labels = self.create_publisher(Image, LABELS_TOPIC, out_qos)
         self.pub_unc = self.create_publisher(Image, UNCERTAINTY_TOPIC, out_qos)
         self.pub_feat = self.create_publisher(Image, FEATURES_TOPIC, out_qos)
-        self.sub = self.create_subscription(Image, COLOR_TOPIC, self._on_color, qos)
+        self.sub = self.create_subscription(Image, COLOR_TOPIC, common.guarded(self, self.counters, "color_in",
+                                                                               self._on_color), qos)
         self.status = common.StatusPublisher(self, counters=self.counters)
-        self.status_timer = self.create_timer(float(v["status_period_s"]), self._publish_status)
+        self.status_timer = self.create_timer(float(v["status_period_s"]),
+                                               common.guarded(self, self.counters, "status", self._publish_status))
         self.processed = 0
         self.infer_s = 0.0
         self._stop = threading.Event()

@@ -1,0 +1,163 @@
+"""Online ROS graph vs the same core loop offline: frames/s on a synthetic bag.
+
+Online: three processes -- the lossless player (paced by /scim/map/keyframes, i.e. by the slowest
+of segmentation and mapping), the segmentation node and the mapping node (mapping_node: mapping +
+rendering) -- with the contract topics between them (reliable QoS). Offline: one process,
+``Segmenter.predict`` (batch 1) + ``SemanticMap.integrate`` per frame, same model, map parameters
+and thread counts. The ratio online/offline is the cost of the graph (serialisation, transport,
+synchronisation, pacing round trips).
+
+    python bench/bench_graph.py [--frames 300] [--width 320] [--height 240] [--model CKPT] [--threads 2]
+
+Numbers on a shared machine are distorted by other load; compare the ratio, measured in one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def offline(scene_path: Path, model: Path, threads: int, voxel_size: float, n: int) -> dict:
+    from scim_ros.core import segmentation as seg
+    from scim_ros.core.mapping import SemanticMap
+    from scim_ros.core.scene import Scene
+
+    seg.set_threads(threads)
+    segmenter = seg.load_checkpoint(model)
+    m = SemanticMap(voxel_size=voxel_size, o3d_threads=threads, torch_threads=threads)
+    frames = list(Scene.open(scene_path).frames())[:n]
+    segmenter.predict(frames[0].color, batch_size=1, return_logits=False)  # warm-up, like the node's first frame
+    t0 = time.perf_counter()
+    t_seg = t_map = 0.0
+    for fr in frames:
+        a = time.perf_counter()
+        r = segmenter.predict(fr.color, batch_size=1, return_logits=False)
+        b = time.perf_counter()
+        labels = np.where(r.labels[0] > 40, 0, r.labels[0]).astype(np.uint16)
+        m.integrate(fr.depth, fr.K, fr.pose, labels, r.uncertainty[0])
+        t_seg += b - a
+        t_map += time.perf_counter() - b
+    dt = time.perf_counter() - t0
+    return {"frames": len(frames), "seconds": dt, "fps": len(frames) / dt,
+            "segment_ms": 1000 * t_seg / len(frames), "integrate_ms": 1000 * t_map / len(frames)}
+
+
+def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp: Path) -> dict:
+    import rclpy
+    from std_msgs.msg import String
+
+    from scim_ros.ros import common
+
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(threads),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(200 + os.getpid() % 30)))
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+
+    def params(node: str, **kw) -> Path:
+        doc = yaml.safe_load((REPO / "config" / f"{node}.yaml").read_text())
+        doc[node]["ros__parameters"].update(kw)
+        p = tmp / f"{node}.yaml"
+        p.write_text(yaml.safe_dump(doc))
+        return p
+
+    seg_p = params("segmentation", model_path=str(model), threads=threads, feature_every=0)
+    map_p = params("mapping", voxel_size=voxel_size, threads=threads, publish_period_s=2.0)
+    procs: list[subprocess.Popen] = []
+    logs = []
+
+    def start(name: str, args: list[str]) -> subprocess.Popen:
+        log = open(tmp / f"{name}.log", "w")  # noqa: SIM115
+        logs.append(log)
+        p = subprocess.Popen([sys.executable, "-m", f"scim_ros.ros.{name}_node", "--ros-args", *args],
+                             cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+        procs.append(p)
+        return p
+
+    rclpy.init()
+    node = rclpy.create_node("bench_probe")
+    done: list[dict] = []
+    node.create_subscription(String, "/scim/status",
+                             lambda m: done.append(d) if (d := json.loads(m.data)).get("state") == "done" else None,
+                             common.make_qos("reliable", 50, "transient_local"))
+    try:
+        start("mapping", ["--params-file", str(map_p)])
+        start("segmentation", ["--params-file", str(seg_p)])
+        player = start("player", ["-p", f"bag:={bag}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=2",
+                                  "-p", "wait_for_topics:=[/scim/map/keyframes]", "-p", f"max_frames:={n}",
+                                  "-p", "startup_timeout_s:=120.0", "-p", "start_delay_s:=2.0"])
+        while player.poll() is None or not done:
+            rclpy.spin_once(node, timeout_sec=0.1)
+            if player.poll() is not None and not done:
+                for _ in range(30):
+                    rclpy.spin_once(node, timeout_sec=0.1)
+                break
+        if not done:
+            raise RuntimeError("player finished without a done status:\n" + (tmp / "player.log").read_text()[-2000:])
+        d = done[-1]
+        return {"frames": d["frames"], "seconds": d["seconds"], "fps": d["fps"], "timeouts": d["timeouts"]}
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for log in logs:
+            log.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", default="", help="checkpoint (default: the default one if cached, else the test model)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--voxel-size", type=float, default=0.05)
+    a = ap.parse_args()
+
+    from scim_ros.core import bag as bagmod
+    from scim_ros.core import segmentation as seg
+    from scim_ros.core.synth import cached_scene
+
+    model = Path(a.model) if a.model else seg.default_checkpoint_path()
+    if not model.is_file():
+        from scim_ros.core.pretrain import cached_base_model
+
+        model = cached_base_model("test")
+    scene = cached_scene(a.seed, n_frames=a.frames, width=a.width, height=a.height)[0]
+    with tempfile.TemporaryDirectory(prefix="bench_graph_") as td:
+        tmp = Path(td)
+        bag = bagmod.convert_scene(scene, tmp / "scene").path
+        print(f"scene {scene.name}: {a.frames} frames {a.width}x{a.height}, model {model.name}, "
+              f"{a.threads} threads per process, voxel {a.voxel_size} m")
+        off = offline(scene, model, a.threads, a.voxel_size, a.frames)
+        print(f"offline (one process, segment + integrate): {off['fps']:.2f} frames/s "
+              f"({off['segment_ms']:.0f} ms segment + {off['integrate_ms']:.0f} ms integrate per frame)")
+        on = online(bag, model, a.threads, a.voxel_size, a.frames, tmp)
+        print(f"online graph (player lossless + segmentation + mapping): {on['fps']:.2f} frames/s "
+              f"({on['frames']} frames, {on['timeouts']} timeouts)")
+        print(f"ratio online / offline: {on['fps'] / off['fps']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+# The online SCIM graph: bag player -> pipeline nodes -> recorder.
+#   scim launch config/graph_online.yaml -p player.bag=bags/NAME -p recorder.bag=runs/NAME/outputs
+#   ros2 launch scim_ros scim.launch.py config:=graph_online.yaml      (full ROS install)
+# Parameter files are looked up next to this file; dicts override them (last wins).
+launch:
+  transport: shm           # shm: Fast DDS shared memory only (config/fastdds_shm.xml); default: UDP (multi-host)
+  domain_id: null          # null: keep $ROS_DOMAIN_ID (or pick one for this launch)
+  discovery_range: LOCALHOST
+  grace_period_s: 5.0
+
+nodes:
+  - name: player
+    module: scim_ros.ros.player_node
+    parameters:
+      - player.yaml
+      - mode: lossless
+        wait_for_topics: ["/scim/semantics/labels"]
+        max_in_flight: 2
+        call_finalize: true
+
+  # ------------------------------------------------------------------------------------------
+  # PIPELINE NODES: placeholders. Module names follow setup.py (scim_ros.ros.<name>_node); their
+  # parameter files and any extra parameters come from the pipeline engineer. Set enabled: true
+  # (and the parameter files) once each node exists.
+  # ------------------------------------------------------------------------------------------
+  - name: segmentation
+    module: scim_ros.ros.segmentation_node
+    parameters: [segmentation.yaml]
+    enabled: false         # TODO(pipeline): enable when scim_ros/ros/segmentation_node.py lands
+  - name: mapping
+    module: scim_ros.ros.mapping_node
+    parameters: [mapping.yaml]
+    enabled: false         # TODO(pipeline)
+  - name: rendering
+    module: scim_ros.ros.rendering_node
+    parameters: [rendering.yaml]
+    enabled: false         # TODO(pipeline)
+  - name: discovery
+    module: scim_ros.ros.discovery_node
+    parameters: [discovery.yaml]
+    enabled: false         # TODO(pipeline): serves /scim/finalize
+  # ------------------------------------------------------------------------------------------
+
+  - name: recorder
+    module: scim_ros.ros.recorder_node
+    parameters:
+      - recorder.yaml
+      - bag: runs/online/outputs
+        topics:
+          - /scim/semantics/labels:sensor_msgs/msg/Image
+          - /scim/semantics/uncertainty:sensor_msgs/msg/Image
+          - /scim/pseudolabels:sensor_msgs/msg/Image
+          - /scim/pseudolabels/classes:std_msgs/msg/String
+          - /scim/status:std_msgs/msg/String
+        stop_on_topic: /scim/player/done
+        stop_delay_s: 2.0
+    end: true              # the recorder finishing (after the player's done) ends the launch

@@ -1,0 +1,359 @@
+"""``scim launch CONFIG.yaml``: start a node graph as one process per node, without ``ros2 launch``.
+
+A launch config (the same file drives ``launch/scim.launch.py`` under a full ROS install)::
+
+    launch:
+      transport: shm          # shm (Fast DDS shared memory only, config/fastdds_shm.xml) | default
+      domain_id: null         # null: keep $ROS_DOMAIN_ID, else pick one for this launch
+      discovery_range: LOCALHOST
+      grace_period_s: 5.0
+    nodes:
+      - name: player
+        module: scim_ros.ros.player_node      # or  executable: player_node
+        parameters: [player.yaml, {bag: bags/x}]   # files (relative to the config) or dicts
+        remappings: {/camera/color/image_raw: /cam/image}  # or ["from:=to", ...]
+        env: {OMP_NUM_THREADS: "2"}
+        required: true        # false: its failure does not stop the graph
+        end: false            # true: its clean exit (0) ends the launch
+        enabled: true         # false: listed but not started
+
+Each node runs as ``python -m MODULE --ros-args -r __node:=NAME --params-file F ... -r from:=to``; its
+output lines are prefixed with ``[NAME]``. Ctrl-C (SIGINT) or SIGTERM stops every node (SIGINT,
+then SIGTERM, then SIGKILL after the grace period); so does a required node exiting non-zero, and
+the launch then exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import yaml
+
+REPO_CONFIG = Path(__file__).resolve().parents[2] / "config"
+SHM_PROFILE = "fastdds_shm.xml"
+
+
+class LaunchError(ValueError):
+    """The launch config is invalid (names the file and the entry)."""
+
+
+@dataclass
+class NodeSpec:
+    name: str
+    cmd_prefix: list[str]            # python -m module | executable
+    params: list[Path | dict]        # files or dicts, in order
+    remappings: list[tuple[str, str]]
+    env: dict[str, str]
+    required: bool = True
+    end: bool = False
+    enabled: bool = True
+    args: list[str] = field(default_factory=list)
+
+
+@dataclass
+class LaunchConfig:
+    path: Path
+    nodes: list[NodeSpec]
+    transport: str = "shm"
+    domain_id: int | None = None
+    discovery_range: str = "LOCALHOST"
+    grace_period_s: float = 5.0
+
+
+def _find_file(name: str, base: Path) -> Path:
+    p = Path(os.path.expanduser(name))
+    if p.is_absolute():
+        return p
+    for cand in (base / p, Path.cwd() / p, REPO_CONFIG / p):
+        if cand.exists():
+            return cand.resolve()
+    return (base / p).resolve()
+
+
+def _remaps(raw: Any, where: str) -> list[tuple[str, str]]:
+    if raw is None:
+        return []
+    if isinstance(raw, dict):
+        return [(str(k), str(v)) for k, v in raw.items()]
+    out = []
+    for r in raw:
+        if isinstance(r, str) and ":=" in r:
+            a, b = r.split(":=", 1)
+        elif isinstance(r, (list, tuple)) and len(r) == 2:
+            a, b = r
+        else:
+            raise LaunchError(f"{where}: remapping {r!r} is not 'from:=to' or [from, to]")
+        out.append((str(a), str(b)))
+    return out
+
+
+def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> LaunchConfig:
+    """Parse and check a launch config; ``overrides`` are ``NODE.PARAM=VALUE`` (VALUE as YAML)."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise LaunchError(f"launch config {path} cannot be read: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise LaunchError(f"launch config {path} is not valid YAML: {exc}") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("nodes"), list):
+        raise LaunchError(f"launch config {path} needs a 'nodes' list")
+    opts = data.get("launch") or {}
+    base = path.resolve().parent
+    extra: dict[str, dict[str, Any]] = {}
+    for ov in overrides or []:
+        key, sep, val = ov.partition("=")
+        node, dot, param = key.partition(".")
+        if not sep or not dot or not node or not param:
+            raise LaunchError(f"override {ov!r} is not NODE.PARAM=VALUE")
+        extra.setdefault(node, {})[param] = yaml.safe_load(val)
+    nodes: list[NodeSpec] = []
+    for i, n in enumerate(data["nodes"]):
+        where = f"{path} node #{i + 1}"
+        if not isinstance(n, dict) or not n.get("name"):
+            raise LaunchError(f"{where}: each node needs a 'name'")
+        name = str(n["name"])
+        where = f"{path} node {name!r}"
+        if "module" in n:
+            prefix = [sys.executable, "-m", str(n["module"])]
+        elif "executable" in n:
+            exe = str(n["executable"])
+            found = shutil.which(exe)
+            if found is None and exe.endswith("_node"):
+                prefix = [sys.executable, "-m", f"scim_ros.ros.{exe}"]  # works without console scripts
+            elif found is None:
+                raise LaunchError(f"{where}: executable {exe!r} is not on PATH")
+            else:
+                prefix = [found]
+        else:
+            raise LaunchError(f"{where}: needs 'module' or 'executable'")
+        params: list[Path | dict] = []
+        for p in n.get("parameters") or []:
+            if isinstance(p, dict):
+                params.append(dict(p))
+            elif isinstance(p, str):
+                f = _find_file(p, base)
+                if not f.exists() and n.get("enabled", True):
+                    raise LaunchError(f"{where}: parameter file {p!r} not found (looked next to {path})")
+                params.append(f)
+            else:
+                raise LaunchError(f"{where}: parameters entry {p!r} is neither a file nor a dict")
+        if name in extra:
+            params.append(extra.pop(name))
+        env = {str(k): str(v) for k, v in (n.get("env") or {}).items()}
+        nodes.append(NodeSpec(name=name, cmd_prefix=prefix, params=params, remappings=_remaps(n.get("remappings"),
+                              where), env=env, required=bool(n.get("required", True)), end=bool(n.get("end", False)),
+                              enabled=bool(n.get("enabled", True)), args=[str(a) for a in n.get("arguments") or []]))
+    names = [n.name for n in nodes]
+    dup = {x for x in names if names.count(x) > 1}
+    if dup:
+        raise LaunchError(f"launch config {path}: node names must be unique ({sorted(dup)})")
+    if extra:
+        raise LaunchError(f"overrides name unknown nodes: {sorted(extra)} (nodes: {names})")
+    transport = str(opts.get("transport", "shm"))
+    if transport not in ("shm", "default"):
+        raise LaunchError(f"{path}: launch.transport must be 'shm' or 'default', not {transport!r}")
+    dom = opts.get("domain_id")
+    return LaunchConfig(path=path, nodes=nodes, transport=transport, domain_id=None if dom is None else int(dom),
+                        discovery_range=str(opts.get("discovery_range", "LOCALHOST")),
+                        grace_period_s=float(opts.get("grace_period_s", 5.0)))
+
+
+def graph_env(cfg: LaunchConfig, base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment shared by all nodes: discovery range, domain id, transport profile, unbuffered logs."""
+    env = dict(os.environ if base is None else base)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = cfg.discovery_range
+    if cfg.domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(cfg.domain_id)
+    elif "ROS_DOMAIN_ID" not in env:
+        env["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 101))
+    env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    if cfg.transport == "shm":
+        prof = str(_find_file(SHM_PROFILE, cfg.path.resolve().parent))
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = prof
+        env["FASTDDS_DEFAULT_PROFILES_FILE"] = prof
+    else:
+        env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        env.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
+    env.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
+    return env
+
+
+def node_command(spec: NodeSpec, tmpdir: Path) -> list[str]:
+    cmd = [*spec.cmd_prefix, *spec.args, "--ros-args", "-r", f"__node:={spec.name}"]
+    for i, p in enumerate(spec.params):
+        if isinstance(p, dict):
+            f = tmpdir / f"{spec.name}_{i}.yaml"
+            f.write_text(yaml.safe_dump({spec.name: {"ros__parameters": p}}))
+            p = f
+        cmd += ["--params-file", str(p)]
+    for a, b in spec.remappings:
+        cmd += ["-r", f"{a}:={b}"]
+    return cmd
+
+
+def _pump(name: str, stream: TextIO, out: TextIO, lock: threading.Lock, width: int) -> None:
+    for line in iter(stream.readline, ""):
+        with lock:
+            out.write(f"[{name:<{width}}] {line if line.endswith(chr(10)) else line + chr(10)}")
+            out.flush()
+    stream.close()
+
+
+def _set_pdeathsig() -> None:
+    """Children die with the launcher even when it is SIGKILLed (Linux)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: S110 - not Linux: best effort
+        pass
+
+
+class Launcher:
+    """Runs a :class:`LaunchConfig`; :meth:`run` returns the exit code of the launch."""
+
+    def __init__(self, cfg: LaunchConfig, out: TextIO | None = None) -> None:
+        self.cfg = cfg
+        self.out = out or sys.stdout
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.pumps: list[threading.Thread] = []
+        self.lock = threading.Lock()
+        self._signal: int | None = None
+
+    def say(self, msg: str) -> None:
+        with self.lock:
+            self.out.write(f"[launch] {msg}\n")
+            self.out.flush()
+
+    def start(self, tmpdir: Path) -> None:
+        env = graph_env(self.cfg)
+        nodes = [n for n in self.cfg.nodes if n.enabled]
+        width = max([len(n.name) for n in nodes] + [6])
+        self.say(f"domain {env['ROS_DOMAIN_ID']}, transport {self.cfg.transport}, "
+                 f"{len(nodes)} nodes: {', '.join(n.name for n in nodes)}")
+        for spec in nodes:
+            cmd = node_command(spec, tmpdir)
+            p = subprocess.Popen(cmd, env={**env, **spec.env}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True,
+                                 preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
+            self.procs[spec.name] = p
+            t = threading.Thread(target=_pump, args=(spec.name, p.stdout, self.out, self.lock, width), daemon=True)
+            t.start()
+            self.pumps.append(t)
+
+    def stop_all(self) -> None:
+        """SIGINT to every running node, then SIGTERM, then SIGKILL after the grace period."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            alive = [p for p in self.procs.values() if p.poll() is None]
+            if not alive:
+                return
+            for p in alive:
+                try:
+                    p.send_signal(sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + (self.cfg.grace_period_s if sig != signal.SIGKILL else 5.0)
+            while time.monotonic() < deadline and any(p.poll() is None for p in alive):
+                time.sleep(0.05)
+            if sig != signal.SIGKILL and any(p.poll() is None for p in alive):
+                left = [n for n, p in self.procs.items() if p.poll() is None]
+                self.say(f"{', '.join(left)} still running after {signal.Signals(sig).name}; escalating")
+
+    def run(self) -> int:
+        specs = {n.name: n for n in self.cfg.nodes if n.enabled}
+        if not specs:
+            self.say("no enabled node in the config")
+            return 2
+        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            self._signal = signum
+
+        for s in old:
+            signal.signal(s, on_signal)
+        code = 0
+        try:
+            with tempfile.TemporaryDirectory(prefix="scim_launch_") as tmp:
+                self.start(Path(tmp))
+                reported: set[str] = set()
+                while True:
+                    if self._signal is not None:
+                        self.say(f"{signal.Signals(self._signal).name}: stopping all nodes")
+                        code = 130 if self._signal == signal.SIGINT else 143
+                        break
+                    finished = {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+                    stop = False
+                    for name, rc in finished.items():
+                        if name in reported:
+                            continue
+                        reported.add(name)
+                        spec = specs[name]
+                        if rc != 0 and spec.required:
+                            self.say(f"{name} failed (exit {rc}): stopping all nodes")
+                            code, stop = 1, True
+                        elif rc != 0:
+                            self.say(f"{name} exited with {rc} (not required)")
+                        elif spec.end:
+                            self.say(f"{name} finished: end of the launch")
+                            stop = True
+                        else:
+                            self.say(f"{name} finished")
+                    if stop or len(finished) == len(self.procs):
+                        break
+                    time.sleep(0.05)
+                self.stop_all()
+                for t in self.pumps:
+                    t.join(timeout=2.0)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+        return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="scim launch", description="start a scim_ros node graph (one process per node)")
+    ap.add_argument("config", help="launch config YAML (e.g. config/graph_online.yaml)")
+    ap.add_argument("-p", "--param", action="append", default=[], metavar="NODE.PARAM=VALUE",
+                    help="override a node parameter (VALUE is YAML), e.g. -p player.bag=bags/scene")
+    ap.add_argument("--transport", choices=("shm", "default"), help="override launch.transport")
+    ap.add_argument("--domain-id", type=int, help="override the ROS domain id")
+    ap.add_argument("--grace", type=float, help="seconds between SIGINT, SIGTERM and SIGKILL on shutdown")
+    ap.add_argument("--dry-run", action="store_true", help="print the node commands and exit")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        cfg = load_config(args.config, args.param)
+    except LaunchError as exc:
+        print(f"scim launch: {exc}", file=sys.stderr)
+        return 2
+    if args.transport:
+        cfg.transport = args.transport
+    if args.domain_id is not None:
+        cfg.domain_id = args.domain_id
+    if args.grace is not None:
+        cfg.grace_period_s = args.grace
+    if args.dry_run:
+        with tempfile.TemporaryDirectory() as tmp:
+            for n in cfg.nodes:
+                if n.enabled:
+                    print(f"{n.name}: {' '.join(node_command(n, Path(tmp)))}")
+        return 0
+    return Launcher(cfg).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

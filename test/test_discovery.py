@@ -1,0 +1,268 @@
+"""Discovery end to end: samples -> descriptors -> GP/HDBSCAN search -> dense assignment -> pseudo-labels."""
+
+from __future__ import annotations
+
+import csv
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from scim_ros.core import discovery as dc
+from scim_ros.core import samples as sm
+
+TV = 25
+
+
+# ------------------------------------------------------------------------------------------------
+# hand-made records (no map): three column regions aligned with the feature cells
+# ------------------------------------------------------------------------------------------------
+
+
+def fake_records(n: int = 16, novel: bool = True, H: int = 48, W: int = 48, F: int = 16, seed: int = 0):
+    """Wall | floor | object; the map labels the object half floor, half cabinet and is unsure of it."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(3, F))
+    region = np.zeros((H, W), int)
+    region[:, W // 3:2 * W // 3] = 1
+    region[:, 2 * W // 3:] = 2
+    recs = []
+    for i in range(n):
+        labels = np.array([1, 2, 3])[region].astype(np.uint16)
+        unc = (0.1 + 0.1 * rng.random((H, W))).astype(np.float32)
+        if novel:
+            labels[(region == 2) & (np.arange(H)[:, None] % 16 < 8)] = 2
+            unc[region == 2] += 2.0
+        vox = (np.arange(H * W).reshape(H, W) + i * H * W).astype(np.int64)
+        rendering = SimpleNamespace(depth=np.full((H, W), 2.0, np.float32), labels=labels, uncertainty=unc,
+                                    voxel_ids=vox)
+        reg8 = region[4::8, 4::8]
+        feats = (centres[reg8] + 0.3 * rng.normal(size=reg8.shape + (F,))).transpose(2, 0, 1).astype(np.float32)
+        col = np.array([[200, 50, 50], [50, 200, 50], [50, 50, 200]], np.uint8)[region]
+        col = np.clip(col.astype(int) + rng.integers(-10, 10, col.shape), 0, 255).astype(np.uint8)
+        recs.append(sm.FrameRecord(index=i, stamp_ns=i * 10**8, color=col, pose=np.eye(4),
+                                   K=np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]),
+                                   rendering=rendering, pred_labels=labels.copy(), features=feats))
+    return recs
+
+
+FAST = dict(frame_step=2, samples_per_frame=30, descriptors=("segmentation", "visual"), n_calls=12, delta=1.0,
+            min_novel_pixels=50, seed=0)
+
+
+def test_fake_scene_finds_the_object_as_novel_and_writes_outputs(tmp_path):
+    recs = fake_records()
+    events = []
+    res = dc.run_discovery(recs, None, dc.DiscoveryConfig(**FAST), progress=events.append, out_dir=tmp_path)
+    assert len(res.pseudolabels) == len(recs) == len(res.clusters)
+    assert res.pseudolabels[0].dtype == np.uint16 and res.clusters[0].dtype == np.int32
+    novel = [k for k, v in res.classes.items() if v["kind"] == "novel"]
+    assert novel == [41]
+    P = np.stack(res.pseudolabels)
+    # confident wall / floor keep the rendered class, the unsure object becomes c1
+    assert np.all(P[:, :, :16] == 1) and np.all(P[:, :, 16:32] == 2) and np.all(P[:, :, 32:] == 41)
+    assert res.classes[41]["pixels"] == int((P == 41).sum())
+    assert res.classes[1]["kind"] == "known" and res.classes[1]["clusters"]
+    json.loads(res.classes_json())
+    # outputs
+    rows = list(csv.DictReader(open(tmp_path / "trace.csv")))
+    assert len(rows) == FAST["n_calls"] and "objective" in rows[0]
+    assert (tmp_path / "trace.png").stat().st_size > 0
+    summary = json.loads((tmp_path / "discovery.json").read_text())
+    assert summary["classes"]["41"]["name"] == "c1" and summary["config"]["n_calls"] == FAST["n_calls"]
+    assert set(res.weights) == {"segmentation", "visual"} and abs(sum(res.weights.values()) - 1) < 1e-6
+    stages = [e["stage"] for e in events]
+    for s in ("sampling", "descriptors", "search", "assignment", "pseudolabels"):
+        assert s in stages
+    assert set(res.timings) >= {"sampling", "descriptors", "search", "assignment", "pseudolabels"}
+
+
+def test_discovery_is_deterministic():
+    a = dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**FAST))
+    b = dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**FAST))
+    assert a.params == b.params and a.weights == b.weights
+    for x, y in zip(a.pseudolabels, b.pseudolabels):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_nothing_uncertain_gives_zero_novel_classes():
+    res = dc.run_discovery(fake_records(novel=False), None, dc.DiscoveryConfig(**FAST))
+    assert res.n_novel == 0
+    assert all(v["kind"] == "known" for v in res.classes.values())
+    P = np.stack(res.pseudolabels)
+    np.testing.assert_array_equal(P, np.stack([r.rendering.labels for r in fake_records(novel=False)]))
+
+
+def test_bad_input_errors():
+    cfg = dc.DiscoveryConfig(**FAST)
+    with pytest.raises(dc.DiscoveryError, match="no frame records"):
+        dc.run_discovery([], None, cfg)
+    with pytest.raises(dc.DiscoveryError, match="too few samples"):
+        dc.run_discovery(fake_records(n=1), None, dc.DiscoveryConfig(**{**FAST, "samples_per_frame": 5}))
+    with pytest.raises(dc.DiscoveryError, match="delta is required"):
+        dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**{**FAST, "delta": None}))
+    recs = fake_records()
+    recs[0].features[:, 1, 1] = np.nan
+    with pytest.raises(ValueError, match="'segmentation'"):
+        dc.run_discovery(recs, None, cfg)
+    with pytest.raises(dc.DiscoveryError, match="no sample is confident"):
+        dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**{**FAST, "delta": -1.0}))
+    with pytest.raises(ValueError, match="unknown descriptor"):
+        dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**{**FAST, "descriptors": ("sift",)}))
+
+
+def test_frames_without_features_use_features_fn():
+    recs = fake_records()
+    stored = {r.index: r.features for r in recs}
+    for r in recs[1::2]:
+        r.features = None  # the segmentation node published features on every other frame only
+    with pytest.raises(ValueError, match="no features"):
+        dc.run_discovery(recs, None, dc.DiscoveryConfig(**{**FAST, "frame_step": 1}))
+    res = dc.run_discovery(recs, None, dc.DiscoveryConfig(**{**FAST, "frame_step": 1}),
+                           features_fn=lambda r: stored[r.index])
+    # only the frames with features are sampled; every frame is labelled
+    assert set(np.unique(res.samples.frame)) == {r.index for r in recs[0::2]}
+    assert all((p == 41).any() for p in res.pseudolabels)
+
+
+def test_config_round_trip():
+    cfg = dc.DiscoveryConfig(**FAST)
+    again = dc.DiscoveryConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg
+    with pytest.raises(dc.DiscoveryError, match="unknown discovery parameter"):
+        dc.DiscoveryConfig.from_dict({"bogus": 1})
+
+
+# ------------------------------------------------------------------------------------------------
+# synthetic scene through the real map
+# ------------------------------------------------------------------------------------------------
+
+
+def gt_predict_fn(F: int = 32, seed: int = 0, confuse: int = 1):
+    """Ground-truth-derived predictions: known classes right and confident; the television predicted as
+    ``confuse`` (wall) with high uncertainty. Features: a class embedding of what is *seen* + noise (a
+    network's features differ on an unknown object even when its label is wrong)."""
+    emb = np.random.default_rng(seed).normal(size=(41, F)).astype(np.float32)
+
+    def fn(frames):
+        labs, uncs, feats, ents = [], [], [], []
+        for f in frames:
+            gt = np.asarray(f.labels).astype(np.uint16)
+            H, W = gt.shape
+            novel = gt == TV
+            pred = gt.copy()
+            pred[novel] = confuse
+            r = np.random.default_rng([seed, int(f.index)])
+            unc = np.where(novel, 3.0, -3.0).astype(np.float32) + r.normal(0, 0.5, gt.shape).astype(np.float32)
+            unc[gt == 0] = 2.0
+            g8 = gt[4::8, 4::8][:-(-H // 8), :-(-W // 8)]
+            feats.append((emb[g8] + 0.3 * r.normal(size=g8.shape + (F,))).transpose(2, 0, 1).astype(np.float32))
+            labs.append(pred)
+            uncs.append(unc)
+            ents.append(np.where(novel, 1.5, 0.1).astype(np.float32))
+        return SimpleNamespace(labels=np.stack(labs), uncertainty=np.stack(uncs), features=np.stack(feats),
+                               entropy=np.stack(ents))
+
+    return fn
+
+
+@pytest.fixture(scope="module")
+def synth_scene():
+    from scim_ros.core import synth
+    from scim_ros.core.mapping import SemanticMap
+    from scim_ros.core.scene import Scene
+
+    path = synth.cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
+    frames = list(Scene.open(path).frames())
+    smap = SemanticMap(voxel_size=0.05, o3d_threads=2, torch_threads=2)
+    recs = dc.build_records(frames, None, smap, feature_step=1, predict_fn=gt_predict_fn())
+    return frames, recs, smap.surface()
+
+
+def _iou(P: np.ndarray, G: np.ndarray, k: int, c: int) -> float:
+    return float(((P == k) & (G == c)).sum() / max(1, ((P == k) | (G == c)).sum()))
+
+
+@pytest.mark.slow
+def test_synthetic_scene_television_becomes_a_novel_class(synth_scene, tmp_path):
+    frames, recs, surface = synth_scene
+    assert all(r.rendering is not None and r.features is not None for r in recs)
+    cfg = dc.DiscoveryConfig(frame_step=2, samples_per_frame=100, n_calls=30, delta=0.0, min_novel_pixels=200)
+    res = dc.run_discovery(recs, surface, cfg, out_dir=tmp_path)
+    G = np.stack([f.labels for f in frames])
+    P = np.stack(res.pseudolabels)
+    ious = {k: _iou(P, G, k, TV) for k, v in res.classes.items() if v["kind"] == "novel"}
+    assert ious, f"no novel class found: {res.classes}"
+    assert max(ious.values()) >= 0.5, ious
+    # known classes stay known: the wall keeps its id
+    assert res.classes[1]["kind"] == "known"
+    assert set(res.weights) == {"segmentation", "geometric", "visual"}
+
+
+@pytest.mark.slow
+def test_synthetic_scene_without_uncertainty_has_no_novel_class(synth_scene):
+    frames, recs, surface = synth_scene
+    calm = []
+    for r in recs:
+        rr = r.rendering
+        unc = np.where(np.isfinite(rr.uncertainty), -3.0, np.nan).astype(np.float32)
+        calm.append(sm.FrameRecord(r.index, r.stamp_ns, r.color, r.pose, r.K,
+                                   SimpleNamespace(depth=rr.depth, labels=rr.labels, uncertainty=unc,
+                                                   voxel_ids=rr.voxel_ids),
+                                   r.pred_labels, r.entropy, r.features))
+    cfg = dc.DiscoveryConfig(frame_step=3, samples_per_frame=60, n_calls=10, delta=0.0)
+    res = dc.run_discovery(calm, surface, cfg)
+    assert res.n_novel == 0
+    P = np.stack(res.pseudolabels)
+    np.testing.assert_array_equal(P, np.stack([r.rendering.labels for r in calm]))
+
+
+# ------------------------------------------------------------------------------------------------
+# scim discover on a bag
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_discover_command_on_a_bag(tmp_path):
+    import torch
+
+    from scim_ros import conversions as cv
+    from scim_ros.commands import discover
+    from scim_ros.core import segmentation as seg
+    from scim_ros.core import synth
+    from scim_ros.core.bag import bag_info, convert_scene, read_messages
+
+    scene = synth.cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
+    bag = tmp_path / "bag"
+    convert_scene(scene, bag, max_frames=6)
+    torch.manual_seed(0)
+    model = seg.build_default_model(40)
+    ckpt = seg.save_checkpoint(tmp_path / "random.pt", model, seg.model_meta(model))
+    out = tmp_path / "out"
+    # a random network has no calibrated delta: without --delta the command refuses to guess
+    assert discover.main([str(bag), "--model", str(ckpt), "-o", str(out), "--quiet"]) == 1
+    # everything confident (huge delta): plumbing only, pseudo-labels = rendered classes, no novel class
+    argv = [str(bag), "--model", str(ckpt), "-o", str(out), "--delta", "1e9", "--n-calls", "4", "--frame-step", "2",
+            "--samples-per-frame", "60", "--voxel-size", "0.05", "--threads", "2", "--keep-features", "sampled",
+            "--quiet"]
+    assert discover.main(argv) == 0
+    pngs = sorted((out / "pseudolabels").glob("*.png"))
+    assert len(pngs) == 6
+    classes = json.loads((out / "classes.json").read_text())
+    assert classes and all(v["kind"] == "known" for v in classes.values())
+    for name in ("trace.csv", "trace.png", "discovery.json"):
+        assert (out / name).is_file()
+    info = bag_info(out / "pseudolabels_bag")
+    assert info.topics["/scim/pseudolabels"][1] == 6 and info.topics["/camera/color/image_raw"][1] == 6
+    assert info.topics["/scim/pseudolabels/classes"][1] == 1
+    stamps_in = [cv.stamp_to_ns(m.header.stamp) for _, _, _, m in read_messages(bag, ["/camera/color/image_raw"])]
+    got = {}
+    for _, _, _, m in read_messages(out / "pseudolabels_bag", ["/scim/pseudolabels"]):
+        assert m.encoding == "mono16" and m.header.frame_id == "camera_color_optical_frame"
+        got[cv.stamp_to_ns(m.header.stamp)] = cv.image_to_numpy(m)
+    assert sorted(got) == sorted(stamps_in)
+    s0 = stamps_in[0]
+    np.testing.assert_array_equal(got[s0], dc.read_pseudolabel_png(out / "pseudolabels" / f"{s0}.png"))
+    # a second run refuses to overwrite the bag without --force
+    assert discover.main(argv) == 1

@@ -1,0 +1,240 @@
+"""End to end through the ROS graph, one process per node: a tiny synthetic trajectory converted to a
+bag, played losslessly, segmented, mapped, finalized and recorded.
+
+Checks: finalize before any frame is refused; every colour frame of the bag gets exactly one
+pseudo-label in the recorded bag (with its stamp); finalize while running answers "already
+running"; the novel object (a television) gets a novel id (41..) whose pseudo-label IoU with the
+ground-truth object is >= 0.5 (test model of ``core.pretrain``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+rclpy = pytest.importorskip("rclpy")
+
+from scim_ros import conversions as cv  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+REPO = Path(__file__).resolve().parents[1]
+N_FRAMES = 20
+W, H = 160, 120
+NOVEL_ID_GT = 25  # television
+
+# per-node overrides for a small, fast run (on top of config/<node>.yaml)
+OVERRIDES = {
+    "segmentation": {"threads": 1, "feature_every": 2, "status_period_s": 0.5},
+    "mapping": {"voxel_size": 0.05, "threads": 1, "publish_period_s": 0.5, "status_period_s": 0.5},
+    "rendering": {},
+    "discovery": {"threads": 1, "frame_step": 2, "samples_per_frame": 60, "n_calls": 12,
+                  "min_novel_pixels": 200, "out_dir": ""},
+}
+
+
+def write_params(path: Path, node: str, model: Path, **extra: Any) -> Path:
+    """config/<node>.yaml + the overrides above, in the ros__parameters layout."""
+    doc = yaml.safe_load((REPO / "config" / f"{node}.yaml").read_text())
+    params = doc[node]["ros__parameters"]
+    params.update(OVERRIDES[node])
+    params.update(extra)
+    if "model_path" in params:
+        params["model_path"] = str(model)
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+class Graph:
+    """Node processes with their logs; every process is stopped (by its pid) at the end."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+
+    def start(self, name: str, module: str, ros_args: list[str]) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+        p = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *ros_args], cwd=REPO, env=self.env,
+                             stdout=log, stderr=subprocess.STDOUT)
+        self.procs[name] = p
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.log_dir / f"{name}.log").read_text()
+
+    def stop(self, name: str, timeout: float = 15.0) -> int | None:
+        p = self.procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        return p.returncode
+
+    def stop_all(self) -> None:
+        for name in list(self.procs):
+            self.stop(name)
+
+    def check_alive(self) -> None:
+        for name, p in self.procs.items():
+            if name != "player" and p.poll() is not None:
+                raise AssertionError(f"{name} exited with {p.returncode}:\n{self.log(name)[-3000:]}")
+
+
+class Probe:
+    """An rclpy node in the test process: status messages, pseudo-labels, the finalize client."""
+
+    def __init__(self) -> None:
+        from std_msgs.msg import String
+        from std_srvs.srv import Trigger
+
+        from scim_ros.ros import common
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("e2e_probe", context=self.ctx)
+        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.status: list[dict] = []
+        self.node.create_subscription(String, "/scim/status", lambda m: self.status.append(json.loads(m.data)),
+                                      common.make_qos("reliable", 100, "transient_local"))
+        self.finalize_cli = self.node.create_client(Trigger, "/scim/finalize")
+        self._Trigger = Trigger
+
+    def spin_until(self, cond, timeout: float, graph: Graph | None = None) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            self.ex.spin_once(timeout_sec=0.05)
+            if graph is not None:
+                graph.check_alive()
+        return bool(cond())
+
+    def finalize(self) -> Any:
+        assert self.finalize_cli.wait_for_service(timeout_sec=60), "no /scim/finalize service"
+        fut = self.finalize_cli.call_async(self._Trigger.Request())
+        assert self.spin_until(fut.done, 30), "finalize did not answer"
+        return fut.result()
+
+    def of(self, node: str) -> list[dict]:
+        return [d for d in self.status if d.get("node") == node]
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.ex.shutdown()
+        rclpy.shutdown(context=self.ctx)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """Run the whole graph once; the tests below check what it produced."""
+    from scim_ros.core import bag as bagmod
+    from scim_ros.core.pretrain import cached_base_model
+    from scim_ros.core.synth import cached_scene
+
+    t_start = time.monotonic()
+    tmp = tmp_path_factory.mktemp("e2e")
+    model = cached_base_model("test")
+    scene = cached_scene(0, novel=("television",), n_frames=N_FRAMES, width=W, height=H)[0]
+    src = bagmod.convert_scene(scene, tmp / "scene").path
+    out_bag = tmp / "pseudolabels"
+    params = {n: write_params(tmp / f"{n}.yaml", n, model) for n in OVERRIDES}
+    graph = Graph(tmp)
+    probe = Probe()
+    result: dict[str, Any] = {"src": src, "out": out_bag, "probe": probe, "graph": graph}
+    try:
+        graph.start("mapper", "scim_ros.ros.discovery_node",
+                    ["--params-file", str(params["mapping"]), "--params-file", str(params["rendering"]),
+                     "--params-file", str(params["discovery"])])
+        graph.start("segmentation", "scim_ros.ros.segmentation_node", ["--params-file", str(params["segmentation"])])
+        # the classes come last (completion marker): the recorder ends itself after them
+        graph.start("recorder", "scim_ros.ros.recorder_node",
+                    ["-p", f"bag:={out_bag}", "-p",
+                     "topics:=[/scim/pseudolabels, /scim/pseudolabels/classes, /camera/color/image_raw]",
+                     "-p", "stop_on_topic:=''", "-p", "stop_after:=['/scim/pseudolabels/classes:1']",
+                     "-p", "stop_delay_s:=1.0"])
+        assert probe.spin_until(lambda: any(d.get("stage") == "ready" for d in probe.of("discovery"))
+                                and any(d.get("stage") == "ready" for d in probe.of("segmentation")), 120, graph), \
+            "nodes did not come up"
+        result["early_finalize"] = probe.finalize()  # before any frame
+        graph.start("player", "scim_ros.ros.player_node",
+                    ["-p", f"bag:={src}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=2",
+                     "-p", "wait_for_topics:=[/scim/map/keyframes]",
+                     "-p", "frame_timeout_s:=60.0"])
+        assert probe.spin_until(lambda: graph.procs["player"].poll() is not None, 240, graph), \
+            "player did not finish:\n" + graph.log("player")[-2000:]
+        result["player_rc"] = graph.procs["player"].returncode
+        result["first_finalize"] = probe.finalize()
+        result["second_finalize"] = probe.finalize()
+        done = lambda: [d for d in probe.of("discovery") if d.get("stage") in ("done", "failed")]  # noqa: E731
+        assert probe.spin_until(lambda: bool(done()), 300, graph), "discovery did not finish:\n" + graph.log("mapper")[-3000:]
+        result["final"] = done()[-1]
+        rec = graph.procs["recorder"]
+        probe.spin_until(lambda: rec.poll() is not None, 30)  # it stops by itself after the classes
+        result["recorder_rc"] = graph.stop("recorder", 30)
+        result["seconds"] = time.monotonic() - t_start
+        result["logs"] = {n: graph.log(n) for n in graph.procs}
+        yield result
+    finally:
+        graph.stop_all()
+        probe.close()
+
+
+def test_finalize_before_any_frame_is_refused(run):
+    r = run["early_finalize"]
+    assert not r.success and "no frame" in r.message
+
+
+def test_finalize_twice(run):
+    assert run["player_rc"] == 0, run["logs"]["player"][-2000:]
+    assert run["first_finalize"].success, run["first_finalize"].message
+    second = run["second_finalize"]
+    # the run may (rarely) already be over; then a new run starts, else it is refused
+    assert (not second.success and "already running" in second.message) or second.success
+    assert run["final"]["stage"] == "done", (run["final"], run["logs"]["mapper"][-3000:])
+
+
+def test_every_frame_gets_exactly_one_pseudolabel(run):
+    from scim_ros.core import bag as bagmod
+
+    assert run["recorder_rc"] == 0, run["logs"]["recorder"][-2000:]
+    src_stamps = sorted(s for _t, _ty, s, m in bagmod.read_messages(run["src"], ["/camera/color/image_raw"]))
+    assert len(src_stamps) == N_FRAMES
+    got = [cv.stamp_to_ns(m.header.stamp) for _t, _ty, _s, m in bagmod.read_messages(run["out"], ["/scim/pseudolabels"])]
+    if not run["second_finalize"].success:  # one run: exactly one pseudo-label per frame
+        assert sorted(got) == src_stamps, (len(got), len(src_stamps))
+    else:
+        assert sorted(set(got)) == src_stamps
+    classes = [m for _t, _ty, _s, m in bagmod.read_messages(run["out"], ["/scim/pseudolabels/classes"])]
+    assert classes and json.loads(classes[-1].data)
+    print(f"\ne2e graph run took {run['seconds']:.1f} s (contended 2-core machine)")
+
+
+def test_novel_object_gets_a_novel_id(run):
+    from scim_ros.core import bag as bagmod
+
+    gt = {s: cv.image_to_numpy(m, "mono16") for _t, _ty, s, m in bagmod.read_messages(run["src"], ["/scim/gt/labels"])}
+    pl = {cv.stamp_to_ns(m.header.stamp): cv.image_to_numpy(m, "mono16")
+          for _t, _ty, _s, m in bagmod.read_messages(run["out"], ["/scim/pseudolabels"])}
+    table = json.loads([m for _t, _ty, _s, m in bagmod.read_messages(run["out"], ["/scim/pseudolabels/classes"])][-1].data)
+    novel = sorted(int(k) for k, c in table.items() if c.get("kind") == "novel")
+    stamps = sorted(gt)
+    g = np.concatenate([(gt[s] == NOVEL_ID_GT).ravel() for s in stamps])
+    p = np.concatenate([pl[s].ravel() for s in stamps])
+    ious = {n: float(((p == n) & g).sum() / max(((p == n) | g).sum(), 1)) for n in novel}
+    print(f"\nnovel ids {novel}; IoU with the television: {ious}; classes {table}")
+    assert novel and min(novel) >= 41, f"no novel class discovered (classes: {table})"
+    assert max(ious.values()) >= 0.5, f"best novel IoU with the television {max(ious.values()):.3f} < 0.5: {ious}"

@@ -1,0 +1,185 @@
+"""Player node, multi-process: lossless pacing by a downstream node, real-time rate, end announcement."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scim_ros.core import bag
+from scim_ros.core.scene import Frame
+
+pytestmark = pytest.mark.ros
+N_FRAMES, H, W = 60, 48, 64
+
+# A fake pipeline node: subscribes to the colour images (history depth given, so a slow node loses
+# frames when fed too fast), optionally sleeps per frame and republishes a mono16 "labels" image with
+# the same header, and logs stamp + content hash of what it received.
+ECHO = textwrap.dedent("""
+    import hashlib, json, os, sys, time
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    out, delay, republish, depth = sys.argv[1], float(sys.argv[2]), sys.argv[3] == "1", int(sys.argv[4])
+    rclpy.init()
+    node = rclpy.create_node("echo")
+    pub = node.create_publisher(Image, "/scim/semantics/labels",
+                                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                                           reliability=ReliabilityPolicy.RELIABLE))
+    log = []
+    def cb(msg):
+        log.append({"stamp": msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, "t": time.monotonic(),
+                    "md5": hashlib.md5(bytes(msg.data)).hexdigest()})
+        if delay:
+            time.sleep(delay)
+        if republish:
+            pub.publish(Image(header=msg.header, height=msg.height, width=msg.width, encoding="mono16",
+                              step=msg.width * 2, data=bytes(msg.width * msg.height * 2)))
+        with open(out + ".tmp", "w") as f:
+            json.dump(log, f)
+        os.replace(out + ".tmp", out)
+    node.create_subscription(Image, "/camera/color/image_raw", cb,
+                             QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                        reliability=ReliabilityPolicy.RELIABLE))
+    print("echo ready", flush=True)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, Exception):
+        pass
+""")
+
+
+class _Scene:
+    name = "player-test"
+    skipped_invalid_pose = 0
+
+    def frames(self):
+        rng = np.random.default_rng(7)
+        for i in range(N_FRAMES):
+            T = np.eye(4)
+            T[0, 3] = 0.01 * i
+            yield Frame(index=i, stamp_ns=1_000_000_000 + i * 33_333_333,
+                        color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+                        depth=rng.uniform(0.5, 3, (H, W)).astype(np.float32), pose=T,
+                        K=np.array([[40.0, 0, 32], [0, 40.0, 24], [0, 0, 1]]))
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("player") / "b60"
+    bag.convert_scene(_Scene(), p)
+    return p
+
+
+def bag_images(path: Path) -> dict[int, str]:
+    out = {}
+    for _t, _y, _s, msg in bag.read_messages(path, ["/camera/color/image_raw"]):
+        out[msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec] = hashlib.md5(bytes(msg.data)).hexdigest()
+    return out
+
+
+def start_echo(tmp: Path, delay: float, republish: bool, depth: int) -> tuple[subprocess.Popen, Path]:
+    script, log = tmp / "echo.py", tmp / "echo.json"
+    script.write_text(ECHO)
+    p = subprocess.Popen([sys.executable, str(script), str(log), str(delay), "1" if republish else "0", str(depth)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+    assert p.stdout.readline().strip() == "echo ready"
+    return p, log
+
+
+def run_player(*params: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    args = [sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args"]
+    for prm in params:
+        args += ["-p", prm]
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=dict(os.environ))
+
+
+def stop(p: subprocess.Popen) -> None:
+    p.send_signal(2)
+    try:
+        p.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+
+
+def test_lossless_feeds_a_slow_node_every_frame(small_bag: Path, tmp_path: Path) -> None:
+    # the node keeps only 1 message of history and needs 40 ms per frame: without pacing it would lose frames
+    echo, log = start_echo(tmp_path, delay=0.04, republish=True, depth=1)
+    try:
+        res = run_player(f"bag:={small_bag}", "mode:=lossless", "wait_for_topics:=['/scim/semantics/labels']",
+                         "max_in_flight:=1", "frame_timeout_s:=10.0", "done_linger_s:=0.2")
+    finally:
+        stop(echo)
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = json.loads(log.read_text())
+    want = bag_images(small_bag)
+    assert [g["stamp"] for g in got] == sorted(want), "every frame, in order, with its stamp"
+    assert all(g["md5"] == want[g["stamp"]] for g in got), "content differs from the bag"
+    assert "timeouts 0" in res.stdout + res.stderr
+
+
+def test_lossless_counts_timeouts_when_nothing_answers(small_bag: Path) -> None:
+    t0 = time.monotonic()
+    res = run_player(f"bag:={small_bag}", "mode:=lossless", "wait_for_topics:=['/nobody:sensor_msgs/msg/Image']",
+                     "max_in_flight:=4", "frame_timeout_s:=0.05", "max_frames:=8", "wait_for_subscribers:=0",
+                     "startup_timeout_s:=0.5", "done_linger_s:=0.1")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "8 frames" in res.stderr + res.stdout and "timeouts 8" in res.stderr + res.stdout
+    assert time.monotonic() - t0 < 30
+
+
+def test_realtime_holds_rate(small_bag: Path, tmp_path: Path) -> None:
+    echo, log = start_echo(tmp_path, delay=0.0, republish=False, depth=100)
+    try:
+        res = run_player(f"bag:={small_bag}", "mode:=realtime", "rate:=1.0", "done_linger_s:=0.2")
+    finally:
+        stop(echo)
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = json.loads(log.read_text())
+    assert len(got) == N_FRAMES
+    rate = (len(got) - 1) / (got[-1]["t"] - got[0]["t"])
+    assert abs(rate - 30.0) / 30.0 < 0.10, f"received at {rate:.2f} Hz, expected 30 Hz +-10%"
+
+
+def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -> None:
+    """A late subscriber still gets the transient-local done flag while the player stays up."""
+    listener = tmp_path / "done.py"
+    listener.write_text(textwrap.dedent("""
+        import json, sys, rclpy
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Bool, String
+        rclpy.init()
+        node = rclpy.create_node("done_listener")
+        q = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        got = {}
+        node.create_subscription(Bool, "/scim/player/done", lambda m: got.__setitem__("done", m.data), q)
+        node.create_subscription(String, "/scim/status", lambda m: got.__setitem__("status", json.loads(m.data)), q)
+        import time
+        t = time.monotonic()
+        while time.monotonic() - t < 20 and not (got.get("done") and got.get("status", {}).get("state") == "done"):
+            rclpy.spin_once(node, timeout_sec=0.1)
+        print(json.dumps(got))
+    """))
+    player = subprocess.Popen([sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args", "-p", f"bag:={small_bag}",
+                               "-p", "mode:=lossless", "-p", "wait_for_subscribers:=0", "-p", "exit_on_done:=false",
+                               "-p", "max_frames:=5"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(3.0)  # the player has finished by now; the listener joins late
+        out = subprocess.run([sys.executable, str(listener)], capture_output=True, text=True, timeout=40)
+        got = json.loads(out.stdout.strip().splitlines()[-1])
+        assert got["done"] is True and got["status"]["state"] == "done" and got["status"]["frames"] == 5
+    finally:
+        stop(player)
+    res = run_player("bag:=/nonexistent/bag")
+    assert res.returncode == 1 and "does not exist" in res.stdout + res.stderr
+    res = run_player(f"bag:={small_bag}", "mode:=fast")
+    assert res.returncode == 1 and "mode" in res.stdout + res.stderr

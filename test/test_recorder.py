@@ -1,0 +1,146 @@
+"""Recorder node, multi-process: records what the player publishes, stops on done / N messages / SIGINT,
+and a SIGKILL mid-recording leaves a recording that is clearly incomplete and recoverable."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scim_ros import conversions as cv
+from scim_ros.core import bag
+from scim_ros.core.scene import Frame
+
+pytestmark = pytest.mark.ros
+N, H, W = 60, 48, 64
+IMG = "/camera/color/image_raw:sensor_msgs/msg/Image"
+
+
+class _Scene:
+    name = "recorder-test"
+    skipped_invalid_pose = 0
+
+    def frames(self):
+        rng = np.random.default_rng(3)
+        for i in range(N):
+            yield Frame(index=i, stamp_ns=2_000_000_000 + i * 33_333_333,
+                        color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+                        depth=rng.uniform(0.5, 3, (H, W)).astype(np.float32), pose=np.eye(4),
+                        K=np.array([[40.0, 0, 32], [0, 40.0, 24], [0, 0, 1]]))
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("rec") / "b60"
+    bag.convert_scene(_Scene(), p)
+    return p
+
+
+def recorder(out: Path, *params: str) -> subprocess.Popen:
+    args = [sys.executable, "-m", "scim_ros.ros.recorder_node", "--ros-args", "-p", f"bag:={out}"]
+    for prm in params:
+        args += ["-p", prm]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+
+
+def wait_line(p: subprocess.Popen, text: str, timeout: float = 30.0) -> list[str]:
+    lines, t = [], time.monotonic()
+    while time.monotonic() - t < timeout:
+        line = p.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if text in line:
+            return lines
+    raise AssertionError(f"{text!r} not seen in:\n{''.join(lines)}")
+
+
+def player(bag_path: Path, *params: str) -> subprocess.Popen:
+    args = [sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args", "-p", f"bag:={bag_path}",
+            "-p", "done_linger_s:=0.5"]
+    for prm in params:
+        args += ["-p", prm]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+
+
+def images(path: Path, allow_incomplete: bool = False) -> list[tuple[int, np.ndarray]]:
+    return [(s, cv.image_to_numpy(m)) for _t, _y, s, m in
+            bag.read_messages(path, ["/camera/color/image_raw"] if not allow_incomplete else None, allow_incomplete)]
+
+
+def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    rec = recorder(out, f"topics:=['{IMG}', '/camera/pose:geometry_msgs/msg/PoseStamped', '/scim/status']",
+                   "stop_delay_s:=0.5")
+    wait_line(rec, "recording /camera/color/image_raw")
+    pl = player(small_bag, "mode:=lossless", "wait_for_subscribers:=1")
+    assert pl.wait(timeout=60) == 0, pl.stdout.read()
+    assert rec.wait(timeout=30) == 0, rec.stdout.read()
+    want = images(small_bag)
+    got = images(out)
+    assert [s for s, _ in got] == [s for s, _ in want], "header stamps are the bag timestamps"
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, want))
+    info = bag.bag_info(out)
+    assert info.topics["/camera/pose"][1] == N and info.topics["/scim/status"][1] >= 1
+    assert not bag.partial_path(out).exists()
+
+
+def test_stop_after_n_messages_and_sigint(small_bag: Path, tmp_path: Path) -> None:
+    rec = recorder(tmp_path / "n", f"topics:=['{IMG}']", "stop_after:=['/camera/color/image_raw:10']",
+                   "stop_delay_s:=0.0", "stop_on_topic:=''", "storage:=sqlite3")
+    wait_line(rec, "recording")
+    pl = player(small_bag, "mode:=realtime", "rate:=2.0")
+    assert rec.wait(timeout=60) == 0
+    pl.wait(timeout=60)
+    n = len(images(tmp_path / "n"))
+    assert 10 <= n < N
+    # SIGINT ends the recording cleanly: complete bag, exit 0
+    rec = recorder(tmp_path / "i", f"topics:=['{IMG}']", "stop_on_topic:=''")
+    wait_line(rec, "recording")
+    pl = player(small_bag, "mode:=realtime", "rate:=1.0")
+    time.sleep(4.0)
+    rec.send_signal(signal.SIGINT)
+    assert rec.wait(timeout=30) == 0
+    pl.wait(timeout=60)
+    got = images(tmp_path / "i")
+    assert len(got) > 0 and [s for s, _ in got] == sorted(s for s, _ in got)
+
+
+def test_sigkill_mid_recording_is_marked_incomplete_and_recoverable(small_bag: Path, tmp_path: Path) -> None:
+    out = tmp_path / "k"
+    rec = recorder(out, f"topics:=['{IMG}']", "flush_period_s:=0.2", "stop_on_topic:=''")
+    wait_line(rec, "recording")
+    pl = player(small_bag, "mode:=realtime", "rate:=1.0")
+    # kill once a good part of the bag was played and flushed
+    part = bag.partial_path(out)
+    t = time.monotonic()
+    while time.monotonic() - t < 30:
+        marker = part / bag.INCOMPLETE
+        if marker.exists():
+            import json
+
+            try:
+                if json.loads(marker.read_text())["flushed_messages"] >= 20:
+                    break
+            except (ValueError, KeyError):
+                pass
+        time.sleep(0.05)
+    os.kill(rec.pid, signal.SIGKILL)
+    rec.wait()
+    pl.wait(timeout=60)
+    assert not out.exists(), "a killed recording must not look like a bag"
+    assert (part / bag.INCOMPLETE).exists()
+    with pytest.raises(bag.IncompleteBagError):
+        bag.bag_info(out)
+    partial = images(out, allow_incomplete=True)
+    assert len(partial) >= 20
+    want = dict(images(small_bag))
+    assert all(np.array_equal(a, want[s]) for s, a in partial)
+    rep = bag.recover(out)
+    assert rep.messages == len(partial) and bag.bag_info(out).message_count == len(partial)
