@@ -19,14 +19,16 @@ nodes:
         call_finalize: true
 
   # ------------------------------------------------------------------------------------------
-  # PIPELINE NODES: placeholders. Module names follow setup.py (scim_ros.ros.<name>_node); their
-  # parameter files and any extra parameters come from the pipeline engineer. Set enabled: true
-  # (and the parameter files) once each node exists.
+  # PIPELINE NODES -- placeholders, disabled: their names, modules and parameters are owned by the
+  # pipeline engineer. The modules exist (scim_ros/ros/<name>_node.py, config/<name>.yaml); check
+  # which nodes run in-process together (test/test_graph_e2e.py starts discovery_node with the
+  # mapping + rendering + discovery files) and which output the player should wait for, then set
+  # enabled: true. Until then this graph is player + recorder only.
   # ------------------------------------------------------------------------------------------
   - name: segmentation
     module: scim_ros.ros.segmentation_node
     parameters: [segmentation.yaml]
-    enabled: false         # TODO(pipeline): enable when scim_ros/ros/segmentation_node.py lands
+    enabled: false         # TODO(pipeline)
   - name: mapping
     module: scim_ros.ros.mapping_node
     parameters: [mapping.yaml]
@@ -38,7 +40,7 @@ nodes:
   - name: discovery
     module: scim_ros.ros.discovery_node
     parameters: [discovery.yaml]
-    enabled: false         # TODO(pipeline): serves /scim/finalize
+    enabled: false         # TODO(pipeline): serves /scim/finalize, publishes /scim/pseudolabels(/classes)
   # ------------------------------------------------------------------------------------------
 
   - name: recorder
@@ -52,6 +54,9 @@ nodes:
           - /scim/pseudolabels:sensor_msgs/msg/Image
           - /scim/pseudolabels/classes:std_msgs/msg/String
           - /scim/status:std_msgs/msg/String
-        stop_on_topic: /scim/player/done
+        # /scim/finalize answers at once and discovery runs after it: the classes table is the last
+        # output, so stop after it rather than on the player's done flag
+        stop_on_topic: ""
+        stop_after: ["/scim/pseudolabels/classes:1"]
         stop_delay_s: 2.0
-    end: true              # the recorder finishing (after the player's done) ends the launch
+    end: true              # the recorder finishing ends the launch

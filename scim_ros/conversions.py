@@ -89,8 +89,16 @@ def _rosbags_types() -> types.SimpleNamespace:
 @functools.lru_cache(maxsize=2)
 def _rclpy_types() -> types.SimpleNamespace:
     from builtin_interfaces.msg import Time
-    from geometry_msgs.msg import (Point, Pose, PoseStamped, PoseWithCovariance, Quaternion, Twist,
-                                   TwistWithCovariance, Vector3)
+    from geometry_msgs.msg import (
+        Point,
+        Pose,
+        PoseStamped,
+        PoseWithCovariance,
+        Quaternion,
+        Twist,
+        TwistWithCovariance,
+        Vector3,
+    )
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField, RegionOfInterest
     from std_msgs.msg import Header, String

@@ -161,17 +161,19 @@ def run(tmp_path_factory):
                      "--params-file", str(params["discovery"])])
         graph.start("segmentation", "scim_ros.ros.segmentation_node", ["--params-file", str(params["segmentation"])])
         # the classes come last (completion marker): the recorder ends itself after them
-        graph.start("recorder", "scim_ros.ros.recorder_node",
-                    ["-p", f"bag:={out_bag}", "-p",
-                     "topics:=[/scim/pseudolabels, /scim/pseudolabels/classes, /camera/color/image_raw]",
-                     "-p", "stop_on_topic:=''", "-p", "stop_after:=['/scim/pseudolabels/classes:1']",
-                     "-p", "stop_delay_s:=1.0"])
+        rec_params = tmp / "recorder.yaml"
+        rec_params.write_text(yaml.safe_dump({"recorder": {"ros__parameters": {
+            "bag": str(out_bag), "stop_on_topic": "", "stop_after": ["/scim/pseudolabels/classes:1"],
+            "stop_delay_s": 1.0, "topics": ["/scim/pseudolabels:sensor_msgs/msg/Image",
+                                            "/scim/pseudolabels/classes:std_msgs/msg/String",
+                                            "/camera/color/image_raw:sensor_msgs/msg/Image"]}}}))
+        graph.start("recorder", "scim_ros.ros.recorder_node", ["--params-file", str(rec_params)])
         assert probe.spin_until(lambda: any(d.get("stage") == "ready" for d in probe.of("discovery"))
                                 and any(d.get("stage") == "ready" for d in probe.of("segmentation")), 120, graph), \
             "nodes did not come up"
         result["early_finalize"] = probe.finalize()  # before any frame
         graph.start("player", "scim_ros.ros.player_node",
-                    ["-p", f"bag:={src}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=2",
+                    ["-p", f"bag:={src}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=3",
                      "-p", "wait_for_topics:=[/scim/map/keyframes]",
                      "-p", "frame_timeout_s:=60.0"])
         assert probe.spin_until(lambda: graph.procs["player"].poll() is not None, 240, graph), \
@@ -218,6 +220,8 @@ def test_every_frame_gets_exactly_one_pseudolabel(run):
         assert sorted(got) == src_stamps, (len(got), len(src_stamps))
     else:
         assert sorted(set(got)) == src_stamps
+    colour = [s for _t, _ty, s, _m in bagmod.read_messages(run["out"], ["/camera/color/image_raw"])]
+    assert sorted(colour) == src_stamps  # the recording has what the trainer needs: colour + pseudo-labels
     classes = [m for _t, _ty, _s, m in bagmod.read_messages(run["out"], ["/scim/pseudolabels/classes"])]
     assert classes and json.loads(classes[-1].data)
     print(f"\ne2e graph run took {run['seconds']:.1f} s (contended 2-core machine)")

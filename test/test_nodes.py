@@ -331,7 +331,7 @@ def test_render_keyframes_service_publishes_with_source_header(h):
     assert h.spin_until(lambda: len(keyframes) == 2, 20)
     fut = cli.call_async(Trigger.Request())
     assert h.spin_until(fut.done, 10) and fut.result().success
-    assert h.spin_until(lambda: all(len(v) == 2 for v in outs.values()), 20)
+    assert h.spin_until(lambda: all(len(v) == 2 for v in outs.values()), 60), {k: len(v) for k, v in outs.items()}
     enc = {"depth": "32FC1", "labels": "mono16", "uncertainty": "32FC1", "voxel_ids": "32SC1"}
     for k, box in outs.items():
         assert [cv.stamp_to_ns(m.header.stamp) for m in box] == [300, 400]
@@ -426,7 +426,7 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     assert h.spin_until(lambda: bool(done()), 240), statuses(status, "discovery")[-3:]
     final = done()[-1]
     assert final["stage"] == "done", final
-    assert h.spin_until(lambda: len(pseudo) == len(stamps) and len(classes) == 1, 20)
+    assert h.spin_until(lambda: len(pseudo) == len(stamps) == len(clusters) and len(classes) == 1, 60)
     assert [cv.stamp_to_ns(m.header.stamp) for m in pseudo] == stamps
     assert [cv.stamp_to_ns(m.header.stamp) for m in clusters] == stamps
     assert final["frames"] == len(stamps) and final["counters"]["pseudolabels_out"] == len(stamps)

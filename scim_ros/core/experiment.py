@@ -132,7 +132,7 @@ def comparison_picture(path: str | os.PathLike, scene: str | os.PathLike,
             continue
         row = [fr.color, colorize(fr.labels if fr.labels is not None else np.zeros(fr.depth.shape, np.uint16))]
         unc_img = None
-        for name, seg in models.items():
+        for seg in models.values():
             res = seg.predict(fr.color[None], return_logits=False)
             row.append(colorize(res.labels[0]))
             if unc_img is None:

@@ -345,6 +345,7 @@ class _ExportScene(Scene):
         self._labels_dir = path / "label-filt" if (path / "label-filt").is_dir() else None
         self._inst_dir = path / "instance-filt" if (path / "instance-filt").is_dir() else None
         self._lut: np.ndarray | None = None
+        self.label_map_path: Path | None = None
         if self._labels_dir is not None:
             tsv = self._find_label_map(label_map)
             self._lut = read_label_map(tsv)

@@ -39,7 +39,7 @@ from scim_ros.core.scene import Frame, begin_export, finish_export, write_frame_
 __all__ = ["GENERATOR_VERSION", "generate_scene", "cached_scene", "cache_root", "intrinsics", "parse_novel",
            "build_room", "Room", "Renderer"]
 
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 MAX_RANGE_M = 5.0
 MIN_RANGE_M = 0.35
 
@@ -326,7 +326,8 @@ def _wall_item(lay: _Layout, cls: int) -> None:
               _hsv(0, 0, rng.uniform(0.9, 0.98)), np.array([0.62, 0.64, 0.66]), prm=(rng.integers(0, 5), 0, 0, 0))
         b.box(cls, inst, M_METAL, pose, (0, 0.06, z0 + 0.02), (wdt * 0.6, 0.08, 0.03), np.array([0.6, 0.6, 0.62]))
     else:
-        frame = [_wood(rng)[1], _hsv(0.12, 0.6, 0.75), _hsv(0, 0, 0.95), _hsv(0, 0, 0.25)][rng.integers(4)]
+        # light frames only: a dark frame around a colourful image would look like a television
+        frame = [_wood(rng)[0], _hsv(0.12, 0.6, 0.75), _hsv(0, 0, 0.95), _hsv(0, 0, 0.7)][rng.integers(4)]
         b.box(cls, inst, M_PICTURE, pose, (0, 0.015, z0 + hgt / 2), (wdt, 0.03, hgt), frame,
               _hsv(rng.uniform(0, 1), rng.uniform(0.2, 0.6), rng.uniform(0.4, 0.9)),
               prm=(rng.uniform(0.04, 0.08), rng.uniform(0, 1), rng.uniform(0, 1), rng.integers(0, 3)))

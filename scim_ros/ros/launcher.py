@@ -60,6 +60,10 @@ class NodeSpec:
     end: bool = False
     enabled: bool = True
     args: list[str] = field(default_factory=list)
+    # rclpy nodes inside this process when it runs several (e.g. the mapper process: mapping, rendering,
+    # discovery). Such a process is not renamed (a global __node remap would rename all of them) and its
+    # dict parameters are keyed by these node names.
+    ros_nodes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -139,9 +143,13 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
                 prefix = [found]
         else:
             raise LaunchError(f"{where}: needs 'module' or 'executable'")
+        ros_nodes = [str(r) for r in n.get("ros_nodes") or []]
         params: list[Path | dict] = []
         for p in n.get("parameters") or []:
             if isinstance(p, dict):
+                if ros_nodes and not set(p) <= set(ros_nodes):
+                    raise LaunchError(f"{where}: a parameters dict of a multi-node process must be keyed by its "
+                                      f"ros_nodes {ros_nodes}, got keys {sorted(p)}")
                 params.append(dict(p))
             elif isinstance(p, str):
                 f = _find_file(p, base)
@@ -151,11 +159,15 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
             else:
                 raise LaunchError(f"{where}: parameters entry {p!r} is neither a file nor a dict")
         if name in extra:
-            params.append(extra.pop(name))
+            params.append(extra.pop(name) if not ros_nodes else {name: extra.pop(name)})
+        for r in ros_nodes:
+            if r in extra and r != name:
+                params.append({r: extra.pop(r)})
         env = {str(k): str(v) for k, v in (n.get("env") or {}).items()}
         nodes.append(NodeSpec(name=name, cmd_prefix=prefix, params=params, remappings=_remaps(n.get("remappings"),
                               where), env=env, required=bool(n.get("required", True)), end=bool(n.get("end", False)),
-                              enabled=bool(n.get("enabled", True)), args=[str(a) for a in n.get("arguments") or []]))
+                              enabled=bool(n.get("enabled", True)), args=[str(a) for a in n.get("arguments") or []],
+                              ros_nodes=ros_nodes))
     names = [n.name for n in nodes]
     dup = {x for x in names if names.count(x) > 1}
     if dup:
@@ -194,11 +206,15 @@ def graph_env(cfg: LaunchConfig, base: dict[str, str] | None = None) -> dict[str
 
 
 def node_command(spec: NodeSpec, tmpdir: Path) -> list[str]:
-    cmd = [*spec.cmd_prefix, *spec.args, "--ros-args", "-r", f"__node:={spec.name}"]
+    cmd = [*spec.cmd_prefix, *spec.args, "--ros-args"]
+    if not spec.ros_nodes:
+        cmd += ["-r", f"__node:={spec.name}"]
     for i, p in enumerate(spec.params):
         if isinstance(p, dict):
             f = tmpdir / f"{spec.name}_{i}.yaml"
-            f.write_text(yaml.safe_dump({spec.name: {"ros__parameters": p}}))
+            doc = ({k: {"ros__parameters": v} for k, v in p.items()} if spec.ros_nodes
+                   else {spec.name: {"ros__parameters": p}})
+            f.write_text(yaml.safe_dump(doc))
             p = f
         cmd += ["--params-file", str(p)]
     for a, b in spec.remappings:

@@ -1,0 +1,45 @@
+# The demo graph (scim demo): lossless player -> segmentation -> mapper process (mapping, rendering,
+# discovery around one map) -> recorder of the pseudo-labels and colour frames for the trainer.
+#   scim launch config/graph_demo.yaml -p player.bag=BAG -p recorder.bag=OUT \
+#       -p segmentation.model_path=CKPT -p discovery.model_path=CKPT
+launch:
+  transport: shm
+  domain_id: null
+  discovery_range: LOCALHOST
+  grace_period_s: 5.0
+
+nodes:
+  - name: player
+    module: scim_ros.ros.player_node
+    parameters:
+      - player.yaml
+      - mode: lossless
+        # a frame is done when the mapper has integrated it (paces by the slowest stage)
+        wait_for_topics: ["/scim/map/keyframes"]
+        max_in_flight: 2
+        call_finalize: true
+
+  - name: segmentation
+    module: scim_ros.ros.segmentation_node
+    parameters: [segmentation.yaml]
+
+  # one process, three rclpy nodes sharing one map (see docs/architecture.md)
+  - name: mapper
+    module: scim_ros.ros.discovery_node
+    ros_nodes: [mapping, rendering, discovery]
+    parameters: [mapping.yaml, rendering.yaml, discovery.yaml]
+
+  - name: recorder
+    module: scim_ros.ros.recorder_node
+    parameters:
+      - recorder.yaml
+      - bag: runs/demo/pseudolabels_bag
+        topics:
+          - /camera/color/image_raw:sensor_msgs/msg/Image
+          - /scim/pseudolabels:sensor_msgs/msg/Image
+          - /scim/pseudolabels/classes:std_msgs/msg/String
+          - /scim/status:std_msgs/msg/String
+        stop_on_topic: ""
+        stop_after: ["/scim/pseudolabels/classes:1"]
+        stop_delay_s: 2.0
+    end: true
