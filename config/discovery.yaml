@@ -10,8 +10,8 @@ discovery:
     device: "cpu"
     # torch threads (0 = torch's default)
     threads: 2
-    # confidence threshold on the rendered uncertainty; 0 = the checkpoint's calibrated meta['uncertainty']['delta']
-    delta: 0.0
+    # confidence threshold on the rendered uncertainty: 'checkpoint' (the checkpoint's calibrated meta['uncertainty']['delta']), 'percentile' (its meta['uncertainty']['percentile_delta']) or a number, e.g. '-5.5'
+    delta: "checkpoint"
     # sample every k-th frame (paper: 5)
     frame_step: 5
     # random feature cells per sampled frame (paper: 100)

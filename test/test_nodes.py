@@ -350,7 +350,7 @@ def tiny_scene():
     return list(Scene.open(path).frames())[:12]
 
 
-DISCOVERY_OVERRIDES = dict(delta=1.0, frame_step=2, samples_per_frame=40, n_calls=6, descriptors=["segmentation", "visual"],
+DISCOVERY_OVERRIDES = dict(delta="1.0", frame_step=2, samples_per_frame=40, n_calls=6, descriptors=["segmentation", "visual"],
                            min_novel_pixels=200, threads=1, ack_timeout_s=1.0)
 
 

@@ -28,7 +28,7 @@ from scim_ros.core.training import (
 )
 
 TINY = dict(arch="deeplabv3plus", backbone="resnet18", num_classes=40, output_stride=16, aspp_channels=16,
-            decoder_channels=16)
+            decoder_channels=16, base_width=8)
 
 
 def _tiny_base(aux: bool = False, seed: int = 0) -> tuple[seg.SegmentationModel, dict]:

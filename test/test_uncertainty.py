@@ -130,3 +130,34 @@ def test_calibrate_delta_separates() -> None:
     assert -5.0 < info["delta"] < -3.0 and info["auroc"] > 0.95
     only = unc.calibrate_delta(rng.normal(-6, 1, 5000), percentile=90)
     assert only["delta"] == pytest.approx(only["percentile_delta"])
+
+
+# minimum AUROC (novel vs known pixels, held-out evaluation scenes) per base-model config
+MIN_AUROC = {"default": 0.8, "test": 0.8}
+
+
+def test_uncertainty_separates_novel_objects_with_base_model() -> None:
+    """SML uncertainty of the pretrained base model flags novel objects (TV, books, towel).
+
+    Uses the full default model when it is cached, else the fast "test" model (trained once into
+    the cache if absent). Scenes are evaluation seeds (never seen in training), all 3 novel classes.
+    """
+    from scim_ros.core import classes, pretrain
+    from scim_ros.core import segmentation as seg
+
+    default = pretrain.MODEL_DIR / pretrain.CONFIGS["default"].file_name
+    name = "default" if default.is_file() else "test"
+    s = seg.load_checkpoint(pretrain.cached_base_model(name))
+    cfg = s.meta["train"]["config"]
+    torch.set_num_threads(1)
+    frames = pretrain.load_frames([0, 1, 2], 8, cfg["width"], cfg["height"], novel=lambda _: classes.NOVEL_CLASS_IDS)
+    r = s.predict(frames.rgb, batch_size=8, return_logits=False)
+    novel = np.isin(frames.labels, classes.NOVEL_CLASS_IDS)
+    known = pretrain.labels_to_targets(frames.labels) != pretrain.IGNORE_INDEX
+    assert novel.sum() > 1000 and known.sum() > 10000
+    a = unc.auroc(r.uncertainty[novel], r.uncertainty[known])
+    print(f"AUROC novel vs known ({name} model, SML): {a:.3f}")
+    assert a >= MIN_AUROC[name], f"AUROC {a:.3f} of the {name} model below {MIN_AUROC[name]}"
+    # and the calibrated delta splits them better than chance
+    conf = r.uncertainty < s.delta
+    assert conf[known].mean() > conf[novel].mean()

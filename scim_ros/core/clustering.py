@@ -422,6 +422,31 @@ def _single_linkage_from_mst(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.
     return np.stack([ra.astype(np.float64), rb.astype(np.float64), w, rs.astype(np.float64)], 1)
 
 
+def _prim_mst(mr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Prim's MST on a dense matrix with hdbscan's ``mst_linkage_core`` tie-breaking (strict updates,
+    first minimum), vectorised per step. MST ties are a genuine ambiguity of HDBSCAN; matching its order
+    makes the complete fast path reproduce hdbscan's labels exactly, ties included."""
+    n = mr.shape[0]
+    in_tree = np.zeros(n, dtype=bool)
+    cur_d = np.full(n, np.finfo(np.float64).max)
+    cur_s = np.zeros(n, dtype=np.int64)
+    a = np.empty(n - 1, dtype=np.int64)
+    b = np.empty(n - 1, dtype=np.int64)
+    w = np.empty(n - 1, dtype=np.float64)
+    current = 0
+    for i in range(n - 1):
+        in_tree[current] = True
+        row = mr[current]
+        upd = (row < cur_d) & ~in_tree
+        cur_d[upd] = row[upd]
+        cur_s[upd] = current
+        masked = np.where(in_tree, np.inf, cur_d)
+        new = int(np.argmin(masked))
+        a[i], b[i], w[i] = cur_s[new], new, cur_d[new]
+        current = new
+    return a, b, w
+
+
 def _pointer_jump(nxt: np.ndarray) -> np.ndarray:
     """Follow ``nxt`` to its fixed points (log-depth doubling)."""
     while True:
@@ -558,7 +583,8 @@ class FusedGraph:
 
     def __init__(self, descs: Mapping[str, np.ndarray], alphas: Mapping[str, float],
                  n_neighbors: int | None = 16, link_points: int = 256, seed: int = 0,
-                 candidate_dims: int | None = None, progress: Callable[[str], None] | None = None) -> None:
+                 candidate_dims: int | None = None, exact_ties: bool = True,
+                 progress: Callable[[str], None] | None = None) -> None:
         self.descs = _check_descs(descs)
         self.names = list(self.descs)
         if set(alphas) != set(self.names):
@@ -573,6 +599,7 @@ class FusedGraph:
         self.n_neighbors = self.n - 1 if self.complete else int(n_neighbors)
         self._log = progress or (lambda s: None)
         self.candidate_dims = candidate_dims
+        self.exact_ties = exact_ties
         t0 = time.perf_counter()
         if self.complete:
             self._build_complete()
@@ -754,6 +781,10 @@ class FusedGraph:
         rows = self._row_fused(coef)
         core = self.core_distances(coef, min_samples, rows=rows)
         tiny = np.nextafter(0.0, 1.0)  # scipy drops zero-weight edges; 0 -> tiny keeps them (and is undone)
+        if self.complete and self.exact_ties:
+            a, b, w = _prim_mst(self._dense_mr(rows, core))
+            order = np.argsort(w)  # hdbscan's (default-kind) sort of its Prim edges; ties keep that order
+            return _single_linkage_from_mst(a[order], b[order], w[order])
         if mst_neighbors is None or self.complete or mst_neighbors >= rows.shape[1]:
             f = coef[0] * self.edge_d[0]
             for d in range(1, coef.size):
@@ -796,6 +827,17 @@ class FusedGraph:
             raise RuntimeError(f"mutual-reachability graph is not connected ({mst.row.size} MST edges for {n})")
         w = np.where(mst.data == tiny, 0.0, mst.data)
         return _single_linkage_from_mst(mst.row.astype(np.int64), mst.col.astype(np.int64), w)
+
+    def _dense_mr(self, rows: np.ndarray, core: np.ndarray) -> np.ndarray:
+        """Dense mutual-reachability matrix of the complete graph (diagonal: the core distance)."""
+        n = self.n
+        full = np.empty((n, n), dtype=np.float64)
+        off = ~np.eye(n, dtype=bool)
+        full[off] = rows.ravel()
+        full[np.arange(n), np.arange(n)] = 0.0
+        np.maximum(full, core[None, :], out=full)
+        np.maximum(full, core[:, None], out=full)
+        return full
 
     def _mst_coo(self, ri: np.ndarray, ci: np.ndarray, w: np.ndarray, tiny: float):
         """MST of an edge list (duplicates of an undirected edge carry equal weights; keep one)."""
@@ -870,9 +912,12 @@ class ClusterSearch:
 
     Speed (``fast=True``): one :class:`FusedGraph` per scene, single-linkage trees cached per
     (weights quantised to ``weight_step``, min_samples), labels per min_cluster_size from the cached
-    tree. Optimiser: ``skopt.Optimizer`` ask/tell (what ``gp_minimize`` runs inside) with the GP
-    hyper-parameters re-optimised every ``gp_refit_every`` calls (frozen in between),
-    ``acq_func``/``acq_optimizer``/``n_points``/``gp_restarts`` as given.
+    tree. Optimiser: ``skopt.Optimizer`` ask/tell (what ``gp_minimize`` runs inside, same GP
+    ``cook_estimator("GP")``) with the GP hyper-parameters re-optimised every ``gp_refit_every`` calls
+    (frozen in between: a refit is then one Cholesky), EI maximised over ``n_points`` random samples,
+    single-threaded BLAS for the tiny GP matrices (threaded BLAS under contention was 4x slower).
+    ``Optimizer.ask(n_points=k)`` batches were not used: skopt's constant liar refits the GP once per
+    lie, so a batch costs as many fits as sequential asks.
     """
 
     n_calls: int = 200
@@ -891,9 +936,9 @@ class ClusterSearch:
     n_initial_points: int = 10
     acq_func: str = "EI"
     acq_optimizer: str = "sampling"
-    n_points: int = 2000
+    n_points: int = 1000
     gp_restarts: int = 0
-    gp_refit_every: int = 5
+    gp_refit_every: int = 10
     cache_size: int = 48
     fixed_weights: dict[str, float] | None = None
     trace_: list[dict] = field(default_factory=list, init=False, repr=False)
@@ -904,6 +949,7 @@ class ClusterSearch:
         ``best_objective_``, ``timing_`` (seconds: scales, graph, evaluations, optimiser)."""
         from skopt import Optimizer
         from skopt.space import Integer, Real
+        from threadpoolctl import threadpool_limits
 
         t_start = time.perf_counter()
         descs = _check_descs(descs)
@@ -939,6 +985,8 @@ class ClusterSearch:
         self._objectives: dict = {}
 
         nd = len(self.names_)
+        if self.fixed_weights is not None:
+            FusedDistance(self.alphas_, dict(self.fixed_weights))  # validates names, >= 0, sum 1
         free_w = self.fixed_weights is None and nd > 1
         dims = [Integer(lo_c, hi_c, name="min_cluster_size"), Integer(lo_s, hi_s, name="min_samples")]
         if free_w:
@@ -952,7 +1000,8 @@ class ClusterSearch:
         t_eval = t_opt = 0.0
         for call in range(self.n_calls):
             t0 = time.perf_counter()
-            x = opt.ask()
+            with threadpool_limits(limits=1):  # tiny GP matrices: threaded BLAS only adds contention
+                x = opt.ask()
             t_ask = time.perf_counter() - t0
             mcs, ms = int(x[0]), int(x[1])
             if free_w:
@@ -970,7 +1019,8 @@ class ClusterSearch:
             if told >= self.n_initial_points and self.gp_refit_every > 1:
                 full = (told - self.n_initial_points) % self.gp_refit_every == 0
                 opt.base_estimator_ = est if full or not opt.models else _frozen_gp(opt.models[-1])
-            opt.tell(list(x), -obj)
+            with threadpool_limits(limits=1):
+                opt.tell(list(x), -obj)
             t_tell = time.perf_counter() - t0
             t_opt += t_ask + t_tell
             best = max(best, obj)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,14 +57,69 @@ def predict_scene(segmenter: Any, scene: str | os.PathLike, every: int = 1, batc
         yield from flush()
 
 
-def evaluate_model(segmenter: Any, scene: str | os.PathLike, every: int = 1,
+def predict_labels(segmenter: Any, rgb: np.ndarray, batch_size: int = 4) -> np.ndarray:
+    """Label ids ``N x H x W`` (uint16) of a ``core.segmentation.Segmenter`` on uint8 RGB ``N x H x W x 3``.
+
+    Why not ``Segmenter.predict``: evaluation needs the argmax only; the uncertainty (SML boundary
+    suppression) costs more than the network itself on a CPU. Objects without ``.model``/``.meta``
+    (duck-typed segmenters) fall back to ``predict``.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.ndim == 3:
+        rgb = rgb[None]
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be uint8 N x H x W x 3, got {rgb.dtype} {rgb.shape}")
+    model, meta = getattr(segmenter, "model", None), getattr(segmenter, "meta", None)
+    if model is None or meta is None:
+        return np.asarray(segmenter.predict(rgb, batch_size=batch_size, return_logits=False).labels, np.uint16)
+    import torch
+
+    from scim_ros.core.segmentation import preprocess
+
+    device = getattr(segmenter, "device", torch.device("cpu"))
+    ids = torch.tensor([int(i) for i in meta["class_ids"]], dtype=torch.int32, device=device)
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(rgb), batch_size):
+            x = preprocess(rgb[s:s + batch_size], meta, device, getattr(segmenter, "channels_last", False))
+            out.append(ids[model(x)["out"].argmax(1)].cpu().numpy().astype(np.uint16))
+    return np.concatenate(out) if out else np.zeros((0,) + rgb.shape[1:3], np.uint16)
+
+
+def evaluate_arrays(segmenter: Any, colors: Sequence[np.ndarray], gts: Sequence[np.ndarray],
+                    novel_ids: Sequence[int] = classes.NOVEL_CLASS_IDS, batch_size: int = 4) -> dict[str, Any]:
+    """mIoU / out IoU / V-measure of a segmentation model on frames already in memory."""
+    if len(colors) != len(gts):
+        raise ValueError(f"evaluate_arrays: {len(colors)} colour frames but {len(gts)} ground-truth frames")
+
+    def pairs() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for s in range(0, len(colors), batch_size):
+            lab = predict_labels(segmenter, np.stack(colors[s:s + batch_size]), batch_size)
+            for k in range(len(lab)):
+                yield gts[s + k], lab[k]
+    return evaluate_predictions(pairs(), supervised=True, novel_ids=novel_ids)
+
+
+def evaluate_model(segmenter: Any, scene: str | os.PathLike | Scene, every: int = 1,
                    novel_ids: Sequence[int] = classes.NOVEL_CLASS_IDS) -> dict[str, Any]:
     """mIoU / out IoU / V-measure of a segmentation model on a labelled scene."""
     def pairs() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        for fr, lab, _ in predict_scene(segmenter, scene, every):
+        batch: list[Frame] = []
+
+        def flush() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            lab = predict_labels(segmenter, np.stack([f.color for f in batch]))
+            for f, p in zip(batch, lab):
+                yield f.labels, p
+
+        for fr in scene_frames(scene, every):
             if fr.labels is None:
                 raise ValueError(f"scene {scene} has no ground-truth labels to evaluate against")
-            yield fr.labels, lab
+            batch.append(fr)
+            if len(batch) == 4:
+                yield from flush()
+                batch = []
+        if batch:
+            yield from flush()
     return evaluate_predictions(pairs(), supervised=True, novel_ids=novel_ids)
 
 
@@ -146,3 +201,187 @@ def comparison_picture(path: str | os.PathLike, scene: str | os.PathLike,
 def pct(v: float | None) -> str:
     """A fraction as a percentage for tables ('-' for missing)."""
     return "-" if v is None or v != v else f"{100 * v:.0f}"
+
+
+# ------------------------------------------------------------------------------------------------
+# shared by demo and benchmark: evaluation of in-memory records, tables, plots
+# ------------------------------------------------------------------------------------------------
+
+
+def cluster_ids(clusters: np.ndarray, max_id: int = 199) -> np.ndarray:
+    """Cluster ids (-1 noise, 0..K-1) as prediction ids for the unsupervised evaluation: c -> c + 1, noise 0.
+
+    Clusters beyond ``max_id - 1`` are folded into ``max_id`` (the evaluator has 200 prediction ids).
+    """
+    c = np.asarray(clusters).astype(np.int64)
+    return np.clip(c + 1, 0, max_id).astype(np.uint16)
+
+
+def records_to_eval_pairs(records: Sequence[Any], gts: Sequence[np.ndarray],
+                          source: str | Sequence[np.ndarray] = "pred") -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """``(ground truth, prediction)`` per frame of ``core.samples.FrameRecord`` s.
+
+    ``source``: ``"pred"`` (the single-frame network prediction), ``"render"`` (the map rendered into the
+    pose), or one array per record (pseudo-labels; cluster images must go through :func:`cluster_ids`).
+    Why: the benchmark builds the map once per scene and evaluates every stage on the same frames.
+    """
+    if len(records) != len(gts):
+        raise ValueError(f"records_to_eval_pairs: {len(records)} records but {len(gts)} ground-truth frames")
+    if isinstance(source, str):
+        if source not in ("pred", "render"):
+            raise ValueError(f"records_to_eval_pairs: source must be 'pred', 'render' or arrays, got {source!r}")
+        arrays = None
+    else:
+        arrays = list(source)
+        if len(arrays) != len(records):
+            raise ValueError(f"records_to_eval_pairs: {len(records)} records but {len(arrays)} prediction frames")
+    for k, (rec, gt) in enumerate(zip(records, gts)):
+        if gt is None:
+            raise ValueError(f"records_to_eval_pairs: frame {k} has no ground truth")
+        if arrays is not None:
+            pred = arrays[k]
+        elif source == "pred":
+            if rec.pred_labels is None:
+                raise ValueError(f"records_to_eval_pairs: record {k} has no single-frame prediction")
+            pred = rec.pred_labels
+        else:
+            pred = rec.rendering.labels
+        yield np.asarray(gt), np.asarray(pred)
+
+
+def summary_of(res: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The headline numbers of an :meth:`Evaluator.result` (JSON-safe)."""
+    if res is None:
+        return None
+    return {"miou": res.get("miou"), "out_iou": res.get("out_iou"), "v_measure": res.get("v_measure")}
+
+
+def mean_of(values: Iterable[float | None]) -> float | None:
+    """Mean over the values that exist (None / NaN skipped); None when none does."""
+    vals = [float(v) for v in values if v is not None and v == v]
+    return float(np.mean(vals)) if vals else None
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]], align: str | None = None) -> str:
+    """A GitHub markdown table; ``align`` one of ``l``/``r``/``c`` per column (default: first left, rest right).
+
+    Cells are converted with ``str`` (None -> '-'); ``|`` inside cells is escaped.
+    """
+    n = len(header)
+    if n == 0:
+        raise ValueError("markdown_table: no columns")
+    align = align or ("l" + "r" * (n - 1))
+    if len(align) != n or set(align) - set("lrc"):
+        raise ValueError(f"markdown_table: align {align!r} must have one of l/r/c per column ({n})")
+    for i, r in enumerate(rows):
+        if len(r) != n:
+            raise ValueError(f"markdown_table: row {i} has {len(r)} cells, the header {n}")
+    sep = {"l": ":---", "r": "---:", "c": ":---:"}
+
+    def cell(v: Any) -> str:
+        return "-" if v is None else str(v).replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(cell(h) for h in header) + " |", "|" + "|".join(sep[a] for a in align) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+TRAJECTORIES = ("training", "new")
+
+
+def adaptation_rows(results: Mapping[str, Mapping[str, Mapping[str, Any] | None]],
+                    trajectories: Sequence[str] = TRAJECTORIES) -> list[list[str]]:
+    """Rows ``[method, out IoU, mIoU] * trajectories`` (percent) of ``{method: {trajectory: result}}``."""
+    rows = []
+    for method, per in results.items():
+        row = [method]
+        for t in trajectories:
+            r = per.get(t) if per else None
+            row += [pct(r.get("out_iou")) if r else "-", pct(r.get("miou")) if r else "-"]
+        rows.append(row)
+    return rows
+
+
+def adaptation_table(sections: Mapping[str, Mapping[str, Mapping[str, Mapping[str, Any] | None]]],
+                     trajectories: Sequence[str] = TRAJECTORIES) -> str:
+    """The paper's Table 1: ``{section (outlier / scene): {method: {trajectory: result}}}`` -> markdown.
+
+    Columns: outlier/scene, method, then out IoU and mIoU per trajectory (percent).
+    """
+    header = ["scene", "method"]
+    for t in trajectories:
+        header += [f"out IoU ({t})", f"mIoU ({t})"]
+    rows = []
+    for section, results in sections.items():
+        for k, r in enumerate(adaptation_rows(results, trajectories)):
+            rows.append([section if k == 0 else "", *r])
+    return markdown_table(header, rows, "ll" + "r" * (len(header) - 2))
+
+
+def average_results(per_scene: Sequence[Mapping[str, Mapping[str, Mapping[str, Any] | None]]],
+                    trajectories: Sequence[str] = TRAJECTORIES) -> dict[str, dict[str, dict[str, float | None]]]:
+    """Mean out IoU / mIoU / V per method and trajectory over scenes (methods in first-seen order)."""
+    methods: list[str] = []
+    for sc in per_scene:
+        methods += [m for m in sc if m not in methods]
+    out: dict[str, dict[str, dict[str, float | None]]] = {}
+    for m in methods:
+        out[m] = {}
+        for t in trajectories:
+            rs = [sc[m][t] for sc in per_scene if m in sc and sc[m] and sc[m].get(t)]
+            out[m][t] = {k: mean_of(r.get(k) for r in rs) for k in ("out_iou", "miou", "v_measure")}
+    return out
+
+
+def ablation_table(rows: Mapping[str, Mapping[str, Any]], class_ids: Sequence[int],
+                   novel_ids: Sequence[int] = (), info_columns: Sequence[str] = ()) -> str:
+    """The paper's Tables 2/3: one row per variant with info columns, per-class IoU, mIoU and V-measure.
+
+    ``rows``: ``{variant: {"result": Evaluator.result (str or int class keys), "info": {column: text}}}``;
+    ``class_ids`` the per-class columns (novel ones marked ``*``).
+    """
+    novel = {int(i) for i in novel_ids}
+    header = ["variant", *info_columns] + [classes.class_name(int(c)) + ("*" if int(c) in novel else "")
+                                           for c in class_ids] + ["mIoU", "V"]
+    body = []
+    for name, row in rows.items():
+        res = row.get("result") or {}
+        pc = {int(k): v for k, v in (res.get("per_class_iou") or {}).items()}
+        info = row.get("info") or {}
+        body.append([name, *[info.get(c, "-") for c in info_columns], *[pct(pc.get(int(c))) for c in class_ids],
+                     pct(res.get("miou")), pct(res.get("v_measure"))])
+    return markdown_table(header, body, "l" + "c" * len(info_columns) + "r" * (len(class_ids) + 2))
+
+
+def plot_objective_vs_truth(calls: Sequence[int], objective: Sequence[float], truth: Sequence[float],
+                            path: str | os.PathLike, title: str = "") -> Path:
+    """The paper's optimisation figure: objective and true clustering mIoU over calls, and one against the other."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.4), gridspec_kw={"width_ratios": [1.7, 1]})
+    a.plot(calls, objective, ".-", label="objective (confident map labels)")
+    a.plot(calls, truth, ".-", label="true clustering mIoU")
+    a.set_xlabel("optimisation call")
+    a.set_ylabel("mIoU")
+    a.legend(loc="lower right", fontsize=8)
+    b.scatter(objective, truth, s=10)
+    b.set_xlabel("objective")
+    b.set_ylabel("true mIoU")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path

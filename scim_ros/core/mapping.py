@@ -635,9 +635,26 @@ class SemanticMap:
 
         return render(self, K, pose, width, height, **kwargs)
 
-    def surface(self, weight_threshold: float = 1.0, band_voxels: float = 1.0) -> Surface:
-        """Voxels with weight >= threshold whose |sdf| <= band_voxels voxels (default one voxel:
-        every cell that can contain the zero crossing, so rendered voxel ids are found here)."""
+    def _neighbour_linear(self, buf: torch.Tensor, local: torch.Tensor, coords: torch.Tensor,
+                          off: torch.Tensor) -> torch.Tensor:
+        """Flat index of the voxel at ``coords + off`` (-1 if unallocated); hash look-ups only
+        for neighbours in another block."""
+        r = self.block_resolution
+        nl = local + off
+        inside = ((nl >= 0) & (nl < r)).all(1)
+        lin = buf * self._res3 + (nl[:, 2].clamp(0, r - 1) * r + nl[:, 1].clamp(0, r - 1)) * r + nl[:, 0].clamp(0, r - 1)
+        out = ~inside
+        if bool(out.any()):
+            lin = lin.clone()
+            lin[out] = self._linear_of_coords(coords[out] + off)
+        return lin
+
+    def surface(self, weight_threshold: float = 1.0, band_voxels: float | None = None) -> Surface:
+        """Zero-crossing voxels: weight >= threshold and either |sdf| <= half a voxel or a sign
+        change to an observed 6-neighbour (candidates within ``band_voxels``).  These are the
+        cells a ray-cast hit can land in, so rendered voxel ids are (nearly always) found here.
+        ``band_voxels`` defaults to the truncation (every observed voxel is a candidate)."""
+        band_voxels = self.trunc_voxels if band_voxels is None else float(band_voxels)
         tdev = self._tdev
         buf, keys = self._active()
         r, res3, vs = self.block_resolution, self._res3, self.voxel_size
@@ -645,35 +662,47 @@ class SemanticMap:
         wgt = _to_torch(self._vbg.attribute("weight")).reshape(-1)
         lin = (buf[:, None] * res3 + torch.arange(res3, device=tdev)[None]).reshape(-1)
         sdf_m = tsdf[lin] * self.trunc
-        keep = (wgt[lin] >= weight_threshold) & (wgt[lin] > 0) & (sdf_m.abs() <= band_voxels * vs)
+        w_all = wgt[lin]
+        keep = (w_all >= weight_threshold) & (w_all > 0) & (sdf_m.abs() <= band_voxels * vs)
         k = keep.nonzero().squeeze(1)
-        lin = lin[k]
-        sdf_m = sdf_m[k]
-        coords = keys[torch.div(k, res3, rounding_mode="floor")] * r + self._local[k % res3]
+        lin, sdf_m = lin[k], sdf_m[k]
+        bi = torch.div(k, res3, rounding_mode="floor")
+        local = self._local[k % res3]
+        coords = keys[bi] * r + local
+        vbuf = buf[bi]
+        t0 = tsdf[lin]
         # normals: central differences of the TSDF (one-sided at unobserved neighbours)
         grad = torch.zeros((lin.shape[0], 3), dtype=torch.float32, device=tdev)
+        crossing = sdf_m.abs() <= 0.5 * vs
         for ax in range(3):
-            off = torch.zeros(3, dtype=torch.int64, device=tdev)
-            off[ax] = 1
-            lp = self._linear_of_coords(coords + off)
-            lm = self._linear_of_coords(coords - off)
-            okp = lp >= 0
-            okm = lm >= 0
-            okp[okp.clone()] = wgt[lp[okp]] > 0
-            okm[okm.clone()] = wgt[lm[okm]] > 0
-            tp = torch.where(okp, tsdf[lp.clamp(min=0)], tsdf[lin])
-            tm = torch.where(okm, tsdf[lm.clamp(min=0)], tsdf[lin])
+            vals = []
+            for sgn in (1, -1):
+                off = torch.zeros(3, dtype=torch.int64, device=tdev)
+                off[ax] = sgn
+                ln = self._neighbour_linear(vbuf, local, coords, off)
+                ok = ln >= 0
+                lc = ln.clamp(min=0)
+                ok &= wgt[lc] > 0
+                tn = torch.where(ok, tsdf[lc], t0)
+                crossing |= ok & (tn * t0 <= 0)
+                vals.append((tn, ok))
+            (tp, okp), (tm, okm) = vals
             span = okp.to(torch.float32) + okm.to(torch.float32)
             grad[:, ax] = torch.where(span > 0, (tp - tm) / span.clamp(min=1), torch.zeros_like(tp))
+        sel = crossing.nonzero().squeeze(1)
+        lin, sdf_m, coords, grad = lin[sel], sdf_m[sel], coords[sel], grad[sel]
         norm = torch.linalg.norm(grad, dim=1, keepdim=True)
         normals = torch.where(norm > 1e-9, grad / norm.clamp(min=1e-9), torch.zeros_like(grad))
+        # projective TSDF overestimates distances by 1/cos(view angle); the gradient magnitude
+        # (1 for a true SDF) measures that factor, so divide it out before projecting
+        gmag = (norm.squeeze(1) * (self.trunc / vs)).clamp(min=1.0, max=4.0)
         centre = (coords.to(torch.float32) + 0.5) * vs
-        points = centre - sdf_m[:, None] * normals
+        points = centre - (sdf_m / gmag)[:, None] * normals
         labels, votes, unc = self.lookup(lin)
         ids = self.linear_to_ids(lin)
         order = torch.argsort(ids)
         col = _to_torch(self._vbg.attribute("color")).reshape(-1, 3)[lin]
-        s = Surface(
+        return Surface(
             points=points[order].cpu().numpy().astype(np.float32),
             normals=normals[order].cpu().numpy().astype(np.float32),
             voxel_ids=ids[order].cpu().numpy(),
@@ -684,7 +713,6 @@ class SemanticMap:
             weight=wgt[lin][order].cpu().numpy().astype(np.float32),
             colors=np.clip(col[order].cpu().numpy() + 0.5, 0, 255).astype(np.uint8),
         )
-        return s
 
     def export_ply(self, path: str | os.PathLike, weight_threshold: float = 1.0) -> Path:
         """Surface points coloured by class (``classes.palette``) with label/uncertainty/id fields."""

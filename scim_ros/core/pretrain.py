@@ -50,21 +50,21 @@ class PretrainConfig:
     """All knobs of one pretraining run (stored in the checkpoint meta)."""
 
     name: str = "default"
-    train_seeds: tuple[int, ...] = tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48))
+    train_seeds: tuple[int, ...] = tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 32))
     val_seeds: tuple[int, ...] = tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4))
-    frames_per_scene: int = 20     # frames taken from each training scene
-    val_frames_per_scene: int = 12
+    frames_per_scene: int = 16     # frames taken from each training scene
+    val_frames_per_scene: int = 8
     width: int = 320               # scene resolution
     height: int = 240
-    crop: tuple[int, int] = (192, 144)   # (w, h) training crop
-    scale_range: tuple[float, float] = (0.6, 1.1)  # random rescale of the frame before cropping
+    crop: tuple[int, int] = (160, 120)   # (w, h) training crop
+    scale_range: tuple[float, float] = (0.5, 1.0)  # random rescale of the frame before cropping
     batch_size: int = 8
-    iterations: int = 1400
+    iterations: int = 900          # ~15 min on 2 idle cores (about 1 s per iteration)
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    warmup: int = 50
+    warmup: int = 30
     poly_power: float = 0.9
-    val_every: int = 200
+    val_every: int = 150
     seed: int = 0
     model: dict[str, Any] = field(default_factory=lambda: dict(seg.DEFAULT_LIGHT_CONFIG))
     file_name: str = seg.DEFAULT_MODEL_FILE
@@ -81,10 +81,10 @@ CONFIGS: dict[str, PretrainConfig] = {
     "default": PretrainConfig(),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
-        name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 8)),
+        name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 16)),
         val_seeds=(VAL_SEED_BASE, VAL_SEED_BASE + 1), frames_per_scene=10, val_frames_per_scene=6,
-        width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=200, lr=4e-3,
-        warmup=15, val_every=50, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
+        width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=600, lr=4e-3,
+        warmup=15, val_every=100, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
                                         "decoder_channels": 64},
         file_name="test_resnet18w16_v3plus_v2.pt", num_threads=1,
     ),
@@ -315,6 +315,7 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
     os.close(fd)
     try:
         torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -352,6 +353,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda it: poly_lr(it, cfg.iterations, cfg.warmup, cfg.poly_power))
     start, best, best_state, history, train_time = 0, -1.0, None, [], 0.0
+    n = len(train_set)
+    order, pos = torch.randperm(n, generator=gen), 0  # epoch order; part of the resumable state
     last = last_state_path(out)
     if resume and last.is_file():
         st = torch.load(last, map_location="cpu", weights_only=True)
@@ -364,6 +367,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         torch.set_rng_state(st["torch_rng"])
         start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
         history, train_time = list(st["history"]), float(st["train_time"])
+        order, pos = st["order"], int(st["pos"])
         say(f"pretrain[{cfg.name}]: resumed at iteration {start}/{cfg.iterations} (best mIoU {best:.3f})")
 
     def validate(it: int) -> float:
@@ -383,7 +387,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         _atomic_torch_save({"config": cfg.to_meta(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                             "scheduler": sched.state_dict(), "gen": gen.get_state(),
                             "torch_rng": torch.get_rng_state(), "iteration": it, "best": best,
-                            "best_state": best_state, "history": history, "train_time": train_time}, last)
+                            "best_state": best_state, "history": history, "train_time": train_time,
+                            "order": order, "pos": pos}, last)
 
     bar = None
     if progress:
@@ -391,9 +396,6 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
 
         bar = tqdm(total=cfg.iterations, initial=start, desc=f"pretrain[{cfg.name}]", unit="it")
     model.train()
-    n = len(train_set)
-    order = torch.randperm(n, generator=gen)
-    pos = 0
     t0 = time.perf_counter()
     it = start
     try:
@@ -419,8 +421,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             if done % cfg.val_every == 0 or done == cfg.iterations:
                 train_time += time.perf_counter() - t0
                 score = validate(done)
-                say(f"pretrain[{cfg.name}]: it {done} loss {float(loss.detach()):.3f} val mIoU {score:.3f} best {best:.3f}")
                 save_last(done)
+                say(f"pretrain[{cfg.name}]: it {done} loss {float(loss.detach()):.3f} val mIoU {score:.3f} best {best:.3f}")
                 t0 = time.perf_counter()
     finally:
         if bar is not None:

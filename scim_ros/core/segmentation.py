@@ -560,6 +560,7 @@ def save_checkpoint(path: str | os.PathLike[str], model: SegmentationModel, meta
     os.close(fd)
     try:
         torch.save({"state_dict": sd, "meta": meta}, tmp)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -63,8 +63,9 @@ PARAMS: list[Param] = [
                             "empty = core.segmentation.default_checkpoint_path()"),
     Param("device", "cpu", "torch device of that model"),
     Param("threads", 2, "torch threads (0 = torch's default)"),
-    Param("delta", 0.0, "confidence threshold on the rendered uncertainty; 0 = the checkpoint's calibrated "
-                        "meta['uncertainty']['delta']"),
+    Param("delta", "checkpoint", "confidence threshold on the rendered uncertainty: 'checkpoint' (the checkpoint's "
+                                 "calibrated meta['uncertainty']['delta']), 'percentile' (its "
+                                 "meta['uncertainty']['percentile_delta']) or a number, e.g. '-5.5'"),
     Param("frame_step", 5, "sample every k-th frame (paper: 5)"),
     Param("samples_per_frame", 100, "random feature cells per sampled frame (paper: 100)"),
     Param("descriptors", ["segmentation", "geometric", "visual"], "descriptors fused in the clustering"),
@@ -85,6 +86,22 @@ PARAMS: list[Param] = [
                                 "acknowledge it (so a reliable recorder loses none; 0 = no wait)"),
     *common.QOS_PARAMS,
 ]
+
+
+def resolve_delta(spec: str, segmenter: Any) -> float | None:
+    """The ``delta`` parameter: 'checkpoint', 'percentile' or a number (None when the checkpoint has none)."""
+    spec = spec.strip().lower()
+    unc = dict(getattr(segmenter, "meta", {}).get("uncertainty", {}) or {})
+    if spec in ("checkpoint", ""):
+        d = segmenter.delta
+    elif spec == "percentile":
+        d = unc.get("percentile_delta")
+    else:
+        try:
+            d = float(spec)
+        except ValueError:
+            raise ValueError(f"parameter delta must be 'checkpoint', 'percentile' or a number, not {spec!r}") from None
+    return None if d is None else float(d)
 
 
 def discovery_config(v: dict[str, Any], delta: float) -> Any:
@@ -154,7 +171,7 @@ class DiscoveryNode(Node):
             path = v["model_path"] or str(seg.default_checkpoint_path())
             segmenter = seg.load_checkpoint(path, device=str(v["device"]))
         self.segmenter = segmenter
-        self.delta = float(v["delta"]) if float(v["delta"]) > 0 else segmenter.delta
+        self.delta = resolve_delta(str(v["delta"]), segmenter)
         self.frames = FrameBuffer(int(v["max_frames"]), self.counters)
         cbg = ReentrantCallbackGroup()
         qos = common.qos_from_params(v)

@@ -1,0 +1,257 @@
+"""Shared experiment helpers (tables, evaluation of in-memory results) and ``scim benchmark``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from scim_ros.commands import benchmark as bm
+from scim_ros.core import experiment as ex
+from scim_ros.core.classes import FIRST_NOVEL_ID
+
+TV = 25
+
+
+# ------------------------------------------------------------------------------------------------
+# tables
+# ------------------------------------------------------------------------------------------------
+
+
+def test_markdown_table_layout_escaping_and_errors() -> None:
+    t = ex.markdown_table(["a", "b", "c"], [[1, None, "x|y"], ["long name", 2.5, ""]], align="lrc")
+    lines = t.splitlines()
+    assert lines[0] == "| a | b | c |"
+    assert lines[1] == "|:---|---:|:---:|"
+    assert lines[2] == "| 1 | - | x\\|y |"
+    assert lines[3] == "| long name | 2.5 |  |"
+    with pytest.raises(ValueError, match="row 0 has 2 cells"):
+        ex.markdown_table(["a", "b", "c"], [[1, 2]])
+    with pytest.raises(ValueError, match="align"):
+        ex.markdown_table(["a", "b"], [], align="lx")
+    with pytest.raises(ValueError, match="no columns"):
+        ex.markdown_table([], [])
+
+
+def _res(miou: float | None, out: float | None, per: dict[int, float] | None = None, v: float = 0.5) -> dict:
+    return {"miou": miou, "out_iou": out, "v_measure": v, "per_class_iou": per or {}}
+
+
+def test_adaptation_table_and_average_on_hand_made_results() -> None:
+    s1 = {"base model": {"training": _res(0.40, 0.0), "new": _res(0.30, 0.0)},
+          "SCIM": {"training": _res(0.50, 0.60), "new": _res(0.45, 0.40)}}
+    s2 = {"base model": {"training": _res(0.60, 0.0), "new": _res(0.50, None)},
+          "SCIM": {"training": _res(0.70, 0.20), "new": None}}
+    avg = ex.average_results([s1, s2])
+    assert avg["base model"]["training"]["miou"] == pytest.approx(0.50)
+    assert avg["base model"]["new"]["out_iou"] == pytest.approx(0.0)       # None skipped
+    assert avg["SCIM"]["training"]["out_iou"] == pytest.approx(0.40)
+    assert avg["SCIM"]["new"]["miou"] == pytest.approx(0.45)               # the missing result is skipped
+    t = ex.adaptation_table({"tv / s1": s1, "tv / s2": s2, "average": avg})
+    lines = t.splitlines()
+    assert lines[0] == "| scene | method | out IoU (training) | mIoU (training) | out IoU (new) | mIoU (new) |"
+    assert lines[2] == "| tv / s1 | base model | 0 | 40 | 0 | 30 |"
+    assert lines[3] == "|  | SCIM | 60 | 50 | 40 | 45 |"
+    assert lines[5] == "|  | SCIM | 20 | 70 | - | - |"
+    assert lines[6] == "| average | base model | 0 | 50 | 0 | 40 |"
+    assert len(lines) == 2 + 6
+
+
+def test_ablation_table_columns_marks_novel_and_reads_string_keys() -> None:
+    rows = {"base model": {"info": {"3D": "-"}, "result": _res(0.5, 0.0, {1: 0.8, 2: 0.7, TV: 0.0}, v=0.61)},
+            "pseudo-labels: seg + geom": {"info": {"3D": "yes", "seg": "0.70", "geom": "0.30"},
+                                          "result": _res(0.6, 0.4, {"1": 0.81, "2": 0.6, str(TV): 0.4})}}
+    t = ex.ablation_table(rows, [1, 2, TV], (TV,), ["3D", "seg", "geom"])
+    lines = t.splitlines()
+    assert lines[0] == "| variant | 3D | seg | geom | wall | floor | television* | mIoU | V |"
+    assert lines[2] == "| base model | - | - | - | 80 | 70 | 0 | 50 | 61 |"
+    assert lines[3] == "| pseudo-labels: seg + geom | yes | 0.70 | 0.30 | 81 | 60 | 40 | 60 | 50 |"
+
+
+# ------------------------------------------------------------------------------------------------
+# evaluation of in-memory predictions
+# ------------------------------------------------------------------------------------------------
+
+
+def _scene_gt() -> np.ndarray:
+    gt = np.zeros((4, 6), np.uint16)
+    gt[:, :3] = 1      # wall
+    gt[:, 3:5] = 2     # floor
+    gt[:, 5] = TV      # the novel object
+    gt[0, 0] = 0       # unlabelled
+    return gt
+
+
+def test_evaluate_predictions_supervised_and_novel_matching() -> None:
+    gt = _scene_gt()
+    pred = gt.copy()
+    pred[gt == TV] = FIRST_NOVEL_ID            # the adapted model's novel output on the TV
+    pred[0, 0] = 2                              # unlabelled pixel: not counted
+    pred[1, 3] = 1                              # one floor pixel called wall
+    r = ex.evaluate_predictions([(gt, pred)], novel_ids=(TV,))
+    assert r["matching"][FIRST_NOVEL_ID] == TV
+    assert r["out_iou"] == pytest.approx(1.0)
+    assert r["per_class_iou"][1] == pytest.approx(11 / 12)  # 11 wall pixels + 1 false positive
+    assert r["per_class_iou"][2] == pytest.approx(7 / 8)
+    assert r["miou"] == pytest.approx((11 / 12 + 7 / 8 + 1) / 3)
+    # a base model predicting a known class on the TV cannot score it (locked matching)
+    base = gt.copy()
+    base[gt == TV] = 2
+    rb = ex.evaluate_predictions([(gt, base)], novel_ids=(TV,))
+    assert rb["out_iou"] == 0.0 and rb["matching"].get(2) == 2
+    with pytest.raises(ValueError, match="no frames"):
+        ex.evaluate_predictions([], novel_ids=(TV,))
+
+
+def test_clusters_are_evaluated_unsupervised_after_cluster_ids() -> None:
+    gt = _scene_gt()
+    clusters = np.full(gt.shape, -1, np.int32)
+    clusters[gt == 1] = 7
+    clusters[gt == 2] = 0
+    clusters[gt == TV] = 3
+    ids = ex.cluster_ids(clusters)
+    assert ids.dtype == np.uint16 and ids[1, 0] == 8 and ids[1, 3] == 1
+    assert ex.cluster_ids(np.array([-1, 500]))[0] == 0 and ex.cluster_ids(np.array([-1, 500]))[1] == 199
+    r = ex.evaluate_predictions([(gt, ids)], supervised=False, novel_ids=(TV,))
+    assert r["miou"] == pytest.approx(1.0) and r["v_measure"] == pytest.approx(1.0)
+    assert r["matching"] == {8: 1, 1: 2, 4: TV}
+    # noise never matches: noise on half of the wall halves its IoU
+    clusters[:2, :3] = -1
+    r2 = ex.evaluate_predictions([(gt, ex.cluster_ids(clusters))], supervised=False, novel_ids=(TV,))
+    assert r2["per_class_iou"][1] == pytest.approx(6 / 11)
+
+
+def test_records_to_eval_pairs_sources_and_errors() -> None:
+    gt = _scene_gt()
+    rec = SimpleNamespace(pred_labels=np.ones_like(gt), rendering=SimpleNamespace(labels=np.full_like(gt, 2)))
+    (g, p), = ex.records_to_eval_pairs([rec], [gt], "pred")
+    assert g is not None and np.all(p == 1)
+    (_, p), = ex.records_to_eval_pairs([rec], [gt], "render")
+    assert np.all(p == 2)
+    (_, p), = ex.records_to_eval_pairs([rec], [gt], [np.full_like(gt, 9)])
+    assert np.all(p == 9)
+    with pytest.raises(ValueError, match="1 records but 2"):
+        list(ex.records_to_eval_pairs([rec], [gt, gt], "pred"))
+    with pytest.raises(ValueError, match="source"):
+        list(ex.records_to_eval_pairs([rec], [gt], "labels"))
+
+
+def test_predict_labels_matches_segmenter_predict() -> None:
+    from scim_ros.core.pretrain import cached_base_model
+    from scim_ros.core.segmentation import load_checkpoint
+
+    seg = load_checkpoint(cached_base_model("test"))
+    rgb = np.random.default_rng(0).integers(0, 255, (3, 48, 64, 3), dtype=np.uint8)
+    ref = seg.predict(rgb, batch_size=2, return_logits=False).labels
+    got = ex.predict_labels(seg, rgb, batch_size=2)
+    assert got.dtype == np.uint16 and got.shape == (3, 48, 64)
+    np.testing.assert_array_equal(got, ref)
+    gts = [ref[0], ref[1], ref[2]]
+    r = ex.evaluate_arrays(seg, list(rgb), gts, novel_ids=(TV,))
+    assert r["miou"] == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# benchmark pieces
+# ------------------------------------------------------------------------------------------------
+
+
+def test_parse_scenes() -> None:
+    specs = bm.parse_scenes("0:television, 1:23,2:towel")
+    assert [(s.seed, s.novel) for s in specs] == [(0, 25), (1, 23), (2, 27)]
+    assert specs[0].name == "synth_0_television"
+    for bad, msg in (("0", "SEED:NOVEL"), ("x:25", "not an integer"), ("0:chair", "not one of the outlier"),
+                     ("0:sofax", "unknown NYU40"), ("1000:25", "evaluation seeds"), ("", "empty")):
+        with pytest.raises(bm.BenchmarkError, match=msg):
+            bm.parse_scenes(bad)
+
+
+def test_compile_from_clusters_uses_scim_rules() -> None:
+    """An uncertain cluster becomes novel id 41, a confident one merges into its class."""
+    H, W = 8, 8
+    labels = np.ones((H, W), np.uint16)
+    labels[:, 4:] = 2
+    unc = np.full((H, W), 0.1, np.float32)
+    unc[:, 6:] = 5.0
+    clusters = np.zeros((H, W), np.int32)
+    clusters[:, 4:6] = 1
+    clusters[:, 6:] = 2
+    rec = SimpleNamespace(rendering=SimpleNamespace(labels=labels, uncertainty=unc,
+                                                    voxel_ids=np.arange(H * W).reshape(H, W)))
+    out, table = bm.compile_from_clusters([rec, rec], [clusters, clusters], delta=1.0, min_novel_pixels=4)
+    assert table[41]["kind"] == "novel"
+    assert np.all(out[0][:, :4] == 1) and np.all(out[0][:, 4:6] == 2) and np.all(out[0][:, 6:] == 41)
+
+
+def _fake_scene(name: str, seed: int, scim_new: float) -> dict:
+    per = {"1": 0.8, "2": 0.7, str(TV): 0.4}
+    r = {"miou": 0.6, "out_iou": 0.5, "v_measure": 0.6, "per_class_iou": per}
+    base = {"miou": 0.5, "out_iou": 0.0, "v_measure": 0.5, "per_class_iou": {**per, str(TV): 0.0}}
+    weak = {"miou": 0.3, "out_iou": 0.1, "v_measure": 0.4, "per_class_iou": per}
+    adaptation = {bm.M_BASE: {"training": base, "new": base},
+                  bm.M_SCIM: {"training": r, "new": {**r, "miou": scim_new}},
+                  bm.M_SCIM_NOFM: {"training": r, "new": {**r, "miou": scim_new}, "same_as": bm.M_SCIM}}
+    for m in bm.BASELINES:
+        adaptation[m] = {"training": weak, "new": weak}
+    ablation = {"base model": {"info": {"3D": "-"}, "result": base},
+                "clustering: seg + geom": {"info": {"3D": "-", "seg": "0.70", "geom": "0.30"}, "result": weak},
+                "pseudo-labels: seg + geom": {"info": {"3D": "yes", "seg": "0.70", "geom": "0.30"}, "result": r}}
+    return {"name": name, "seed": seed, "novel": TV, "novel_name": "television", "novel_pixels_training": 1234,
+            "class_pixels": {"1": 100, "2": 50, str(TV): 10}, "adaptation": adaptation, "ablation": ablation,
+            "pictures": {"pipeline": "pipeline.png", "comparison_training": "comparison_training.png",
+                         "comparison_new": "comparison_new.png", "map": "map.png"},
+            "optimisation": None, "timings": {"map": 1.0, "total": 2.0}}
+
+
+def test_report_and_goals_from_hand_made_scene_results(tmp_path: Path) -> None:
+    cfg = bm.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
+    good = [_fake_scene("synth_0_television", 0, 0.55), _fake_scene("synth_1_television", 1, 0.58)]
+    report = bm.write_report(tmp_path, cfg, good, seconds=12.0)
+    text = report.read_text()
+    assert "## Adaptation (the paper's Table 1)" in text and "## Ablation" in text and "## Goals" in text
+    assert "No foundation-model weights were given" in text
+    assert "| average over 2 scenes | base model | 0 | 50 | 0 | 50 |" in text
+    assert text.count("**met**") == 3
+    assert "| variant | 3D | seg | geom | wall | floor | television* | mIoU | V |" in text
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert [g["met"] for g in res["goals"]] == [True, True, True]
+    # SCIM worse than the base model on one new trajectory: the first goal fails and says where
+    bad = [good[0], _fake_scene("synth_1_television", 1, 0.45)]
+    gl = bm.goals(bad, ex.average_results([{m: sc["adaptation"][m] for m in sc["adaptation"]} for sc in bad]))
+    assert not gl[0]["met"] and "synth_1_television new: 45.0 vs 50.0" in gl[0]["detail"]
+
+
+@pytest.mark.slow
+def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
+    """One tiny scene end to end (test model): both tables, goals and every picture exist."""
+    from scim_ros.core.pretrain import cached_base_model
+
+    model = cached_base_model("test")
+    out = tmp_path / "report.md"
+    rc = bm.main(["--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
+                  "--size", "128x96", "--n-calls", "6", "--nakajima-calls", "4", "--epochs", "1",
+                  "--ablation", "segmentation,geometric,visual", "--out", str(out), "--quiet"])
+    assert rc == 0
+    text = out.read_text()
+    assert "## Adaptation (the paper's Table 1)" in text and "## Ablation" in text and "## Goals" in text
+    for method in (bm.M_BASE, bm.M_NAK_GEOM, bm.M_NAK_SEG, bm.M_UHL, bm.M_UHL_MAP, bm.M_SCIM, bm.M_SCIM_NOFM):
+        assert f"| {method} |" in text
+    assert "pseudo-labels: seg + geom + visual" in text and "clustering: seg + geom + visual" in text
+    scene = tmp_path / "scenes" / "synth_0_television"
+    for pic in ("pipeline.png", "comparison_training.png", "comparison_new.png", "map.png", "optimisation.png"):
+        assert (scene / pic).stat().st_size > 1000, pic
+        assert f"scenes/synth_0_television/{pic}" in text
+    res = json.loads((tmp_path / "results.json").read_text())
+    sc = res["scenes"][0]
+    assert sc["adaptation"][bm.M_SCIM_NOFM]["same_as"] == bm.M_SCIM
+    assert 0.0 <= sc["adaptation"][bm.M_BASE]["training"]["miou"] <= 1.0
+    assert len(sc["optimisation"]["call"]) >= 3
+    # a re-run with the same configuration reuses the finished scene
+    rc = bm.main(["--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
+                  "--size", "128x96", "--n-calls", "6", "--nakajima-calls", "4", "--epochs", "1",
+                  "--ablation", "segmentation,geometric,visual", "--out", str(out), "--quiet"])
+    assert rc == 0
+    assert json.loads((tmp_path / "results.json").read_text())["scenes"][0]["timings"] == sc["timings"]

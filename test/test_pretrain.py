@@ -1,0 +1,99 @@
+"""Base-model pretraining: targets, schedule, augmentation, exact resume, cached model + meta."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from scim_ros.core import classes, pretrain
+from scim_ros.core import segmentation as seg
+
+TINY = pretrain.PretrainConfig(
+    name="tiny", train_seeds=(1000, 1001), val_seeds=(900,), frames_per_scene=3, val_frames_per_scene=2,
+    width=64, height=48, crop=(48, 32), scale_range=(0.8, 1.2), batch_size=2, iterations=4, lr=1e-3, warmup=1,
+    val_every=2, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 4, "aspp_channels": 8, "decoder_channels": 8},
+    file_name="tiny.pt", num_threads=1,
+)
+
+
+def test_targets_ignore_novel_and_none() -> None:
+    lab = np.array([[0, 1, 40, 25], [23, 27, 2, 41]], np.uint16)
+    t = pretrain.labels_to_targets(lab)
+    assert t.tolist() == [[255, 0, 39, 255], [255, 255, 1, 255]]
+
+
+def test_novel_share_of_training_scenes() -> None:
+    sets = [pretrain.novel_for_seed(s) for s in pretrain.CONFIGS["default"].train_seeds]
+    assert sets == [pretrain.novel_for_seed(s) for s in pretrain.CONFIGS["default"].train_seeds]
+    with_novel = [s for s in sets if s]
+    assert 0.25 < len(with_novel) / len(sets) < 0.75
+    assert all(set(s) <= set(classes.NOVEL_CLASS_IDS) for s in with_novel)
+
+
+def test_seeds_disjoint_from_evaluation() -> None:
+    for cfg in pretrain.CONFIGS.values():
+        assert min(cfg.train_seeds) >= 1000 and all(900 <= s < 1000 for s in cfg.val_seeds)
+
+
+def test_poly_lr_schedule() -> None:
+    f = [pretrain.poly_lr(i, 100, 10, 0.9) for i in range(101)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(f[10:], f[11:])) and f[100] == 0.0
+
+
+def test_augment_keeps_image_and_labels_aligned() -> None:
+    rgb = np.zeros((3, 48, 64, 3), np.uint8)
+    rgb[:, :, :32, 0] = 220  # left: red, label 0
+    rgb[:, :, 32:, 2] = 220  # right: blue, label 1
+    tgt = np.zeros((3, 48, 64), np.uint8)
+    tgt[:, :, 32:] = 1
+    x, y = pretrain.augment_batch(rgb, tgt, (40, 30), (0.7, 1.3), torch.Generator().manual_seed(0))
+    assert x.shape == (3, 3, 30, 40) and y.shape == (3, 30, 40)
+    red, blue = x[:, 0], x[:, 2]
+    assert ((red > blue) == (y == 0))[y != 255].float().mean() > 0.97
+    x2, y2 = pretrain.augment_batch(rgb, tgt, (40, 30), (0.7, 1.3), torch.Generator().manual_seed(0))
+    assert torch.equal(x, x2) and torch.equal(y, y2)
+    _, yp = pretrain.augment_batch(rgb[:1], tgt[:1], (60, 60), (1.0, 1.0), torch.Generator().manual_seed(1))
+    assert (yp == 255).any()  # padding beyond the frame is ignored
+
+
+def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
+    full = pretrain.train(TINY, tmp_path / "full.pt", progress=False, log=None)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_2(msg: str) -> None:
+        if " it 2 " in msg:
+            raise Stop
+
+    with pytest.raises(Stop):
+        pretrain.train(TINY, tmp_path / "cut.pt", progress=False, log=stop_at_2)
+    assert pretrain.last_state_path(tmp_path / "cut.pt").is_file() and not (tmp_path / "cut.pt").exists()
+    cut = pretrain.train(TINY, tmp_path / "cut.pt", resume=True, progress=False, log=None)
+    a, b = seg.load_checkpoint(full), seg.load_checkpoint(cut)
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+    meta = a.meta
+    assert meta["arch"] == "deeplabv3plus" and meta["class_ids"] == list(range(1, 41))
+    assert meta["input"]["scale"] == pytest.approx(1 / 256)
+    assert np.isfinite(meta["uncertainty"]["delta"]) and meta["uncertainty"]["method"] == "sml"
+    tr = meta["train"]
+    assert [s["seed"] for s in tr["data"]["train"]] == [1000, 1001] and tr["data"]["train_frames"] == 6
+    assert [s["seed"] for s in tr["data"]["val"]] == [900] and tr["iterations"] == 4
+    assert [h["iteration"] for h in tr["history"]] == [2, 4]
+    assert tr["val"]["miou"] == pytest.approx(max(h["miou"] for h in tr["history"]), abs=1e-3)  # best kept
+    assert not pretrain.last_state_path(tmp_path / "cut.pt").exists()
+
+
+def test_cached_test_model_loads_and_predicts() -> None:
+    path = pretrain.cached_base_model("test")
+    assert path == pretrain.cached_base_model("test")
+    s = seg.load_checkpoint(path)
+    assert s.meta["train"]["config"]["name"] == "test" and s.delta is not None
+    rgb = np.zeros((1, 120, 160, 3), np.uint8)
+    r = s.predict(rgb)
+    assert r.labels.shape == (1, 120, 160) and r.features.shape[2:] == (15, 20)
