@@ -47,7 +47,7 @@ def test_adapted_model_predicts_the_novel_class(tmp_path: Path) -> None:
         frames.append((f.color, pl))
     assert any((pl == FIRST_NOVEL_ID).any() for _, pl in frames), "the scene shows no television"
     ds = PseudoLabelDataset(frames, parse_classes({"41": {"name": "c1", "kind": "novel"}}))
-    cfg = TrainConfig(epochs=4, lr=1e-3, batch_size=4, crop=96, val_block=2, val_every=10, seed=0, threads=2)
+    cfg = TrainConfig(epochs=6, lr=3e-3, batch_size=4, crop=96, val_block=2, val_every=10, seed=0, threads=2)
     res = train(ds, base, tmp_path / "adapted.pt", cfg, progress=False, log=None)
     before = _evaluate(base, new_traj)
     after = _evaluate(res.checkpoint, new_traj)
@@ -55,3 +55,5 @@ def test_adapted_model_predicts_the_novel_class(tmp_path: Path) -> None:
     assert after["matching"].get(FIRST_NOVEL_ID) == TV
     assert after["out_iou"] > 0.2
     assert after["miou"] > before["miou"] - 0.1     # the known classes are not forgotten
+    print(f"base: out IoU {before['out_iou']:.3f} mIoU {before['miou']:.3f}; adapted: out IoU {after['out_iou']:.3f} "
+          f"mIoU {after['miou']:.3f} ({res.seconds:.0f} s training)")

@@ -106,6 +106,14 @@ def test_bad_input_errors():
     recs[0].features[:, 1, 1] = np.nan
     with pytest.raises(ValueError, match="'segmentation'"):
         dc.run_discovery(recs, None, cfg)
+    recs = fake_records()
+    recs[3].rendering = None
+    with pytest.raises(dc.DiscoveryError, match="frame 3 has no rendering"):
+        dc.run_discovery(recs, None, cfg)
+    recs = fake_records()
+    recs[2].rendering.labels = recs[2].rendering.labels[:5]
+    with pytest.raises(dc.DiscoveryError, match="rendering.labels"):
+        dc.run_discovery(recs, None, cfg)
     with pytest.raises(dc.DiscoveryError, match="no sample is confident"):
         dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**{**FAST, "delta": -1.0}))
     with pytest.raises(ValueError, match="unknown descriptor"):

@@ -23,6 +23,7 @@ scene's ``scene.json`` is reused when the configuration matches, so a re-run aft
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import os
@@ -389,7 +390,8 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
 
     t0 = time.perf_counter()
     log("map: segment -> integrate -> render every pose of the training trajectory")
-    segmenter = seg.load_checkpoint(model_path)
+    base_model, base_meta = seg.load_model(model_path)   # in memory: the file may be replaced meanwhile
+    segmenter = seg.Segmenter(copy.deepcopy(base_model), base_meta)
     delta = segmenter.delta
     if delta is None:
         raise BenchmarkError(f"model {model_path} has no calibrated delta (meta['uncertainty']['delta'])")
@@ -424,7 +426,8 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         log(f"fine-tuning: {method} ({n_novel} novel class(es), {cfg.epochs} epoch(s))")
         tcfg = training.TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, seed=cfg.seed,
                                     threads=cfg.threads)
-        tr = training.train([(r.color, p) for r, p in zip(records, pseudolabels)], base=model_path, out=ckpt,
+        tr = training.train([(r.color, p) for r, p in zip(records, pseudolabels)], base=(base_model, base_meta),
+                            out=ckpt,
                             config=tcfg, progress=False, classes=table, log=log.info)
         st = training.state_path(ckpt)
         if st.exists():

@@ -171,6 +171,21 @@ def assign_frame(record: FrameRecord, pos: int, records: Sequence[FrameRecord], 
     return out
 
 
+def check_records(records: Sequence[FrameRecord]) -> None:
+    """Every record has a colour image and a rendering of the same size (raise naming the frame)."""
+    for r in records:
+        c = np.asarray(r.color)
+        if c.ndim != 3 or c.shape[2] != 3:
+            raise DiscoveryError(f"frame {r.index}: color must be H x W x 3, got {c.shape}")
+        if r.rendering is None:
+            raise DiscoveryError(f"frame {r.index} has no rendering (render the map into its pose first)")
+        for name in ("depth", "labels", "uncertainty", "voxel_ids"):
+            a = getattr(r.rendering, name, None)
+            if a is None or np.shape(a) != c.shape[:2]:
+                raise DiscoveryError(f"frame {r.index}: rendering.{name} has shape {np.shape(a)}, expected "
+                                     f"{c.shape[:2]}")
+
+
 def run_discovery(records: Sequence[FrameRecord], surface: Any, config: DiscoveryConfig,
                   progress: Progress | None = None, out_dir: str | os.PathLike | None = None,
                   features_fn: Callable[[FrameRecord], np.ndarray] | None = None) -> DiscoveryResult:
@@ -183,6 +198,7 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     config.validate()
     if not records:
         raise DiscoveryError("no frame records: nothing to discover")
+    check_records(records)
     delta = float(config.delta)
     names = list(config.descriptors)
     timings: dict[str, float] = {}

@@ -1,10 +1,10 @@
 """Paper step 2: volumetric semantic map (TSDF + per-voxel class counts + mean uncertainty).
 
 The map is an Open3D tensor ``VoxelBlockGrid`` (sparse hash of dense ``res^3`` voxel blocks) with
-the attributes ``tsdf``, ``weight``, ``color`` (integrated by Open3D's own kernel), ``counts``
-(one vote counter per class), ``unc_mean`` and ``unc_weight`` (running mean of the pixel
-uncertainty).  The semantic update is a vectorised torch computation on the grid's own memory
-(zero-copy through dlpack), so it runs on the grid's device.
+the attributes ``tsdf``, ``weight``, ``color``, ``counts`` (one vote counter per class),
+``unc_mean`` and ``unc_weight`` (running mean of the pixel uncertainty).  Integration (TSDF and
+semantics) is one vectorised torch pass on the grid's own memory (zero-copy through dlpack), so
+it runs on the grid's device; rendering uses Open3D's ``ray_cast`` (see ``rendering``).
 
 Conventions that matter to users:
 
@@ -32,6 +32,7 @@ Conventions that matter to users:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -94,11 +95,38 @@ def _torch_device(device: o3c.Device) -> torch.device:
     return torch.device("cpu")
 
 
+def _from_numpy(a: np.ndarray, dtype: Any = None) -> torch.Tensor:
+    """torch view of a numpy array (copied when read-only or non-contiguous, or to convert)."""
+    a = np.asarray(a) if dtype is None else np.asarray(a, dtype=dtype)
+    if not (a.flags.writeable and a.flags.c_contiguous):
+        a = np.array(a, order="C")
+    return torch.from_numpy(a)
+
+
 def _u16_inc(x: torch.Tensor) -> torch.Tensor:
     """Saturating +1 on uint16 values held in an int16 view (torch cannot write uint16)."""
     v = x.to(torch.int32) & 0xFFFF
     v = torch.clamp(v + 1, max=_U16_MAX)
     return torch.where(v > 32767, v - 65536, v).to(torch.int16)
+
+
+@contextlib.contextmanager
+def thread_limits(torch_threads: int | None, o3d_threads: int | None):
+    """Scoped torch / Open3D (TBB) thread counts: both pools are process-wide, and on a small
+    shared CPU an oversubscribed torch pool is many times slower than one thread."""
+    prev_t = torch.get_num_threads()
+    prev_o = o3d.utility.get_max_threads()
+    try:
+        if torch_threads is not None and torch_threads != prev_t:
+            torch.set_num_threads(int(torch_threads))
+        if o3d_threads is not None and o3d_threads != prev_o:
+            o3d.utility.set_max_threads(int(o3d_threads))
+        yield
+    finally:
+        if torch_threads is not None and torch.get_num_threads() != prev_t:
+            torch.set_num_threads(prev_t)
+        if o3d_threads is not None and o3d.utility.get_max_threads() != prev_o:
+            o3d.utility.set_max_threads(prev_o)
 
 
 def check_intrinsics(K: Any, what: str = "K") -> np.ndarray:
@@ -204,8 +232,10 @@ class SemanticMap:
     depth range ``[depth_min, depth_max]`` m.  ``block_count`` bounds memory (blocks of
     ``block_resolution^3`` voxels); ``initial_block_count`` is the first allocation, doubled on
     demand.  ``clear_radius`` (m) drops blocks whose centre is further than that from the
-    camera before each frame.  ``o3d_threads`` / ``torch_threads`` set the (process-wide)
-    thread pools of Open3D (TBB, ``o3d.utility.set_max_threads``) and torch.
+    camera before each frame.  ``o3d_threads`` / ``torch_threads`` are the thread counts of
+    Open3D (TBB, ``o3d.utility.set_max_threads``) and torch while the map works (set for the
+    call, restored after; None = leave as is).  torch defaults to 1 thread: the update runs on
+    ~1e5-1e6 element tensors, and a 2-thread pool on a loaded 2-core machine was ~15x slower.
     """
 
     def __init__(
@@ -221,7 +251,7 @@ class SemanticMap:
         clear_radius: float | None = None,
         o3d_threads: int | None = None,
         *,
-        torch_threads: int | None = None,
+        torch_threads: int | None = 1,
         initial_block_count: int = 1024,
         counts_dtype: str = "uint16",
         semantic_band_voxels: float | None = None,
@@ -256,12 +286,11 @@ class SemanticMap:
         self.counts_dtype = counts_dtype
         self.semantic_band_voxels = None if semantic_band_voxels is None else float(semantic_band_voxels)
         self.render_weight_threshold = float(render_weight_threshold)
+        for name, n in (("o3d_threads", o3d_threads), ("torch_threads", torch_threads)):
+            if n is not None and int(n) < 1:
+                raise MapInputError(f"{name} must be >= 1 or None, got {n}")
         self.o3d_threads = o3d_threads
         self.torch_threads = torch_threads
-        if o3d_threads is not None:
-            o3d.utility.set_max_threads(int(o3d_threads))
-        if torch_threads is not None:
-            torch.set_num_threads(int(torch_threads))
 
         self.device = o3c.Device(device)
         self._tdev = _torch_device(self.device)
@@ -281,6 +310,7 @@ class SemanticMap:
         zz, yy, xx = torch.meshgrid(torch.arange(r), torch.arange(r), torch.arange(r), indexing="ij")
         self._local = torch.stack([xx, yy, zz], -1).reshape(-1, 3).to(self._tdev)  # (res3, 3) x,y,z; row = linear idx
         self._c = _Counters()
+        self._frag_capacity: int | None = None  # open3d range-map buffer, sized by rendering on first use
 
     # ------------------------------------------------------------------ properties
     @property
@@ -333,14 +363,12 @@ class SemanticMap:
 
     # ------------------------------------------------------------------ frames
     def _shifted(self, K: np.ndarray, pose: np.ndarray) -> tuple[o3c.Tensor, o3c.Tensor, np.ndarray]:
-        """Intrinsic (rounding pixels) and extrinsic (half-voxel grid frame) for integration."""
-        Ki = K.copy()
-        Ki[0, 2] += 0.5
-        Ki[1, 2] += 0.5
+        """Intrinsic and grid-frame extrinsic: grid coordinate ``i * voxel_size`` is world
+        ``(i + 0.5) * voxel_size`` (cell centres, as the ray caster samples them)."""
         shift = np.eye(4)
         shift[:3, 3] = 0.5 * self.voxel_size
         E = np.linalg.inv(pose) @ shift  # grid frame -> camera
-        return o3c.Tensor(Ki), o3c.Tensor(E), E
+        return o3c.Tensor(K), o3c.Tensor(E), E
 
     def _validate_frame(self, depth, K, pose, labels, uncertainty, color):
         if depth is None:
@@ -387,16 +415,24 @@ class SemanticMap:
 
         Raises ``MapInputError`` / ``MapFullError`` without touching the map.
         """
+        with thread_limits(self.torch_threads, self.o3d_threads):
+            self._integrate(depth, K, pose, labels, uncertainty, color)
+
+    def _integrate(self, depth, K, pose, labels, uncertainty, color) -> None:
         t0 = time.perf_counter()
         try:
             d, K, pose, labels, uncertainty, color, n_bad = self._validate_frame(
                 depth, K, pose, labels, uncertainty, color)
-            Ki, E, E_np = self._shifted(K, pose)
+            Kt, E, E_np = self._shifted(K, pose)
             dev = self.device
             dimg = o3d.t.geometry.Image(o3c.Tensor(d).to(dev))
             hm = self._vbg.hashmap()
-            bc = self._vbg.compute_unique_block_coordinates(dimg, Ki, E, 1.0, self.depth_max, self.trunc_voxels)
-            far = self._far_blocks(pose) if self.clear_radius is not None else None
+            bc = self._vbg.compute_unique_block_coordinates(dimg, Kt, E, 1.0, self.depth_max, self.trunc_voxels)
+            far = None
+            if self.clear_radius is not None:
+                # the map keeps only blocks within the radius: drop the others, integrate none beyond
+                bc = self._within_radius(bc, pose)
+                far = self._far_blocks(pose)
             n_far = 0 if far is None else int(far.shape[0])
             n_new = 0
             if bc.shape[0] > 0:
@@ -427,22 +463,26 @@ class SemanticMap:
             if not bool(ok_t.all()):  # cannot happen: keys were checked absent and unique
                 raise RuntimeError("open3d failed to activate new voxel blocks")
             self._init_blocks(buf_new_t, _to_torch(new_keys))
+        if int(self._vbg.hashmap().capacity()) != int(self._uid.shape[0]):  # open3d grew the map by itself
+            self._rebuild_uids()
+        sem_s = 0.0
         if bc.shape[0] > 0:
-            if color is not None:
-                # open3d accepts (float depth, float colour) or (uint16 depth, uint8 colour)
-                cimg = o3d.t.geometry.Image(o3c.Tensor(color.astype(np.float32)).to(dev))
-                self._vbg.integrate(bc, dimg, cimg, Ki, Ki, E, 1.0, self.depth_max, self.trunc_voxels)
-            else:
-                self._vbg.integrate(bc, dimg, Ki, E, 1.0, self.depth_max, self.trunc_voxels)
-        t1 = time.perf_counter()
-        if bc.shape[0] > 0 and (labels is not None or uncertainty is not None):
-            self._integrate_semantics(bc, d, K, E_np, labels, uncertainty)
+            sem_s = self._integrate_frame(bc, d, K, E_np, labels, uncertainty, color)
         t2 = time.perf_counter()
         c = self._c
         c.frames_integrated += 1
         c.invalid_depth_pixels += n_bad
         c.last_integrate_ms = (t2 - t0) * 1e3
-        c.last_semantic_ms = (t2 - t1) * 1e3
+        c.last_semantic_ms = sem_s * 1e3
+
+    def _within_radius(self, bc: o3c.Tensor, pose: np.ndarray) -> o3c.Tensor:
+        if bc.shape[0] == 0:
+            return bc
+        keys = _to_torch(bc).to(torch.float64)
+        bsize = self.voxel_size * self.block_resolution
+        cam = torch.as_tensor(pose[:3, 3], dtype=torch.float64, device=self._tdev)
+        near = torch.linalg.norm((keys + 0.5) * bsize - cam, dim=1) <= self.clear_radius
+        return _to_o3d(_to_torch(bc)[near].clone())
 
     def _far_blocks(self, pose: np.ndarray) -> o3c.Tensor | None:
         hm = self._vbg.hashmap()
@@ -464,6 +504,10 @@ class SemanticMap:
         if n <= cap:
             return
         new_cap = min(self.block_count, max(n, 2 * cap))
+        if hm.size() == 0:
+            hm.reserve(new_cap)
+            self._uid = torch.full((int(hm.capacity()),), -1, dtype=torch.int64, device=self._tdev)
+            return
         active = hm.active_buf_indices().to(o3c.int64)
         keys = hm.key_tensor()[active].clone()
         uids = self._uid[_to_torch(active)].clone()
@@ -491,44 +535,84 @@ class SemanticMap:
         self._uid_keys[self._next_uid: self._next_uid + n] = keys.to(torch.int32)
         self._next_uid += n
 
-    def _integrate_semantics(self, bc: o3c.Tensor, d: np.ndarray, K: np.ndarray, E: np.ndarray,
-                             labels: np.ndarray | None, uncertainty: np.ndarray | None) -> None:
-        """Vote for the voxels of the frame's blocks that lie within the band around the depth."""
+    def _rebuild_uids(self) -> None:
+        """Recover buf index -> uid after open3d re-hashed the map on its own (a safety net:
+        every activation is sized beforehand); the newest uid of a key is the live one."""
+        hm = self._vbg.hashmap()
+        uid = torch.full((int(hm.capacity()),), -1, dtype=torch.int64, device=self._tdev)
+        if self._next_uid:
+            keys = self._uid_keys[: self._next_uid]
+            buf, ok = hm.find(_to_o3d(keys))
+            ok_t = _to_torch(ok)
+            uid.scatter_reduce_(0, _to_torch(buf).to(torch.int64)[ok_t],
+                                torch.arange(self._next_uid, device=self._tdev)[ok_t], reduce="amax")
+        self._uid = uid
+
+    def _integrate_frame(self, bc: o3c.Tensor, d: np.ndarray, K: np.ndarray, E: np.ndarray,
+                         labels: np.ndarray | None, uncertainty: np.ndarray | None,
+                         color: np.ndarray | None) -> float:
+        """One vectorised pass over the voxels of the frame's blocks: TSDF, weight and colour
+        (as Open3D's integrator: projective sdf, truncated, running mean) and the semantic votes.
+        Returns the seconds spent on the semantic part."""
         tdev = self._tdev
         hm = self._vbg.hashmap()
-        buf, _ = hm.find(bc)
+        buf, found = hm.find(bc)
+        found_t = _to_torch(found)
         buf_t = _to_torch(buf).to(torch.int64)
         keys = _to_torch(bc).to(torch.float32)
+        if not bool(found_t.all()):  # cannot happen (all frame blocks were activated); never write blindly
+            buf_t, keys = buf_t[found_t], keys[found_t]
         r, vs, res3 = self.block_resolution, self.voxel_size, self._res3
         R = torch.as_tensor(E[:3, :3], dtype=torch.float32, device=tdev)
         t = torch.as_tensor(E[:3, 3], dtype=torch.float32, device=tdev)
         # camera coordinates = R (key * r * vs) + t  +  R (local * vs): per block + per local offset
-        blk = (keys * (r * vs)) @ R.T + t                              # (M, 3)
-        loc = (self._local.to(torch.float32) * vs) @ R.T               # (res3, 3)
-        z = blk[:, None, 2] + loc[None, :, 2]                          # (M, res3)
+        blk = (keys * (r * vs)) @ R.T + t                                   # (M, 3)
+        loc = (self._local.to(torch.float32) * vs) @ R.T                    # (res3, 3)
+        cam = (blk[:, None, :] + loc[None, :, :]).reshape(-1, 3)           # (M * res3, 3)
+        z = cam[:, 2]
         H, W = d.shape
         fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-        zs = torch.where(z > 1e-6, z, torch.ones_like(z))
-        u = torch.floor((blk[:, None, 0] + loc[None, :, 0]) * (fx / zs) + cx + 0.5)
-        v = torch.floor((blk[:, None, 1] + loc[None, :, 1]) * (fy / zs) + cy + 0.5)
-        inb = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        sel = inb.nonzero()                                            # (P, 2): block row, local idx
-        bi, li = sel[:, 0], sel[:, 1]
-        pix = (v[bi, li].to(torch.int64) * W + u[bi, li].to(torch.int64))
+        front = z > 1e-6
+        inv_z = torch.where(front, 1.0 / z, torch.zeros_like(z))
+        u = torch.floor(cam[:, 0] * inv_z * fx + (cx + 0.5))  # nearest pixel (pixel centres at integers)
+        v = torch.floor(cam[:, 1] * inv_z * fy + (cy + 0.5))
+        inb = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        sel = inb.nonzero().squeeze(1)                                      # flat voxel rows in view
+        pix = v[sel].to(torch.int64) * W + u[sel].to(torch.int64)
         depth_t = torch.from_numpy(d).to(tdev).reshape(-1)
         dz = depth_t[pix]
+        sdf = dz - z[sel]
+        trunc = self.trunc
+        upd = (dz > 0) & (sdf >= -trunc)
+        k = upd.nonzero().squeeze(1)
+        sel, pix, sdf = sel[k], pix[k], sdf[k]
+        lin = buf_t[torch.div(sel, res3, rounding_mode="floor")] * res3 + sel % res3
+        # TSDF + colour (weight 1 per observation)
+        tsdf_a = _to_torch(self._vbg.attribute("tsdf")).reshape(-1)
+        w_a = _to_torch(self._vbg.attribute("weight")).reshape(-1)
+        w = w_a[lin]
+        inv = 1.0 / (w + 1.0)
+        tsdf_a[lin] = (tsdf_a[lin] * w + torch.clamp(sdf, max=trunc) / trunc) * inv
+        if color is not None:
+            col_a = _to_torch(self._vbg.attribute("color")).reshape(-1, 3)
+            cin = _from_numpy(color).reshape(-1, 3).to(tdev)[pix].to(torch.float32)
+            col_a[lin] = (col_a[lin] * w[:, None] + cin) * inv[:, None]
+        w_a[lin] = w + 1.0
+        if labels is None and uncertainty is None:
+            return 0.0
+        t_sem = time.perf_counter()
         band = (self.semantic_band_voxels if self.semantic_band_voxels is not None else self.trunc_voxels) * vs
-        vote = (dz > 0) & (torch.abs(dz - z[bi, li]) < band)
+        vote = sdf.abs() < band
         if labels is not None:
-            lab = torch.from_numpy(labels.astype(np.int64, copy=False)).to(tdev).reshape(-1)[pix]
+            lab = _from_numpy(labels, np.int64).to(tdev).reshape(-1)[pix]
             vote &= lab > 0
         if uncertainty is not None:
-            unc = torch.from_numpy(np.ascontiguousarray(uncertainty, dtype=np.float32)).to(tdev).reshape(-1)[pix]
+            unc = _from_numpy(uncertainty, np.float32).to(tdev).reshape(-1)[pix]
             fin = torch.isfinite(unc)
             self._c.dropped_nonfinite_uncertainty += int((vote & ~fin).sum())
             vote &= fin
         idx = vote.nonzero().squeeze(1)
-        lin = buf_t[bi[idx]] * res3 + li[idx]
+        lin = lin[idx]
         if labels is not None and idx.numel():
             cls = lab[idx] - 1
             counts = _to_torch(self._vbg.attribute("counts")).reshape(-1, self.num_classes)
@@ -541,9 +625,10 @@ class SemanticMap:
         if uncertainty is not None and idx.numel():
             um = _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)
             uw = _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)
-            w = uw[lin]
-            um[lin] = (um[lin] * w + unc[idx]) / (w + 1.0)
-            uw[lin] = w + 1.0
+            wu = uw[lin]
+            um[lin] = (um[lin] * wu + unc[idx]) / (wu + 1.0)
+            uw[lin] = wu + 1.0
+        return time.perf_counter() - t_sem
 
     # ------------------------------------------------------------------ lookups
     def _active(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -610,23 +695,42 @@ class SemanticMap:
 
     def _gather_counts(self, lin: torch.Tensor) -> torch.Tensor:
         counts = _to_torch(self._vbg.attribute("counts")).reshape(-1, self.num_classes)
-        g = counts.view(torch.int16)[lin].to(torch.int64) & 0xFFFF if self.counts_dtype == "uint16" else \
-            counts[lin].to(torch.int64)
-        return g
+        if self.counts_dtype == "uint16":
+            return counts.view(torch.int16)[lin].to(torch.int32) & 0xFFFF
+        return counts[lin].to(torch.int32)
 
     def lookup(self, lin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(labels int64, votes int64, uncertainty float32 NaN=none) of flat voxel indices (all >= 0)."""
-        cnt = self._gather_counts(lin)
-        if cnt.shape[0] == 0:
+        """(labels int64, votes int64, uncertainty float32 NaN=none) of flat voxel indices (all >= 0).
+
+        Many pixels share a voxel: the class counts are read once per distinct voxel."""
+        if lin.shape[0] == 0:
             e = torch.zeros((0,), dtype=torch.int64, device=self._tdev)
             return e, e, torch.zeros((0,), dtype=torch.float32, device=self._tdev)
+        uniq, inv = torch.unique(lin, return_inverse=True)
+        cnt = self._gather_counts(uniq)
         best, arg = cnt.max(dim=1)  # ties -> lowest id (torch returns the first maximum)
-        votes = cnt.sum(dim=1)
+        votes = cnt.sum(dim=1, dtype=torch.int64)
         labels = torch.where(best > 0, arg + 1, torch.zeros_like(arg))
-        um = _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[lin]
-        uw = _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[lin]
+        um = _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[uniq]
+        uw = _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[uniq]
         unc = torch.where(uw > 0, um, torch.full_like(um, float("nan")))
-        return labels, votes, unc
+        return labels[inv], votes[inv], unc[inv]
+
+    def _linear_of_cells(self, cells: torch.Tensor) -> torch.Tensor:
+        """Like ``_linear_of_coords`` for many points in few blocks: one hash look-up per block."""
+        r = self.block_resolution
+        if cells.shape[0] == 0:
+            return torch.zeros((0,), dtype=torch.int64, device=self._tdev)
+        blk = torch.div(cells, r, rounding_mode="floor")
+        loc = cells - blk * r
+        code = ((blk[:, 0] + 2**20) << 42) | ((blk[:, 1] + 2**20) << 21) | (blk[:, 2] + 2**20)
+        ucode, inv = torch.unique(code, return_inverse=True)
+        ublk = torch.stack([(ucode >> 42) - 2**20, ((ucode >> 21) & (2**21 - 1)) - 2**20,
+                            (ucode & (2**21 - 1)) - 2**20], 1)
+        buf, ok = self._vbg.hashmap().find(_to_o3d(ublk.to(torch.int32)))
+        buf_t = torch.where(_to_torch(ok), _to_torch(buf).to(torch.int64), torch.full_like(ucode, -1))[inv]
+        lin = buf_t * self._res3 + (loc[:, 2] * r + loc[:, 1]) * r + loc[:, 0]
+        return torch.where(buf_t >= 0, lin, torch.full_like(lin, -1))
 
     # ------------------------------------------------------------------ outputs
     def render(self, K: np.ndarray, pose: np.ndarray, width: int, height: int, **kwargs: Any):
@@ -650,6 +754,11 @@ class SemanticMap:
         return lin
 
     def surface(self, weight_threshold: float = 1.0, band_voxels: float | None = None) -> Surface:
+        """See ``_surface``."""
+        with thread_limits(self.torch_threads, self.o3d_threads):
+            return self._surface(weight_threshold, band_voxels)
+
+    def _surface(self, weight_threshold: float, band_voxels: float | None) -> Surface:
         """Zero-crossing voxels: weight >= threshold and either |sdf| <= half a voxel or a sign
         change to an observed 6-neighbour (candidates within ``band_voxels``).  These are the
         cells a ray-cast hit can land in, so rendered voxel ids are (nearly always) found here.
@@ -727,7 +836,7 @@ class SemanticMap:
         pc.point.label = o3c.Tensor(s.labels.astype(np.int32)[:, None])
         pc.point.uncertainty = o3c.Tensor(s.uncertainty[:, None])
         pc.point.weight = o3c.Tensor(s.weight[:, None])
-        pc.point.voxel_id = o3c.Tensor(s.voxel_ids[:, None])
+        pc.point.voxel_id = o3c.Tensor(s.voxel_ids.astype(np.int32)[:, None])  # PLY has no int64; ids < 2**31
         fd, tmp = _atomic_path(path, ".ply")
         os.close(fd)
         try:

@@ -81,12 +81,13 @@ CONFIGS: dict[str, PretrainConfig] = {
     "default": PretrainConfig(),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
-        name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 16)),
-        val_seeds=(VAL_SEED_BASE, VAL_SEED_BASE + 1), frames_per_scene=10, val_frames_per_scene=6,
+        # many scenes with few frames each: scene diversity matters more than frames (val mIoU .35 vs .21)
+        name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48)),
+        val_seeds=(VAL_SEED_BASE, VAL_SEED_BASE + 1), frames_per_scene=4, val_frames_per_scene=6,
         width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=600, lr=4e-3,
         warmup=15, val_every=100, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
                                         "decoder_channels": 64},
-        file_name="test_resnet18w16_v3plus_v2.pt", num_threads=1,
+        file_name="test_resnet18w16_v3plus_v3.pt", num_threads=1,
     ),
 }
 
@@ -358,7 +359,10 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     last = last_state_path(out)
     if resume and last.is_file():
         st = torch.load(last, map_location="cpu", weights_only=True)
-        if st["config"] != cfg.to_meta():
+        def same(d: dict[str, Any]) -> dict[str, Any]:  # threads do not change the result's meaning
+            return {k: v for k, v in d.items() if k != "num_threads"}
+
+        if same(st["config"]) != same(seg.plain(cfg.to_meta())):
             raise ValueError(f"{last} was written by a different config; delete it or drop --resume")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
@@ -367,7 +371,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         torch.set_rng_state(st["torch_rng"])
         start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
         history, train_time = list(st["history"]), float(st["train_time"])
-        order, pos = st["order"], int(st["pos"])
+        if "order" in st:
+            order, pos = st["order"], int(st["pos"])
         say(f"pretrain[{cfg.name}]: resumed at iteration {start}/{cfg.iterations} (best mIoU {best:.3f})")
 
     def validate(it: int) -> float:

@@ -1,15 +1,19 @@
 """Paper step 3: render the semantic map back into camera poses.
 
 Open3D's ``VoxelBlockGrid.ray_cast`` finds the first zero crossing along each pixel ray
-(depth) and reports, for the hit point, the 8 voxels around it (``index`` / ``mask``).  Corner
-0 of those is the voxel whose *cell* contains the hit point (the map stores voxel ``i`` at the
-cell centre, see ``mapping``), i.e. the nearest voxel; label (argmax of its class counts),
-uncertainty (its running mean) and the global voxel id come from that voxel.  Where corner 0
-was never observed, the first observed corner is used.
+(depth).  The voxel of a pixel is the one whose *cell* contains the hit point (the map stores
+voxel ``i`` at the cell centre, see ``mapping``), i.e. the nearest voxel, found with one hash
+look-up per distinct block; if it was never observed, the first observed voxel of the 8 nearest
+centres is used.  Label (argmax of its class counts), uncertainty (its running mean) and the
+global voxel id come from that voxel.  (Asking ``ray_cast`` for ``index``/``mask`` gives the
+same voxel but made the cast ~40% slower.)
 
 Invalid pixels (no surface hit): depth 0, label 0, uncertainty NaN, voxel id -1.
 ``range_map_down_factor`` is always 8: this open3d build's kernel reads the range map at
-``(x/8, y/8)`` whatever the factor, so other factors crash or hang.
+``(x/8, y/8)`` whatever the factor, so other factors crash or hang; for the same reason we
+render sizes padded to multiples of 8.  The range-map fragment buffer is sized once by a
+large empty first cast and never overflowed (``_fragment_capacity``; an overflow makes this
+build read freed memory), splitting a view into tiles when it needs more fragments.
 """
 
 from __future__ import annotations
@@ -23,7 +27,15 @@ import open3d as o3d
 import open3d.core as o3c
 import torch
 
-from scim_ros.core.mapping import MapInputError, SemanticMap, _to_o3d, _to_torch, check_intrinsics, check_pose
+from scim_ros.core.mapping import (
+    MapInputError,
+    SemanticMap,
+    _to_o3d,
+    _to_torch,
+    check_intrinsics,
+    check_pose,
+    thread_limits,
+)
 
 __all__ = ["Rendering", "render", "render_many", "frustum_blocks"]
 
@@ -36,7 +48,7 @@ class Rendering:
     labels: np.ndarray       # uint16 ids, 0 = no hit / no votes
     uncertainty: np.ndarray  # float32 voxel mean, NaN = no hit / no uncertainty
     voxel_ids: np.ndarray    # int64 global voxel ids (< 2**31, fits 32SC1), -1 = no hit
-    normals: np.ndarray | None = None  # (H, W, 3) float32 camera frame, zeros = no hit
+    normals: np.ndarray | None = None  # (H, W, 3) float32 camera frame, facing the camera; zeros = no hit
 
     @property
     def valid(self) -> np.ndarray:
@@ -109,30 +121,103 @@ def _needed_fragments(smap: SemanticMap, keys: torch.Tensor, K: np.ndarray, E: n
     return int(f[ok].sum())
 
 
-def _ensure_fragments(smap: SemanticMap, needed: int) -> None:
-    """Grow open3d's range-map fragment buffer *before* a ray cast needs it.
+_INIT_SIZE = 1024  # image side of the first (empty) ray cast on a grid: sizes the fragment buffer
 
-    In this open3d build a ray cast whose fragments overflow the grid's (persistent) buffer
-    reallocates it but renders an incomplete range map that one time (holes in the depth, and
-    renders that depend on the call history).  A throw-away ray cast of many copies of one block
-    (4 fragments each) grows the buffer; later casts that fit are complete and deterministic.
+
+def _fragment_capacity(smap: SemanticMap) -> int:
+    """Size open3d's range-map fragment buffer once, safely, and return its capacity.
+
+    In this open3d build a ray cast whose fragments do not fit the grid's (persistent) fragment
+    buffer reallocates it and then reads the freed buffer (incomplete range maps, renders that
+    depend on the call history, crashes under MALLOC_PERTURB_).  The buffer is only sized on
+    the grid's first ray cast, as ``(h/8 * w/8 // 256) / voxel_size`` fragments, so we make that
+    first cast a large empty one and keep every later cast below the capacity (tiling if needed).
     """
-    have = getattr(smap, "_frag_capacity", 0)
-    if needed < 0.8 * have:
+    cap = getattr(smap, "_frag_capacity", None)
+    if cap is None:
+        S = _INIT_SIZE
+        keys = o3c.Tensor(np.zeros((0, 3), np.int32)).to(smap.device)
+        Kf = o3c.Tensor(np.array([[S, 0, S / 2], [0, S, S / 2], [0, 0, 1.0]]))
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            smap.grid.ray_cast(keys, Kf, o3c.Tensor(np.eye(4)), S, S, ["depth"], 1.0, smap.depth_min,
+                               smap.depth_max, 1.0, smap.trunc_voxels, _DOWN)
+        cap = int(((S // _DOWN) * (S // _DOWN) // (_FRAG * _FRAG)) / smap.voxel_size)
+        smap._frag_capacity = cap
+    return cap
+
+
+def _cast(smap: SemanticMap, blocks: o3c.Tensor, K: np.ndarray, E: np.ndarray, x0: int, y0: int, w: int, h: int,
+          attrs: list[str], wt: float, cap: int, out: dict[str, torch.Tensor]) -> None:
+    """Ray-cast the window [y0:y0+h, x0:x0+w] (multiples of 8) into ``out``; split it while it
+    would need more range-map fragments than the buffer holds."""
+    Kt = K.copy()
+    Kt[0, 2] -= x0
+    Kt[1, 2] -= y0
+    # open3d drops a block whose clipped footprint is a single range-map column/row, which
+    # happens at the right/bottom border: cast one range-map pixel more and crop it
+    cw, ch = w + _DOWN, h + _DOWN
+    need = _needed_fragments(smap, _to_torch(blocks), Kt, E, cw, ch)
+    if need >= cap - 1:
+        if w <= _DOWN and h <= _DOWN:
+            raise RuntimeError(f"ray cast needs {need} range-map fragments for one 8x8 tile (capacity {cap})")
+        if h >= w:
+            hh = (h // 2 + _DOWN - 1) // _DOWN * _DOWN
+            _cast(smap, blocks, K, E, x0, y0, w, hh, attrs, wt, cap, out)
+            _cast(smap, blocks, K, E, x0, y0 + hh, w, h - hh, attrs, wt, cap, out)
+        else:
+            ww = (w // 2 + _DOWN - 1) // _DOWN * _DOWN
+            _cast(smap, blocks, K, E, x0, y0, ww, h, attrs, wt, cap, out)
+            _cast(smap, blocks, K, E, x0 + ww, y0, w - ww, h, attrs, wt, cap, out)
         return
-    target = 2 * needed + 4096
-    copies = -(-target // 4)
-    S = 256  # 32 x 32 range-map pixels: 2 x 2 fragments per copy of block (0, 0, 1)
-    keys = o3c.Tensor(np.tile(np.array([[0, 0, 1]], np.int32), (copies, 1))).to(smap.device)
-    Kf = o3c.Tensor(np.array([[S, 0, 0], [0, S, 0], [0, 0, 1.0]]))
+    if need == 0:
+        return  # nothing projects here: the window stays invalid
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        smap.grid.ray_cast(keys, Kf, o3c.Tensor(np.eye(4)), S, S, ["depth"], 1.0, 0.01, 100.0, 1.0, 1.0, _DOWN)
-    smap._frag_capacity = copies * 4
+        res = smap.grid.ray_cast(blocks, o3c.Tensor(Kt), o3c.Tensor(E), cw, ch, attrs, 1.0, smap.depth_min,
+                                 smap.depth_max, wt, smap.trunc_voxels, _DOWN)
+    for a in attrs:
+        t = _to_torch(res[a]).reshape(ch, cw, -1)[:h, :w]
+        out[a][y0:y0 + h, x0:x0 + w] = t.reshape(out[a][y0:y0 + h, x0:x0 + w].shape)
+
+
+def _hit_voxels(smap: SemanticMap, pix: torch.Tensor, depth: torch.Tensor, K: np.ndarray, pose: np.ndarray,
+                width: int) -> torch.Tensor:
+    """Flat index of the voxel hit at each pixel (-1 if none): the cell containing the hit point
+    (voxel ``i`` is centred in cell ``[i, i+1) * voxel_size``), i.e. the nearest voxel; if that
+    one was never observed, the first observed of the 8 cells of the trilinear stencil."""
+    tdev = pix.device
+    if pix.numel() == 0:
+        return torch.zeros((0,), dtype=torch.int64, device=tdev)
+    u = (pix % width).to(torch.float64)
+    v = torch.div(pix, width, rounding_mode="floor").to(torch.float64)
+    z = depth.to(torch.float64)
+    pc = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    pw = pc @ torch.as_tensor(pose[:3, :3], device=tdev).T + torch.as_tensor(pose[:3, 3], device=tdev)
+    xv = pw / smap.voxel_size
+    cells = torch.floor(xv).to(torch.int64)
+    lin = smap._linear_of_cells(cells)
+    w = _to_torch(smap.grid.attribute("weight")).reshape(-1)
+    bad = (lin < 0) | (w[lin.clamp(min=0)] <= 0)
+    if bool(bad.any()):
+        bi = bad.nonzero().squeeze(1)
+        base = torch.floor(xv[bi] - 0.5).to(torch.int64)  # stencil of the 8 nearest voxel centres
+        off = torch.tensor([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=torch.int64, device=tdev)
+        cand = smap._linear_of_cells((base[:, None, :] + off[None]).reshape(-1, 3)).reshape(-1, 8)
+        good = (cand >= 0) & (w[cand.clamp(min=0)] > 0)
+        first = torch.argmax(good.to(torch.uint8), dim=1)
+        pick = torch.gather(cand, 1, first[:, None]).squeeze(1)
+        lin[bi] = torch.where(good.any(dim=1), pick, torch.full_like(pick, -1))
+    return lin
 
 
 def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int, *,
            weight_threshold: float | None = None, normals: bool = False) -> Rendering:
     """Ray-cast ``smap`` into the camera ``K`` (3x3) at ``pose`` (4x4 camera-to-world)."""
+    with thread_limits(smap.torch_threads, smap.o3d_threads):
+        return _render(smap, K, pose, width, height, weight_threshold, normals)
+
+
+def _render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int,
+            weight_threshold: float | None, normals: bool) -> Rendering:
     K = check_intrinsics(K)
     pose = check_pose(pose)
     if int(width) != width or int(height) != height or width < 1 or height < 1:
@@ -142,24 +227,25 @@ def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heigh
     if blocks.shape[0] == 0:
         return _empty(width, height, normals)
     E = np.linalg.inv(pose)
-    _ensure_fragments(smap, _needed_fragments(smap, _to_torch(blocks), K, E, width, height))
+    cap = _fragment_capacity(smap)
     wt = smap.render_weight_threshold if weight_threshold is None else float(weight_threshold)
-    attrs = ["depth", "index", "mask"] + (["normal"] if normals else [])
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        out = smap.grid.ray_cast(blocks, o3c.Tensor(K), o3c.Tensor(E), width, height, attrs,
-                                 1.0, smap.depth_min, smap.depth_max, wt, smap.trunc_voxels, 8)
-    depth = _to_torch(out["depth"]).reshape(height, width).clone()
-    index = _to_torch(out["index"]).reshape(-1, 8)
-    mask = _to_torch(out["mask"]).reshape(-1, 8)
-    hit = (depth.reshape(-1) > 0) & mask.any(dim=1)
-    corner = torch.argmax(mask.to(torch.uint8), dim=1)  # first observed corner; 0 = the nearest voxel
-    lin = torch.gather(index, 1, corner[:, None]).squeeze(1)
-    hit_idx = hit.nonzero().squeeze(1)
-    lin_hit = lin[hit_idx]
+    attrs = ["depth"] + (["normal"] if normals else [])
+    # open3d reads the range map at (x/8, y/8): render a size padded to multiples of 8, then crop
+    W8, H8 = -(-width // _DOWN) * _DOWN, -(-height // _DOWN) * _DOWN
+    tdev = smap._tdev
+    full = {"depth": torch.zeros((H8, W8), dtype=torch.float32, device=tdev),
+            "normal": torch.zeros((H8, W8, 3), dtype=torch.float32, device=tdev)}
+    _cast(smap, blocks, K, E, 0, 0, W8, H8, attrs, wt, cap, full)
+    depth = full["depth"][:height, :width].contiguous()
+    hit_idx = (depth.reshape(-1) > 0).nonzero().squeeze(1)
+    lin_hit = _hit_voxels(smap, hit_idx, depth.reshape(-1)[hit_idx], K, pose, width)
+    ok = lin_hit >= 0
+    hit_idx, lin_hit = hit_idx[ok], lin_hit[ok]
+    hit = torch.zeros(height * width, dtype=torch.bool, device=tdev)
+    hit[hit_idx] = True
     labels_hit, _, unc_hit = smap.lookup(lin_hit)
     ids_hit = smap.linear_to_ids(lin_hit)
     n = height * width
-    tdev = depth.device
     labels = torch.zeros(n, dtype=torch.int64, device=tdev)
     unc = torch.full((n,), float("nan"), dtype=torch.float32, device=tdev)
     ids = torch.full((n,), -1, dtype=torch.int64, device=tdev)
@@ -169,7 +255,7 @@ def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heigh
     depth = torch.where(hit.reshape(height, width), depth, torch.zeros_like(depth))
     nrm = None
     if normals:
-        nt = _to_torch(out["normal"]).reshape(height, width, 3)
+        nt = -full["normal"][:height, :width]  # open3d's point into the surface; ours face the camera
         nrm = torch.where(hit.reshape(height, width, 1), nt, torch.zeros_like(nt)).cpu().numpy().astype(np.float32)
     return Rendering(
         depth=depth.cpu().numpy().astype(np.float32),

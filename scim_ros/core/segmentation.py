@@ -22,6 +22,13 @@ logits"): DeepLabv3 -> output of ``classifier.2`` (BatchNorm, before the last Re
 backbone's output stride (1/8 for the torchvision layout). DeepLabv3+ -> output of the decoder's
 last BatchNorm (``classifier.fuse.4``, before the final ReLU), computed at 1/4 resolution and
 average-pooled to the 1/8 grid so both archs give ``N x F x ceil(H/8) x ceil(W/8)``.
+``F = model.feature_dim``: 256 for DeepLabv3, ``decoder_channels`` for v3+ (128 in the default model).
+
+Default light model (:data:`DEFAULT_LIGHT_CONFIG`): ResNet-18 DeepLabv3+ at output stride 16 with
+128-channel ASPP and decoder. Measured at 320x240, batch 1, 2 threads on a quiet moment of the
+shared machine: 99 ms (NCHW) / 85 ms (channels_last) vs 269 ms for the OS-8 / 256-channel layout
+(``bench/bench_segmentation.py``). Under heavy contention channels_last and 2 threads got slower,
+so inference stays NCHW by default.
 """
 
 from __future__ import annotations

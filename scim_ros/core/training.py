@@ -16,10 +16,14 @@ guessed), plus the class table (``/scim/pseudolabels/classes`` JSON in the bag o
 ``classes.json`` beside it); or an in-memory list of ``(rgb, pseudolabel)`` pairs.
 
 Defaults. The paper fine-tunes with Adam, lr 1e-5, batch 10, 30 epochs, 256x256 crops
-(:data:`PAPER_CONFIG`). Our base model is a small ResNet-18 DeepLabv3+ trained from scratch on
-synthetic scenes, on CPU; for it :class:`TrainConfig`'s defaults are tuned (see
-:data:`CPU_SMALL_CONFIG` and ``bench/bench_training.py``): lr 1e-4 (1e-5 barely moves the new
-rows within a CPU budget), 8 epochs, batch 8, crops of 192 px (capped to the image size).
+(:data:`PAPER_CONFIG`). Our base models are small ResNet-18 DeepLabv3+ trained from scratch on
+synthetic scenes (lr 2e-3..4e-3), on CPU, and the paper's lr does not move them within a CPU
+budget. Measured with ``bench/bench_training.py`` (``--frames 20 --crop 96 --batch-size 4``, 12
+epochs = 48 iterations, "test" base model, 160x120, 2 threads, GT-derived pseudo-labels, new
+trajectory of synth_0): lr 1e-4 -> out IoU 0.0 / mIoU 20.8 (base 0.0 / 21.3); lr 1e-3 -> 76.1 / 35.9;
+lr 3e-3 -> 92.4 / 39.0; lr 3e-3 with 6 epochs (24 iterations) -> 90.9 / 36.0. Hence
+:class:`TrainConfig` defaults to lr 1e-3 (safe for the wider default model too), 8 epochs,
+batch 8, 192 px crops (capped to the image size); :data:`CPU_SMALL_CONFIG` is that setting.
 """
 
 from __future__ import annotations
@@ -69,7 +73,7 @@ class TrainConfig:
     """Fine-tuning settings (defaults tuned for the small CPU model; see module docstring)."""
 
     epochs: int = 8
-    lr: float = 1e-4
+    lr: float = 1e-3
     batch_size: int = 8
     crop: int = 192                 # square random crop (capped to the image size)
     weight_decay: float = 0.0
@@ -102,7 +106,7 @@ class TrainConfig:
 
 
 PAPER_CONFIG = dict(epochs=30, lr=1e-5, batch_size=10, crop=256)
-CPU_SMALL_CONFIG = dict(epochs=8, lr=1e-4, batch_size=8, crop=192)
+CPU_SMALL_CONFIG = dict(epochs=8, lr=1e-3, batch_size=8, crop=192)
 
 
 # =============================================================================================

@@ -54,23 +54,46 @@ def gaussian_kernel(size: int = 7, sigma: float = 1.0, device: str | torch.devic
     return g / g.sum()
 
 
+def _shifts(x: torch.Tensor, offsets: list[tuple[int, int]], fill: float | bool) -> list[torch.Tensor]:
+    """Views of ``N x H x W`` ``x`` shifted by (dy, dx) in -1..1, outside filled with ``fill``."""
+    h, w = x.shape[-2:]
+    p = F.pad(x.unsqueeze(1), (1, 1, 1, 1), value=fill).squeeze(1)
+    return [p[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w] for dy, dx in offsets]
+
+
+_CROSS = [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)]
+_SQUARE = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+
+
 def find_boundaries(prediction: torch.Tensor) -> torch.Tensor:
     """Bool ``N x H x W``: grey dilation (3x3 cross) != grey erosion (3x3 square) of the label map.
 
-    Borders behave like kornia's geodesic border (padding never wins the max/min).
+    Borders behave like kornia's geodesic border (padding never wins the max/min). Shifted
+    element-wise max/min: much faster on CPU than max-pooling with a cross.
     """
-    p = prediction.unsqueeze(1).float()
-    dil = torch.maximum(F.max_pool2d(p, (3, 1), 1, (1, 0)), F.max_pool2d(p, (1, 3), 1, (0, 1)))
-    ero = -F.max_pool2d(-p, 3, 1, 1)
-    return (dil != ero).squeeze(1)
+    p = prediction.float()
+    dil = torch.stack(_shifts(p, _CROSS, float("-inf"))).amax(0)
+    ero = torch.stack(_shifts(p, _SQUARE, float("inf"))).amin(0)
+    return dil != ero
+
+
+def _cross_dilate(m: torch.Tensor) -> torch.Tensor:
+    """Binary dilation of ``N x H x W`` float 0/1 masks by the 3x3 cross (L1 ball of radius 1)."""
+    return torch.stack(_shifts(m, _CROSS, 0.0)).amax(0)
 
 
 def expand_boundaries(boundaries: torch.Tensor, radius: int) -> torch.Tensor:
-    """Binary dilation of ``N x H x W`` boundaries by the L1 ball of ``radius`` (0 = unchanged)."""
+    """Binary dilation of ``N x H x W`` boundaries by the L1 ball of ``radius`` (0 = unchanged).
+
+    Dilating ``radius`` times by the cross equals one dilation by :func:`l1_ball_kernel` (that is how
+    SML builds its kernels) and is much cheaper on CPU than a 1-channel convolution.
+    """
     if radius == 0:
         return boundaries
-    k = l1_ball_kernel(radius, boundaries.device).view(1, 1, 2 * radius + 1, 2 * radius + 1)
-    return F.conv2d(boundaries.unsqueeze(1).float(), k, padding=radius).squeeze(1) > 0.5
+    m = boundaries.float()
+    for _ in range(radius):
+        m = _cross_dilate(m)
+    return m > 0.5
 
 
 def boundary_suppression(score: torch.Tensor, prediction: torch.Tensor, boundary_width: int = 4,
@@ -83,14 +106,14 @@ def boundary_suppression(score: torch.Tensor, prediction: torch.Tensor, boundary
                          f"({boundary_iteration})")
     diff = boundary_width // boundary_iteration
     boundaries = find_boundaries(prediction)
-    ones = torch.ones(1, 1, 3, 3, device=score.device, dtype=score.dtype)
     out = score.unsqueeze(1)
     for it in range(boundary_iteration):
         prev = out
         radius = 0 if it == boundary_iteration - 1 else boundary_width - diff * it - 1
         non_boundary = (~expand_boundaries(boundaries, radius)).unsqueeze(1).to(score.dtype)
-        y = F.conv2d(F.pad(out * non_boundary, (1, 1, 1, 1), mode="replicate"), ones)
-        count = F.conv2d(F.pad(non_boundary, (1, 1, 1, 1), mode="replicate"), ones).round()
+        # 3x3 sums (SML: a conv with a ones kernel over replication-padded maps)
+        y = F.avg_pool2d(F.pad(out * non_boundary, (1, 1, 1, 1), mode="replicate"), 3, 1) * 9.0
+        count = (F.avg_pool2d(F.pad(non_boundary, (1, 1, 1, 1), mode="replicate"), 3, 1) * 9.0).round()
         avg = torch.where(count == 0, prev, y / count.clamp_min(1.0))
         out = torch.where(non_boundary == 0, avg, prev)  # update boundary pixels only
     return out.squeeze(1)

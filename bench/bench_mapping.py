@@ -1,0 +1,147 @@
+"""Benchmark the semantic TSDF map: integration and rendering time per frame, map memory.
+
+Runs on the real 7-Scenes frames (``../shared/data/7scenes-redkitchen-300``, 640x480) or,
+when absent, on a synthetic scene (``scim_ros.core.synth``).  Per voxel size it integrates the
+frames with the semantic update (labels + uncertainty + colour) and, as the baseline in the same
+run, TSDF(+colour)-only integration of the same frames into a second map; then renders every
+``--render-every``-th pose.  ``--threads`` compares Open3D thread counts (TBB,
+``o3d.utility.set_max_threads``) at the first voxel size.  Labels are a colour quantisation
+(40 classes) and uncertainty the inverse brightness: realistic spatial structure, no network.
+
+  python bench/bench_mapping.py                      # 300 frames, 2/3/5 cm, o3d threads 1
+  python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2
+
+Timings on a shared machine are distorted by other load: compare the ratios of one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _frames_7scenes(root: Path, n: int, stride: int):
+    from PIL import Image
+
+    K = np.loadtxt(root / "camera-intrinsics.txt")
+    for i in range(0, min(n * stride, 300), stride):
+        d = np.asarray(Image.open(root / f"frame-{i:06d}.depth.png")).astype(np.float32) / 1000.0
+        d[d > 60] = 0  # 65535 mm = invalid
+        c = np.asarray(Image.open(root / f"frame-{i:06d}.color.jpg").convert("RGB"))
+        T = np.loadtxt(root / f"frame-{i:06d}.pose.txt")
+        yield d, c, T, K
+
+
+def _frames_synth(n: int, stride: int):
+    from scim_ros.core.scene import Scene
+    from scim_ros.core.synth import cached_scene
+
+    sc = Scene.open(cached_scene(0, n_frames=n * stride, width=640, height=480)[0])
+    for k, fr in enumerate(sc.frames()):
+        if k % stride == 0:
+            yield fr.depth, fr.color, fr.pose, fr.K
+
+
+def _semantics(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q = (c[..., 0] // 64).astype(np.int32) * 16 + (c[..., 1] // 64) * 4 + c[..., 2] // 64
+    labels = (q % 40 + 1).astype(np.uint16)
+    unc = (1.0 - c.mean(-1) / 255.0).astype(np.float32)
+    return labels, unc
+
+
+def run(frames, voxel: float, o3d_threads: int, render_every: int, baseline: bool) -> dict:
+    from scim_ros.core.mapping import SemanticMap
+
+    sem = SemanticMap(voxel_size=voxel, o3d_threads=o3d_threads, block_count=200000)
+    base = SemanticMap(voxel_size=voxel, o3d_threads=o3d_threads, block_count=200000) if baseline else None
+    t_sem, t_sem_part, t_base, t_render, poses = [], [], [], [], []
+    K = None
+    for d, c, T, K in frames:
+        labels, unc = _semantics(c)
+        t0 = time.perf_counter()
+        sem.integrate(d, K, T, labels, unc, c)
+        t_sem.append(time.perf_counter() - t0)
+        t_sem_part.append(sem.stats()["last_semantic_ms"] / 1e3)
+        if base is not None:
+            t0 = time.perf_counter()
+            base.integrate(d, K, T, color=c)
+            t_base.append(time.perf_counter() - t0)
+        poses.append((T, d))
+    h, w = poses[0][1].shape
+    errs = []
+    sem.render(K, poses[0][0], w, h)  # first render sizes open3d's buffers (one-off, excluded)
+    for T, d in poses[::render_every]:
+        t0 = time.perf_counter()
+        r = sem.render(K, T, w, h)
+        t_render.append(time.perf_counter() - t0)
+        ok = r.valid & (d > 0)
+        errs.append(np.abs(r.depth[ok] - d[ok]))
+    t0 = time.perf_counter()
+    surf = sem.surface()
+    t_surface = time.perf_counter() - t0
+    st = sem.stats()
+    e = np.concatenate(errs) if errs else np.zeros(1)
+    ms = lambda v: 1e3 * float(np.median(v)) if len(v) else float("nan")  # noqa: E731
+    return {
+        "voxel": voxel, "threads": o3d_threads, "frames": len(t_sem), "size": f"{w}x{h}",
+        "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
+        "render_ms": ms(t_render), "renders": len(t_render), "surface_s": t_surface, "surface_points": len(surf),
+        "depth_err_median_m": float(np.median(e)), "depth_err_p90_m": float(np.percentile(e, 90)),
+        "blocks": st["blocks_used"], "mb_used": st["bytes_used"] / 1e6, "mb_allocated": st["bytes_allocated"] / 1e6,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=300, help="frames to integrate (after --stride)")
+    ap.add_argument("--stride", type=int, default=1)
+    ap.add_argument("--voxels", default="0.02,0.03,0.05", help="voxel sizes in metres, comma separated")
+    ap.add_argument("--threads", default="1", help="Open3D thread counts to compare at the first voxel size")
+    ap.add_argument("--render-every", type=int, default=10, help="render every n-th integrated pose")
+    ap.add_argument("--torch-threads", type=int, default=None)
+    ap.add_argument("--synthetic", action="store_true", help="use the synthetic scene even if 7-Scenes exists")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
+    data = Path(os.environ.get("SCIM_SHARED_DATA", REPO.parent / "shared" / "data")) / "7scenes-redkitchen-300"
+    use_real = data.exists() and not args.synthetic
+    src = f"7-Scenes redkitchen ({data})" if use_real else "synthetic scene synth_0_00 640x480"
+
+    def frames():
+        return _frames_7scenes(data, args.frames, args.stride) if use_real else _frames_synth(args.frames, args.stride)
+
+    voxels = [float(v) for v in args.voxels.split(",")]
+    threads = [int(t) for t in args.threads.split(",")]
+    print(f"data: {src}; torch threads {torch.get_num_threads()}; cpu count {os.cpu_count()}; "
+          f"load avg {os.getloadavg()[0]:.1f}", flush=True)
+    rows = []
+    for i, v in enumerate(voxels):
+        for th in threads if i == 0 else threads[:1]:
+            res = run(frames(), v, th, args.render_every, baseline=True)
+            rows.append(res)
+            print({k: (round(x, 4) if isinstance(x, float) else x) for k, x in res.items()}, flush=True)
+    print()
+    print(f"{'voxel':>6} {'o3d thr':>7} {'frames':>6} {'integr+sem ms':>13} {'sem part ms':>11} {'tsdf-only ms':>12} "
+          f"{'ratio':>6} {'render ms':>9} {'depth err med':>13} {'blocks':>7} {'MB used':>8} {'MB alloc':>8}")
+    for r in rows:
+        ratio = r["integrate_ms"] / r["tsdf_only_ms"] if r["tsdf_only_ms"] == r["tsdf_only_ms"] else float("nan")
+        print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
+              f"{r['semantic_part_ms']:>11.1f} {r['tsdf_only_ms']:>12.1f} {ratio:>6.2f} {r['render_ms']:>9.1f} "
+              f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}")
+    print(f"\ngoals: integration with semantics <= 30 ms/frame at 3 cm, rendering <= 40 ms/frame ({rows[0]['size']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(REPO))
+    raise SystemExit(main())
