@@ -14,34 +14,20 @@ nodes:
     parameters:
       - player.yaml
       - mode: lossless
-        wait_for_topics: ["/scim/semantics/labels"]
+        wait_for_topics: ["/scim/map/keyframes"]   # integrated by the mapper
         max_in_flight: 2
         call_finalize: true
 
-  # ------------------------------------------------------------------------------------------
-  # PIPELINE NODES -- placeholders, disabled: their names, modules and parameters are owned by the
-  # pipeline engineer. The modules exist (scim_ros/ros/<name>_node.py, config/<name>.yaml); check
-  # which nodes run in-process together (test/test_graph_e2e.py starts discovery_node with the
-  # mapping + rendering + discovery files) and which output the player should wait for, then set
-  # enabled: true. Until then this graph is player + recorder only.
-  # ------------------------------------------------------------------------------------------
   - name: segmentation
     module: scim_ros.ros.segmentation_node
     parameters: [segmentation.yaml]
-    enabled: false         # TODO(pipeline)
-  - name: mapping
-    module: scim_ros.ros.mapping_node
-    parameters: [mapping.yaml]
-    enabled: false         # TODO(pipeline)
-  - name: rendering
-    module: scim_ros.ros.rendering_node
-    parameters: [rendering.yaml]
-    enabled: false         # TODO(pipeline)
-  - name: discovery
+
+  # The mapper process: three rclpy nodes (mapping, rendering, discovery) around one map; it is not
+  # renamed and its parameters are keyed by those node names (docs/architecture.md).
+  - name: mapper
     module: scim_ros.ros.discovery_node
-    parameters: [discovery.yaml]
-    enabled: false         # TODO(pipeline): serves /scim/finalize, publishes /scim/pseudolabels(/classes)
-  # ------------------------------------------------------------------------------------------
+    ros_nodes: [mapping, rendering, discovery]
+    parameters: [mapping.yaml, rendering.yaml, discovery.yaml]
 
   - name: recorder
     module: scim_ros.ros.recorder_node

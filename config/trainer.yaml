@@ -15,8 +15,8 @@ trainer:
     max_frames: 0
     # fine-tuning epochs
     epochs: 8
-    # learning rate (Adam)
-    lr: 0.0001
+    # learning rate (Adam); 1e-3 for the small CPU model (1e-4 did not learn the novel class, see core.training)
+    lr: 0.001
     # frames per batch
     batch_size: 8
     # square random crop in pixels (capped to the image size)

@@ -71,13 +71,25 @@ def node_specs(config_path: str | os.PathLike) -> list[dict]:
         remaps = [tuple(r.split(":=", 1)) if isinstance(r, str) else tuple(r) for r in remaps]
         specs.append({"name": str(n["name"]), "executable": exe, "parameters": params, "remappings": remaps,
                       "env": {str(k): str(v) for k, v in (n.get("env") or {}).items()},
-                      "required": bool(n.get("required", True)), "end": bool(n.get("end", False))})
+                      "required": bool(n.get("required", True)), "end": bool(n.get("end", False)),
+                      # several rclpy nodes in one process: no __node rename, dict params keyed by node name
+                      "ros_nodes": [str(r) for r in n.get("ros_nodes") or []]})
     return specs
 
 
 def launch_options(config_path: str | os.PathLike) -> dict:
     data = yaml.safe_load(Path(config_path).read_text())
     return dict(data.get("launch") or {})
+
+
+def _keyed_params_file(p: dict) -> str:
+    """``{node: {param: value}}`` of a multi-node process as a params file (launch_ros would apply a dict to all)."""
+    import tempfile
+
+    fd, name = tempfile.mkstemp(prefix="scim_launch_", suffix=".yaml")
+    with os.fdopen(fd, "w") as f:
+        yaml.safe_dump({k: {"ros__parameters": v} for k, v in p.items()}, f)
+    return name
 
 
 def _setup(context, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003 - launch's OpaqueFunction signature
@@ -92,8 +104,12 @@ def _setup(context, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003 - launch's
         actions += [SetEnvironmentVariable("FASTRTPS_DEFAULT_PROFILES_FILE", prof),
                     SetEnvironmentVariable("FASTDDS_DEFAULT_PROFILES_FILE", prof)]
     for spec in node_specs(path):
-        node = Node(package=PACKAGE, executable=spec["executable"], name=spec["name"], output="screen",
-                    parameters=spec["parameters"], remappings=spec["remappings"],
+        params = spec["parameters"]
+        if spec["ros_nodes"]:
+            params = [_keyed_params_file(p) if isinstance(p, dict) else p for p in params]
+        node = Node(package=PACKAGE, executable=spec["executable"],
+                    name=None if spec["ros_nodes"] else spec["name"], output="screen",
+                    parameters=params, remappings=spec["remappings"],
                     additional_env=spec["env"] or None)
         actions.append(node)
 

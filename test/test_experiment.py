@@ -124,6 +124,21 @@ def test_clusters_are_evaluated_unsupervised_after_cluster_ids() -> None:
     assert r2["per_class_iou"][1] == pytest.approx(6 / 11)
 
 
+def test_evaluate_clusters_keeps_hundreds_of_clusters_apart() -> None:
+    """MCL makes hundreds of clusters: folding them into one id would merge unrelated ones."""
+    gt = np.zeros((10, 60), np.uint16)
+    gt[:, :30] = 1
+    gt[:, 30:] = 2
+    clusters = np.arange(600, dtype=np.int32).reshape(10, 60)    # every pixel its own cluster
+    clusters[:, :30] = 300                                       # ... except the wall: one big cluster
+    clusters[:, 30:] = 450                                       # and the floor: another one, id > 200
+    r = ex.evaluate_clusters([gt], [clusters], novel_ids=(TV,))
+    assert r["miou"] == pytest.approx(1.0)
+    assert r["matching"] == {301: 1, 451: 2}
+    with pytest.raises(ValueError, match="1 ground-truth frames but 2"):
+        ex.evaluate_clusters([gt], [clusters, clusters])
+
+
 def test_records_to_eval_pairs_sources_and_errors() -> None:
     gt = _scene_gt()
     rec = SimpleNamespace(pred_labels=np.ones_like(gt), rendering=SimpleNamespace(labels=np.full_like(gt, 2)))

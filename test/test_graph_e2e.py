@@ -112,7 +112,7 @@ class Probe:
         self.ex.add_node(self.node)
         self.status: list[dict] = []
         self.node.create_subscription(String, "/scim/status", lambda m: self.status.append(json.loads(m.data)),
-                                      common.make_qos("reliable", 100, "transient_local"))
+                                      common.make_qos("reliable", 100))  # volatile: matches every publisher
         self.finalize_cli = self.node.create_client(Trigger, "/scim/finalize")
         self._Trigger = Trigger
 

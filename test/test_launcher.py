@@ -196,3 +196,24 @@ def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stdout + res.stderr
     assert "[recorder]" in res.stdout and "[player  ]" in res.stdout
     assert bag.bag_info(tmp_path / "out").topics["/camera/color/image_raw"][1] == 30
+
+
+def test_multi_node_process_is_not_renamed_and_params_are_keyed(tmp_path: Path) -> None:
+    """The mapper process runs three rclpy nodes: no __node remap, overrides keyed by each node's name."""
+    cfg = launcher.load_config(REPO / "config" / "graph_online.yaml",
+                               ["mapping.voxel_size=0.05", "discovery.n_calls=7", "player.bag=bags/x"])
+    mapper = next(n for n in cfg.nodes if n.name == "mapper")
+    assert mapper.ros_nodes == ["mapping", "rendering", "discovery"]
+    cmd = launcher.node_command(mapper, tmp_path)
+    assert not any(a.startswith("__node:=") for a in cmd)
+    files = [Path(cmd[i + 1]) for i, a in enumerate(cmd) if a == "--params-file" and str(cmd[i + 1]).startswith(str(tmp_path))]
+    docs = [yaml.safe_load(f.read_text()) for f in files]
+    assert {"mapping": {"ros__parameters": {"voxel_size": 0.05}}} in docs
+    assert {"discovery": {"ros__parameters": {"n_calls": 7}}} in docs
+    player = next(n for n in cfg.nodes if n.name == "player")
+    assert "__node:=player" in launcher.node_command(player, tmp_path)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"nodes": [{"name": "m", "module": "x", "ros_nodes": ["a"],
+                                              "parameters": [{"voxel_size": 1}]}]}))
+    with pytest.raises(launcher.LaunchError, match="keyed by its ros_nodes"):
+        launcher.load_config(bad)

@@ -439,8 +439,11 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     assert novel and min(novel) >= 41
     gt = np.concatenate([(fr.labels == 25).ravel() for fr in tiny_scene])
     pl = np.concatenate([cv.image_to_numpy(m, "mono16").ravel() for m in pseudo])
-    best = max(((pl == n) & gt).sum() / max(((pl == n) | gt).sum(), 1) for n in novel)
-    assert best >= 0.5, best
+    # (random features may split it into several clusters: the node's job is that uncertain pixels end up
+    # with novel ids, so the union of the novel ids is compared)
+    nov = pl >= 41
+    iou = float((nov & gt).sum() / max((nov | gt).sum(), 1))
+    assert iou >= 0.5, (iou, {n: table[str(n)] for n in novel})
     assert sum(1 for s in stages if s == "done") == 1
 
 

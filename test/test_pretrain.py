@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,7 @@ def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
     assert [s["seed"] for s in tr["data"]["train"]] == [1000, 1001] and tr["data"]["train_frames"] == 6
     assert [s["seed"] for s in tr["data"]["val"]] == [900] and tr["iterations"] == 4
     assert [h["iteration"] for h in tr["history"]] == [2, 4]
+    assert tr["train_cpu_s"] > 0 and tr["threads"] == 1 and len(tr["loadavg_start"]) == 3  # honest timing
     assert tr["val"]["miou"] == pytest.approx(max(h["miou"] for h in tr["history"]), abs=1e-3)  # best kept
     assert not pretrain.last_state_path(tmp_path / "cut.pt").exists()
 
@@ -97,3 +99,11 @@ def test_cached_test_model_loads_and_predicts() -> None:
     rgb = np.zeros((1, 120, 160, 3), np.uint8)
     r = s.predict(rgb)
     assert r.labels.shape == (1, 120, 160) and r.features.shape[2:] == (15, 20)
+
+
+def test_default_config_is_the_default_architecture() -> None:
+    """The shipped base model must be what ``build_default_model`` builds (others load or extend it)."""
+    cfg = pretrain.CONFIGS["default"]
+    assert cfg.model == seg.DEFAULT_LIGHT_CONFIG and cfg.file_name == seg.DEFAULT_MODEL_FILE
+    assert pretrain.MODEL_DIR / cfg.file_name == seg.default_checkpoint_path() or "SCIM_MODEL" in os.environ
+    assert cfg.width == 320 and cfg.height == 240  # validated at the inference resolution

@@ -277,7 +277,7 @@ def world_up(poses: Sequence[np.ndarray]) -> np.ndarray:
     return -down / n if n > 0 else np.array([0.0, 0.0, 1.0])
 
 
-def map_picture(surface: Any, up: np.ndarray, path: Path, max_points: int = 40000, seed: int = 0) -> Path:
+def map_picture(surface: Any, up: np.ndarray, path: Path, max_points: int = 25000, seed: int = 0) -> Path:
     """The semantic map in 3D: voxels coloured by class and by mean uncertainty (ceiling left out)."""
     import matplotlib
 
@@ -458,8 +458,7 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
                                   descriptors=names, n_calls=cfg.n_calls, delta=float(delta), seed=cfg.seed,
                                   min_novel_pixels=cfg.min_novel_pixels, descriptor_settings=settings)
         res = dc.run_discovery(records, surface, dcfg, out_dir=scene_dir / f"discovery_{variant_slug(names)}")
-        clus = evaluate(experiment.records_to_eval_pairs(records, gts, [experiment.cluster_ids(c) for c in res.clusters]),
-                        supervised=False)
+        clus = experiment.evaluate_clusters(gts, res.clusters, novel_ids)
         pls = evaluate(experiment.records_to_eval_pairs(records, gts, res.pseudolabels))
         weights = {NAMES_SHORT.get(k, k): f"{v:.2f}" for k, v in res.weights.items()}
         ablation[f"clustering: {label}"] = {"kind": "clustering", "descriptors": list(names),
@@ -503,8 +502,7 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         nr = baselines.nakajima_discover(records, float(delta), surface, use_geometry=use_geom,
                                          n_calls=cfg.nakajima_calls, frame_step=nak_step,
                                          samples_per_frame=cfg.samples_per_frame, seed=cfg.seed)
-        clus = evaluate(experiment.records_to_eval_pairs(records, gts, [experiment.cluster_ids(c) for c in nr.clusters]),
-                        supervised=False)
+        clus = experiment.evaluate_clusters(gts, nr.clusters, novel_ids)
         pls_imgs, table = compile_from_clusters(records, nr.clusters, float(delta), cfg.min_novel_pixels)
         pls = evaluate(experiment.records_to_eval_pairs(records, gts, pls_imgs))
         ablation[f"Nakajima clustering: {label}"] = {"kind": "clustering", "info": {"3D": "-"},
@@ -667,9 +665,11 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
     if opt_sc is not None:
         o = opt_sc["optimisation"]
         c = o["correlation"]
+        every = max(1, cfg.n_calls // max(1, cfg.opt_points))
         lines += ["## Optimisation objective vs true clustering performance", "",
-                  f"{opt_sc['name']}, SCIM with {variant_label(o['descriptors'])}: every "
-                  f"{max(1, cfg.n_calls // max(1, cfg.opt_points))}th optimisation call re-clustered and scored "
+                  f"{opt_sc['name']}, SCIM with {variant_label(o['descriptors'])}: "
+                  + (f"every {every}-th" if every > 1 else "every")
+                  + " optimisation call re-clustered (same fast HDBSCAN graph as the search) and scored "
                   "against the ground truth of all samples (the objective only sees confident rendered labels). "
                   + (f"Pearson r = {c['pearson']:.2f}, Spearman rho = {c['spearman']:.2f} over {len(o['call'])} "
                      "calls." if c["pearson"] is not None else "Too few distinct values for a correlation."), "",

@@ -28,11 +28,17 @@ def scene_frames(scene: str | os.PathLike | Scene, every: int = 1) -> Iterator[F
 
 
 def evaluate_predictions(pairs: Iterable[tuple[np.ndarray, np.ndarray]], supervised: bool = True,
-                         novel_ids: Sequence[int] = classes.NOVEL_CLASS_IDS) -> dict[str, Any]:
-    """Paper metrics over ``(gt, pred)`` pairs; ``supervised=False`` for clusterings (ids 1.. = clusters)."""
-    ev = Evaluator(num_pred_ids=200, supervised_ids=range(1, classes.NUM_CLASSES + 1) if supervised else ())
+                         novel_ids: Sequence[int] = classes.NOVEL_CLASS_IDS, num_pred_ids: int = 200
+                         ) -> dict[str, Any]:
+    """Paper metrics over ``(gt, pred)`` pairs; ``supervised=False`` for clusterings (ids 1.. = clusters).
+
+    Prediction ids >= ``num_pred_ids`` are folded into the last id (raise it for clusterings with
+    many clusters, see :func:`cluster_ids`).
+    """
+    ev = Evaluator(num_pred_ids=num_pred_ids,
+                   supervised_ids=range(1, classes.NUM_CLASSES + 1) if supervised else ())
     for gt, pred in pairs:
-        ev.update(gt, np.minimum(pred, 199))
+        ev.update(gt, np.minimum(pred, num_pred_ids - 1))
     if ev.frames == 0:
         raise ValueError("no frames with ground truth to evaluate")
     return ev.result(novel_class_ids=novel_ids)
@@ -188,10 +194,12 @@ def comparison_picture(path: str | os.PathLike, scene: str | os.PathLike,
         row = [fr.color, colorize(fr.labels if fr.labels is not None else np.zeros(fr.depth.shape, np.uint16))]
         unc_img = None
         for seg in models.values():
-            res = seg.predict(fr.color[None], return_logits=False)
-            row.append(colorize(res.labels[0]))
-            if unc_img is None:
+            if unc_img is None:   # the uncertainty is costly: only the first model's is shown
+                res = seg.predict(fr.color[None], return_logits=False)
+                row.append(colorize(res.labels[0]))
                 unc_img = heat(res.uncertainty[0])
+            else:
+                row.append(colorize(predict_labels(seg, fr.color[None])[0]))
         row.append(unc_img)
         rows.append(row)
     titles = ["rgb", "ground truth", *models, f"uncertainty ({next(iter(models))})"]
@@ -211,10 +219,27 @@ def pct(v: float | None) -> str:
 def cluster_ids(clusters: np.ndarray, max_id: int = 199) -> np.ndarray:
     """Cluster ids (-1 noise, 0..K-1) as prediction ids for the unsupervised evaluation: c -> c + 1, noise 0.
 
-    Clusters beyond ``max_id - 1`` are folded into ``max_id`` (the evaluator has 200 prediction ids).
+    Clusters beyond ``max_id - 1`` are folded into ``max_id`` (by default the evaluator has 200
+    prediction ids; :func:`evaluate_clusters` sizes it to the clustering instead).
     """
     c = np.asarray(clusters).astype(np.int64)
+    if max_id < 1 or max_id > np.iinfo(np.uint16).max:
+        raise ValueError(f"cluster_ids: max_id must be in 1..65535, got {max_id}")
     return np.clip(c + 1, 0, max_id).astype(np.uint16)
+
+
+def evaluate_clusters(gts: Sequence[np.ndarray], clusters: Sequence[np.ndarray],
+                      novel_ids: Sequence[int] = classes.NOVEL_CLASS_IDS) -> dict[str, Any]:
+    """Unsupervised evaluation (plain Hungarian) of dense clusterings (-1 = noise / no prediction).
+
+    The evaluator gets one prediction id per cluster, however many there are (MCL can make hundreds).
+    """
+    if len(gts) != len(clusters):
+        raise ValueError(f"evaluate_clusters: {len(gts)} ground-truth frames but {len(clusters)} cluster frames")
+    top = max((int(np.max(c)) for c in clusters if np.size(c)), default=-1)
+    n_ids = max(200, top + 2)
+    return evaluate_predictions(((g, cluster_ids(c, n_ids - 1)) for g, c in zip(gts, clusters)),
+                                supervised=False, novel_ids=novel_ids, num_pred_ids=n_ids)
 
 
 def records_to_eval_pairs(records: Sequence[Any], gts: Sequence[np.ndarray],

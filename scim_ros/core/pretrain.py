@@ -78,7 +78,12 @@ class PretrainConfig:
 
 
 CONFIGS: dict[str, PretrainConfig] = {
-    "default": PretrainConfig(),
+    # the shipped base model (cache/models/base_resnet18_v3plus.pt); see the module docstring for the measurements
+    "default": PretrainConfig(
+        train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
+        frames_per_scene=16, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
+        batch_size=8, iterations=1600, lr=3e-3, warmup=50, val_every=200, num_threads=2,
+    ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
         # many scenes with few frames each: scene diversity matters more than frames (val mIoU .35 vs .21)
@@ -338,12 +343,13 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
 
-    t_data = time.perf_counter()
+    load_start = os.getloadavg()
+    t_data, c_data = time.perf_counter(), time.process_time()
     train_set = load_frames(cfg.train_seeds, cfg.frames_per_scene, cfg.width, cfg.height, progress=progress)
     # validation scenes all contain the novel classes: calibration of delta and AUROC need them
     val_set = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
                           novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress)
-    t_data = time.perf_counter() - t_data
+    t_data, c_data = time.perf_counter() - t_data, time.process_time() - c_data
     train_targets = labels_to_targets(train_set.labels)
     say(f"pretrain[{cfg.name}]: {len(train_set)} train frames from {len(cfg.train_seeds)} scenes, "
         f"{len(val_set)} val frames, data {t_data:.0f}s")
@@ -353,7 +359,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda it: poly_lr(it, cfg.iterations, cfg.warmup, cfg.poly_power))
-    start, best, best_state, history, train_time = 0, -1.0, None, [], 0.0
+    start, best, best_state, history, train_time, train_cpu = 0, -1.0, None, [], 0.0, 0.0
     n = len(train_set)
     order, pos = torch.randperm(n, generator=gen), 0  # epoch order; part of the resumable state
     last = last_state_path(out)
@@ -371,6 +377,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         torch.set_rng_state(st["torch_rng"])
         start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
         history, train_time = list(st["history"]), float(st["train_time"])
+        train_cpu = float(st.get("train_cpu", 0.0))
         if "order" in st:
             order, pos = st["order"], int(st["pos"])
         say(f"pretrain[{cfg.name}]: resumed at iteration {start}/{cfg.iterations} (best mIoU {best:.3f})")
@@ -381,7 +388,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         r = evaluate(seg.Segmenter(model, meta, device=device), val_set)
         score = r["miou"]
         history.append({"iteration": it, "miou": round(score, 4), "pixel_acc": round(r["pixel_acc"], 4),
-                        "auroc_sml": round(r.get("auroc_sml", float("nan")), 4)})
+                        "auroc_sml": round(r.get("auroc_sml", float("nan")), 4), "train_s": round(train_time, 1),
+                        "cpu_s": round(train_cpu, 1), "loadavg": round(os.getloadavg()[0], 2)})
         if score > best:
             best = score
             best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
@@ -392,7 +400,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         _atomic_torch_save({"config": cfg.to_meta(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                             "scheduler": sched.state_dict(), "gen": gen.get_state(),
                             "torch_rng": torch.get_rng_state(), "iteration": it, "best": best,
-                            "best_state": best_state, "history": history, "train_time": train_time,
+                            "best_state": best_state, "history": history, "train_time": train_time, "train_cpu": train_cpu,
                             "order": order, "pos": pos}, last)
 
     bar = None
@@ -401,7 +409,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
 
         bar = tqdm(total=cfg.iterations, initial=start, desc=f"pretrain[{cfg.name}]", unit="it")
     model.train()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     it = start
     try:
         for it in range(start, cfg.iterations):
@@ -425,10 +433,11 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             done = it + 1
             if done % cfg.val_every == 0 or done == cfg.iterations:
                 train_time += time.perf_counter() - t0
+                train_cpu += time.process_time() - c0
                 score = validate(done)
                 save_last(done)
                 say(f"pretrain[{cfg.name}]: it {done} loss {float(loss.detach()):.3f} val mIoU {score:.3f} best {best:.3f}")
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
     finally:
         if bar is not None:
             bar.close()
@@ -453,7 +462,9 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
                                           "train_frames": len(train_set), "val_frames": len(val_set)},
         "iterations": cfg.iterations, "iterations_this_run": iters_run, "train_time_s": round(train_time, 1),
         "it_per_s": round(iters_run / max(train_time, 1e-9), 3) if iters_run else None,
-        "data_time_s": round(t_data, 1), "history": history,
+        "data_time_s": round(t_data, 1), "data_cpu_s": round(c_data, 1), "train_cpu_s": round(train_cpu, 1),
+        "threads": torch.get_num_threads(), "loadavg_start": [round(v, 2) for v in load_start],
+        "loadavg_end": [round(v, 2) for v in os.getloadavg()], "history": history,
         "val": {k: v for k, v in r.items() if not k.startswith("_")},
         "novel_class_ids": list(classes.NOVEL_CLASS_IDS), "ignore": "0 and novel ids mapped to ignore",
     }

@@ -179,11 +179,48 @@ def _cast(smap: SemanticMap, blocks: o3c.Tensor, K: np.ndarray, E: np.ndarray, x
         out[a][y0:y0 + h, x0:x0 + w] = t.reshape(out[a][y0:y0 + h, x0:x0 + w].shape)
 
 
-def _hit_voxels(smap: SemanticMap, pix: torch.Tensor, depth: torch.Tensor, K: np.ndarray, pose: np.ndarray,
-                width: int) -> torch.Tensor:
+class _BlockTable:
+    """Dense block -> buffer-index table over the bounding box of the view's blocks: voxel
+    look-ups for ~1e5 hit points without sorting or hashing them (others fall back to hashing)."""
+
+    def __init__(self, smap: SemanticMap, blocks: o3c.Tensor) -> None:
+        self.smap = smap
+        keys = _to_torch(blocks).to(torch.int64)
+        self.lo = keys.min(0).values
+        self.dims = keys.max(0).values - self.lo + 1
+        self.table = None
+        if int(torch.prod(self.dims)) <= 20_000_000:
+            buf, ok = smap.grid.hashmap().find(blocks)
+            buf_t = torch.where(_to_torch(ok), _to_torch(buf).to(torch.int64), torch.full_like(keys[:, 0], -1))
+            rel = keys - self.lo
+            self.table = torch.full((int(torch.prod(self.dims)),), -1, dtype=torch.int64, device=keys.device)
+            self.table[(rel[:, 0] * self.dims[1] + rel[:, 1]) * self.dims[2] + rel[:, 2]] = buf_t
+
+    def linear(self, cells: torch.Tensor) -> torch.Tensor:
+        """Flat voxel index of integer cells (N, 3); -1 where unallocated."""
+        if self.table is None or cells.shape[0] == 0:
+            return self.smap._linear_of_cells(cells)
+        r = self.smap.block_resolution
+        blk = torch.div(cells, r, rounding_mode="floor")
+        loc = cells - blk * r
+        rel = blk - self.lo
+        inside = ((rel >= 0) & (rel < self.dims)).all(1)
+        rel = torch.where(inside[:, None], rel, torch.zeros_like(rel))
+        buf = torch.where(inside, self.table[(rel[:, 0] * self.dims[1] + rel[:, 1]) * self.dims[2] + rel[:, 2]],
+                          torch.full_like(rel[:, 0], -1))
+        lin = torch.where(buf >= 0, buf * self.smap._res3 + (loc[:, 2] * r + loc[:, 1]) * r + loc[:, 0],
+                          torch.full_like(buf, -1))
+        miss = (~inside).nonzero().squeeze(1)
+        if miss.numel():
+            lin[miss] = self.smap._linear_of_cells(cells[miss])
+        return lin
+
+
+def _hit_voxels(smap: SemanticMap, table: _BlockTable, pix: torch.Tensor, depth: torch.Tensor, K: np.ndarray,
+                pose: np.ndarray, width: int) -> torch.Tensor:
     """Flat index of the voxel hit at each pixel (-1 if none): the cell containing the hit point
     (voxel ``i`` is centred in cell ``[i, i+1) * voxel_size``), i.e. the nearest voxel; if that
-    one was never observed, the first observed of the 8 cells of the trilinear stencil."""
+    one was never observed, the first observed of the 8 nearest voxel centres."""
     tdev = pix.device
     if pix.numel() == 0:
         return torch.zeros((0,), dtype=torch.int64, device=tdev)
@@ -193,15 +230,14 @@ def _hit_voxels(smap: SemanticMap, pix: torch.Tensor, depth: torch.Tensor, K: np
     pc = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
     pw = pc @ torch.as_tensor(pose[:3, :3], device=tdev).T + torch.as_tensor(pose[:3, 3], device=tdev)
     xv = pw / smap.voxel_size
-    cells = torch.floor(xv).to(torch.int64)
-    lin = smap._linear_of_cells(cells)
+    lin = table.linear(torch.floor(xv).to(torch.int64))
     w = _to_torch(smap.grid.attribute("weight")).reshape(-1)
     bad = (lin < 0) | (w[lin.clamp(min=0)] <= 0)
     if bool(bad.any()):
         bi = bad.nonzero().squeeze(1)
         base = torch.floor(xv[bi] - 0.5).to(torch.int64)  # stencil of the 8 nearest voxel centres
         off = torch.tensor([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=torch.int64, device=tdev)
-        cand = smap._linear_of_cells((base[:, None, :] + off[None]).reshape(-1, 3)).reshape(-1, 8)
+        cand = table.linear((base[:, None, :] + off[None]).reshape(-1, 3)).reshape(-1, 8)
         good = (cand >= 0) & (w[cand.clamp(min=0)] > 0)
         first = torch.argmax(good.to(torch.uint8), dim=1)
         pick = torch.gather(cand, 1, first[:, None]).squeeze(1)
@@ -238,7 +274,7 @@ def _render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heig
     _cast(smap, blocks, K, E, 0, 0, W8, H8, attrs, wt, cap, full)
     depth = full["depth"][:height, :width].contiguous()
     hit_idx = (depth.reshape(-1) > 0).nonzero().squeeze(1)
-    lin_hit = _hit_voxels(smap, hit_idx, depth.reshape(-1)[hit_idx], K, pose, width)
+    lin_hit = _hit_voxels(smap, _BlockTable(smap, blocks), hit_idx, depth.reshape(-1)[hit_idx], K, pose, width)
     ok = lin_hit >= 0
     hit_idx, lin_hit = hit_idx[ok], lin_hit[ok]
     hit = torch.zeros(height * width, dtype=torch.bool, device=tdev)

@@ -363,8 +363,11 @@ def build_model(arch: str = "deeplabv3", backbone: str = "resnet50", num_classes
 
 
 # default light model for CPU robots (chosen by bench/bench_segmentation.py, see docs in there)
+# base_width 32 / 96 channels (pretrain owner, measured under load, 1 thread): 0.51 vs 1.23 CPU-s per training
+# iteration (batch 8, 160x120 crops) and 77 vs 169 CPU-ms per 320x240 frame at inference vs width 64 / 128 ch,
+# so about twice the iterations fit the 2-core training budget.
 DEFAULT_LIGHT_CONFIG: dict[str, Any] = {"arch": "deeplabv3plus", "backbone": "resnet18", "output_stride": 16,
-                                        "aspp_channels": 128, "decoder_channels": 128}
+                                        "aspp_channels": 96, "decoder_channels": 96, "base_width": 32}
 
 
 def build_default_model(num_classes: int = 40, aux: bool = False) -> SegmentationModel:

@@ -29,7 +29,7 @@ PARAMS: list[Param] = [
     Param("classes_file", "", "class table JSON when the bag has no /scim/pseudolabels/classes (empty = the bag's)"),
     Param("max_frames", 0, "use at most this many frames of the bag (0 = all)"),
     Param("epochs", 8, "fine-tuning epochs"),
-    Param("lr", 1e-4, "learning rate (Adam)"),
+    Param("lr", 1e-3, "learning rate (Adam); 1e-3 for the small CPU model (1e-4 did not learn the novel class, see core.training)"),
     Param("batch_size", 8, "frames per batch"),
     Param("crop", 192, "square random crop in pixels (capped to the image size)"),
     Param("max_iters_per_epoch", 0, "cap iterations per epoch (0 = one pass over the data)"),
