@@ -4,12 +4,12 @@ Runs on the real 7-Scenes frames (``../shared/data/7scenes-redkitchen-300``, 640
 when absent, on a synthetic scene (``scim_ros.core.synth``).  Per voxel size it integrates the
 frames with the semantic update (labels + uncertainty + colour) and, as the baseline in the same
 run, TSDF(+colour)-only integration of the same frames into a second map; then renders every
-``--render-every``-th pose.  ``--threads`` compares Open3D thread counts (TBB,
-``o3d.utility.set_max_threads``) at the first voxel size.  Labels are a colour quantisation
+``--render-every``-th pose.  ``--threads`` / ``--torch-threads`` compare Open3D (TBB,
+``o3d.utility.set_max_threads``) and torch thread counts of the map at the first voxel size.  Labels are a colour quantisation
 (40 classes) and uncertainty the inverse brightness: realistic spatial structure, no network.
 
-  python bench/bench_mapping.py                      # 300 frames, 2/3/5 cm, o3d threads 1
-  python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2
+  python bench/bench_mapping.py                      # 300 frames, 2/3/5 cm, o3d 1 / torch 1 threads
+  python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2 --torch-threads 1,2
 
 Timings on a shared machine are distorted by other load: compare the ratios of one run.
 """
@@ -56,11 +56,12 @@ def _semantics(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return labels, unc
 
 
-def run(frames, voxel: float, o3d_threads: int, render_every: int, baseline: bool) -> dict:
+def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every: int, baseline: bool) -> dict:
     from scim_ros.core.mapping import SemanticMap
 
-    sem = SemanticMap(voxel_size=voxel, o3d_threads=o3d_threads, block_count=200000)
-    base = SemanticMap(voxel_size=voxel, o3d_threads=o3d_threads, block_count=200000) if baseline else None
+    kw = dict(voxel_size=voxel, o3d_threads=o3d_threads, torch_threads=torch_threads, block_count=200000)
+    sem = SemanticMap(**kw)
+    base = SemanticMap(**kw) if baseline else None
     t_sem, t_sem_part, t_base, t_render, poses = [], [], [], [], []
     K = None
     for d, c, T, K in frames:
@@ -90,7 +91,7 @@ def run(frames, voxel: float, o3d_threads: int, render_every: int, baseline: boo
     e = np.concatenate(errs) if errs else np.zeros(1)
     ms = lambda v: 1e3 * float(np.median(v)) if len(v) else float("nan")  # noqa: E731
     return {
-        "voxel": voxel, "threads": o3d_threads, "frames": len(t_sem), "size": f"{w}x{h}",
+        "voxel": voxel, "threads": o3d_threads, "torch_threads": torch_threads, "frames": len(t_sem), "size": f"{w}x{h}",
         "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
         "render_ms": ms(t_render), "renders": len(t_render), "surface_s": t_surface, "surface_points": len(surf),
         "depth_err_median_m": float(np.median(e)), "depth_err_p90_m": float(np.percentile(e, 90)),
@@ -105,14 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--voxels", default="0.02,0.03,0.05", help="voxel sizes in metres, comma separated")
     ap.add_argument("--threads", default="1", help="Open3D thread counts to compare at the first voxel size")
     ap.add_argument("--render-every", type=int, default=10, help="render every n-th integrated pose")
-    ap.add_argument("--torch-threads", type=int, default=None)
+    ap.add_argument("--torch-threads", default="1", help="torch thread counts of the map (scoped) to compare")
     ap.add_argument("--synthetic", action="store_true", help="use the synthetic scene even if 7-Scenes exists")
     args = ap.parse_args(argv)
 
     import torch
-
-    if args.torch_threads:
-        torch.set_num_threads(args.torch_threads)
     data = Path(os.environ.get("SCIM_SHARED_DATA", REPO.parent / "shared" / "data")) / "7scenes-redkitchen-300"
     use_real = data.exists() and not args.synthetic
     src = f"7-Scenes redkitchen ({data})" if use_real else "synthetic scene synth_0_00 640x480"
@@ -122,20 +120,22 @@ def main(argv: list[str] | None = None) -> int:
 
     voxels = [float(v) for v in args.voxels.split(",")]
     threads = [int(t) for t in args.threads.split(",")]
-    print(f"data: {src}; torch threads {torch.get_num_threads()}; cpu count {os.cpu_count()}; "
+    tthreads = [int(t) for t in args.torch_threads.split(",")]
+    print(f"data: {src}; torch default threads {torch.get_num_threads()}; cpu count {os.cpu_count()}; "
           f"load avg {os.getloadavg()[0]:.1f}", flush=True)
     rows = []
     for i, v in enumerate(voxels):
-        for th in threads if i == 0 else threads[:1]:
-            res = run(frames(), v, th, args.render_every, baseline=True)
+        combos = [(th, tthreads[0]) for th in threads] + [(threads[0], tt) for tt in tthreads[1:]]
+        for th, tt in combos if i == 0 else combos[:1]:
+            res = run(frames(), v, th, tt, args.render_every, baseline=True)
             rows.append(res)
             print({k: (round(x, 4) if isinstance(x, float) else x) for k, x in res.items()}, flush=True)
     print()
-    print(f"{'voxel':>6} {'o3d thr':>7} {'frames':>6} {'integr+sem ms':>13} {'sem part ms':>11} {'tsdf-only ms':>12} "
+    print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'frames':>6} {'integr+sem ms':>13} {'sem part ms':>11} {'tsdf-only ms':>12} "
           f"{'ratio':>6} {'render ms':>9} {'depth err med':>13} {'blocks':>7} {'MB used':>8} {'MB alloc':>8}")
     for r in rows:
         ratio = r["integrate_ms"] / r["tsdf_only_ms"] if r["tsdf_only_ms"] == r["tsdf_only_ms"] else float("nan")
-        print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
+        print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
               f"{r['semantic_part_ms']:>11.1f} {r['tsdf_only_ms']:>12.1f} {ratio:>6.2f} {r['render_ms']:>9.1f} "
               f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}")
     print(f"\ngoals: integration with semantics <= 30 ms/frame at 3 cm, rendering <= 40 ms/frame ({rows[0]['size']})")

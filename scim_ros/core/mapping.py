@@ -604,7 +604,7 @@ class SemanticMap:
         band = (self.semantic_band_voxels if self.semantic_band_voxels is not None else self.trunc_voxels) * vs
         vote = sdf.abs() < band
         if labels is not None:
-            lab = _from_numpy(labels, np.int64).to(tdev).reshape(-1)[pix]
+            lab = _from_numpy(labels).reshape(-1).to(tdev)[pix].to(torch.int64)  # gather first, convert the few
             vote &= lab > 0
         if uncertainty is not None:
             unc = _from_numpy(uncertainty, np.float32).to(tdev).reshape(-1)[pix]
