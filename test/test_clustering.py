@@ -189,7 +189,8 @@ def test_search_beats_defaults_writes_trace(tmp_path, planted):
     cs.fit(d["descs"], d["confident"], d["labels"])
     default = cluster_once(d["descs"], cs.alphas_, _uniform(d["descs"]), 5, 5)
     assert cs.best_objective_ > cs.objective(default)
-    assert cs.best_objective_ == pytest.approx(cs.objective(cs.labels_))
+    assert cs.final_objective_ == pytest.approx(cs.objective(cs.labels_))
+    assert cs.final_objective_ > cs.best_objective_ - 0.05
     with open(csv_path) as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 30 == len(cs.trace_)

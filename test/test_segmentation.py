@@ -199,7 +199,7 @@ def test_save_load_roundtrip_and_predict(tmp_path: Path) -> None:
     r = s.predict(rgb, batch_size=2)
     assert r.logits.shape == (3, 3, 48, 64) and r.labels.dtype == np.uint16
     assert set(np.unique(r.labels)) <= {1, 5, 41}
-    assert r.features.shape == (3, 128, 6, 8) and r.uncertainty.shape == (3, 48, 64)
+    assert r.features.shape == (3, model.feature_dim, 6, 8) and r.uncertainty.shape == (3, 48, 64)
     assert r.entropy.shape == (3, 48, 64) and np.isfinite(r.uncertainty).all()
     r1 = s.predict(rgb[:1], batch_size=1)
     np.testing.assert_allclose(r1.logits[0], r.logits[0], rtol=1e-4, atol=1e-4)

@@ -778,7 +778,16 @@ def _digest(path: Path) -> str:
 
 
 def main(argv: list[str]) -> int:
+    import warnings
+
     args = build_parser().parse_args(argv)
+    with warnings.catch_warnings():
+        # skopt re-proposing an evaluated integer point is expected with integer dimensions; not news per call
+        warnings.filterwarnings("ignore", message="The objective has been evaluated at point", category=UserWarning)
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     t_start = time.time()
     lg = Log(quiet=args.quiet)
     try:

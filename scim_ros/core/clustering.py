@@ -926,6 +926,7 @@ class ClusterSearch:
     seed: int = 0
     n_neighbors: int | None = 16
     mst_neighbors: int | None = 10
+    final_mst_neighbors: int | None = None
     trace_csv: str | os.PathLike | None = None
     progress: Callable[[int, int, float], None] | None = None
     fast: bool = True
@@ -946,7 +947,8 @@ class ClusterSearch:
     # -- public --------------------------------------------------------------------------------------
     def fit(self, descs: Mapping[str, np.ndarray], confident: np.ndarray, labels: np.ndarray) -> ClusterSearch:
         """Search the parameters; sets ``best_params_``, ``weights_``, ``alphas_``, ``labels_``, ``trace_``,
-        ``best_objective_``, ``timing_`` (seconds: scales, graph, evaluations, optimiser)."""
+        ``best_objective_`` (of the search), ``final_objective_`` (of ``labels_``, clustered with
+        ``final_mst_neighbors``), ``timing_`` (seconds: scales, graph, evaluations, optimiser)."""
         from skopt import Optimizer
         from skopt.space import Integer, Real
         from threadpoolctl import threadpool_limits
@@ -1038,7 +1040,14 @@ class ClusterSearch:
         self.best_params_ = {"min_cluster_size": rb["min_cluster_size"], "min_samples": rb["min_samples"]}
         self.weights_ = {k: rb[f"w_{k}"] for k in self.names_}
         wb = np.array([self.weights_[k] for k in self.names_])
-        self.labels_ = self._cluster(wb, rb["min_cluster_size"], rb["min_samples"])
+        if self.fast and self.final_mst_neighbors != self.mst_neighbors:
+            # the final clustering uses every candidate edge (closer to plain hdbscan than the search's
+            # restricted MST: bench ARI ~0.999 vs ~0.93 at 5k); one extra tree, ~0.5 s at 20k
+            slt = self._graph.single_linkage(wb, rb["min_samples"], self.final_mst_neighbors)
+            self.labels_ = _eom_labels(slt, rb["min_cluster_size"])
+        else:
+            self.labels_ = self._cluster(wb, rb["min_cluster_size"], rb["min_samples"])
+        self.final_objective_ = matched_miou(self.labels_, self._labels, self._mask)
         self.fused_ = FusedDistance(self.alphas_, self.weights_)
         self.timing_ = {"scales": t_scales, "graph": t_graph, "evaluations": t_eval, "optimiser": t_opt,
                         "total": time.perf_counter() - t_start}
