@@ -17,6 +17,8 @@ nodes:
         # a frame is done when the mapper has integrated it (paces by the slowest stage)
         wait_for_topics: ["/scim/map/keyframes"]
         max_in_flight: 2
+        # colour subscribers to wait for before the first frame (segmentation, discovery, recorder): none may miss a frame
+        wait_for_subscribers: 3
         call_finalize: true
 
   - name: segmentation

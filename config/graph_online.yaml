@@ -16,6 +16,8 @@ nodes:
       - mode: lossless
         wait_for_topics: ["/scim/map/keyframes"]   # integrated by the mapper
         max_in_flight: 2
+        # colour subscribers to wait for before the first frame (segmentation, discovery): none may miss a frame
+        wait_for_subscribers: 2
         call_finalize: true
 
   - name: segmentation
