@@ -231,23 +231,33 @@ class BagWriter:
     def message_count(self) -> int:
         return sum(self.counts.values())
 
+    _what = "bag"
+
     def close(self) -> Path:
         """Finish the bag (metadata, index) and move it into place. Returns the bag path."""
         if self.closed:
             return self.path
         if self._writer is None:
-            raise BagError(f"bag {self.path} was never opened")
+            raise BagError(f"{self._what} {self.path} was never opened")
         try:
             for k, v in self.custom_data.items():
                 self._writer.set_custom_data(str(k), str(v))
             self._writer.close()
             self._writer = None
             self._install(self._inner)
+            self._after_install()
         except BaseException:
-            self.abort()
+            self._close_failed()
             raise
         self.closed = True
         return self.path
+
+    def _after_install(self) -> None:
+        """Hook: what else a finished bag removes."""
+
+    def _close_failed(self) -> None:
+        """Hook: a failed close drops everything written (the target stays as it was)."""
+        self.abort()
 
     def _install(self, inner: Path) -> None:
         """Rename the finished bag onto the target; an old bag is removed only after the swap."""
@@ -343,23 +353,13 @@ class RecordingWriter(BagWriter):
         self._last_flush = time.monotonic()
         self._write_marker()
 
-    def close(self) -> Path:
-        if self.closed:
-            return self.path
-        if self._writer is None:
-            raise BagError(f"recording {self.path} was never opened")
-        try:
-            for k, v in self.custom_data.items():
-                self._writer.set_custom_data(str(k), str(v))
-            self._writer.close()
-            self._writer = None
-            self._install(self._inner)
-            shutil.rmtree(self.partial, ignore_errors=True)
-        except BaseException:
-            # keep the partial folder: it is recoverable
-            raise
-        self.closed = True
-        return self.path
+    _what = "recording"
+
+    def _after_install(self) -> None:
+        shutil.rmtree(self.partial, ignore_errors=True)
+
+    def _close_failed(self) -> None:
+        """Keep the partial folder: it is recoverable."""
 
     def abort(self) -> None:
         """Stop without finishing; what was flushed stays recoverable in ``<bag>.partial``."""
