@@ -111,11 +111,11 @@ def parse_scenes(text: str) -> list[SceneSpec]:
 class BenchConfig:
     """Everything that changes the numbers (stored in results.json and in each scene's cache key)."""
 
-    frames: int = 100
+    frames: int = 60
     width: int = 320
     height: int = 240
     n_calls: int = 100
-    epochs: int = 4
+    epochs: int = 3
     seed: int = 0
     frame_step: int = 5
     samples_per_frame: int = 100
@@ -696,12 +696,12 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default=None, help=f"SEED:NOVEL list (default {DEFAULT_SCENES}; "
                                                   "quick: the same three scenes)")
-    ap.add_argument("--frames", type=int, default=None, help="frames per trajectory (default 100; quick 16)")
+    ap.add_argument("--frames", type=int, default=None, help="frames per trajectory (default 60; quick 16)")
     ap.add_argument("--size", default=None, help="frame size WxH (default 320x240; quick 160x120)")
     ap.add_argument("--n-calls", type=int, default=None, help="SCIM optimisation calls (default 100, paper 200; quick 8)")
     ap.add_argument("--nakajima-calls", type=int, default=None, help="Nakajima optimisation calls (default 50; quick 6)")
-    ap.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 4; quick 1)")
-    ap.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate")
+    ap.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 3; quick 1)")
+    ap.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate (default: the trainer's 1e-4)")
     ap.add_argument("--model", default=None,
                     help="base checkpoint path, or a pretraining config name ('default', 'test'); default: 'default'")
     ap.add_argument("--dino", default=None, help="DINO ViT-S/16 weights: adds the dino descriptor to SCIM")
@@ -732,7 +732,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         raise BenchmarkError(f"--size {size!r} must be WxH, e.g. 320x240") from None
     if width < 32 or height < 32:
         raise BenchmarkError(f"--size {size!r}: frames must be at least 32x32")
-    frames = args.frames if args.frames is not None else (16 if q else 100)
+    frames = args.frames if args.frames is not None else (16 if q else 60)
     if frames < 8:
         raise BenchmarkError(f"--frames {frames}: need at least 8 frames per trajectory")
     ablation_text = args.ablation or ("segmentation;segmentation,geometric,visual" if q else None)
@@ -750,7 +750,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         frames=frames, width=width, height=height,
         n_calls=args.n_calls if args.n_calls is not None else (8 if q else 100),
         nakajima_calls=args.nakajima_calls if args.nakajima_calls is not None else (6 if q else 50),
-        epochs=args.epochs if args.epochs is not None else (1 if q else 4),
+        epochs=args.epochs if args.epochs is not None else (1 if q else 3),
         seed=args.seed, lr=args.lr, threads=args.threads, foundation=foundation,
         dino_weights=args.dino, imagenet_weights=args.imagenet, resnet_arch=args.resnet_arch,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250,

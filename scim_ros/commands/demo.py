@@ -64,7 +64,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--size", default="320x240", help="frame size WxH")
     ap.add_argument("--n-calls", type=int, default=200, help="clustering optimisation calls (paper: 200)")
     ap.add_argument("--voxel-size", type=float, default=0.03, help="map voxel size in metres (paper: 0.03)")
-    ap.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default: trainer's)")
+    ap.add_argument("--epochs", type=int, default=4, help="fine-tuning epochs (4 keeps the demo short on 2 cores; "
+                                                        "the trainer's own default is 8)")
+    ap.add_argument("--eval-every", type=int, default=2, help="evaluate every k-th frame of each trajectory")
     ap.add_argument("--model", default=None, help="base checkpoint (default: the embedded base model, "
                                                  "trained on first use)")
     ap.add_argument("--device", default="cpu")
@@ -109,9 +111,7 @@ def main(argv: list[str]) -> int:
     step("fine-tuning on the recorded pseudo-labels")
     ds = training.load_pseudolabel_bag(pl_bag)
     step.info(f"{len(ds.frames)} labelled frames, classes {json.dumps({k: v.get('name') for k, v in ds.classes.items() if int(k) > classes.NUM_CLASSES})}")
-    cfg = training.TrainConfig(device=args.device, seed=args.seed)
-    if args.epochs is not None:
-        cfg = training.TrainConfig(device=args.device, seed=args.seed, epochs=args.epochs)
+    cfg = training.TrainConfig(device=args.device, seed=args.seed, epochs=args.epochs)
     adapted_ckpt = out / "adapted.pt"
     tr = training.train(ds, base=model, out=adapted_ckpt, config=cfg, progress=True)
     step.info(f"adapted checkpoint {tr.checkpoint} (best epoch {tr.best_epoch}, {tr.seconds:.0f} s)")
@@ -123,7 +123,8 @@ def main(argv: list[str]) -> int:
     for name, seg in (("base model", base), ("adapted (SCIM)", adapted)):
         results[name] = {}
         for traj_name, traj in (("training", trajs[0]), ("new", trajs[1])):
-            results[name][traj_name] = experiment.evaluate_model(seg, traj, novel_ids=(novel_id,))
+            results[name][traj_name] = experiment.evaluate_model(seg, traj, every=args.eval_every,
+                                                                 novel_ids=(novel_id,))
     pl_res = experiment.evaluate_predictions(
         _pseudolabel_pairs(pl_bag, in_bag), supervised=True, novel_ids=(novel_id,))
 

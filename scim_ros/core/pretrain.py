@@ -14,6 +14,16 @@ exact. At the end the best state is calibrated (uncertainty ``delta``, see
 :func:`scim_ros.core.uncertainty.calibrate_delta`) and saved atomically with its metadata.
 
 ``cached_base_model(config)`` trains once into ``<repo>/cache/models`` under a file lock.
+
+The "default" recipe (measured 03:00-03:17 UTC on the shared 2-core machine, load 5-9, 1 torch
+thread): width-32 ResNet-18 DeepLabv3+ (OS16, 96 ch, :data:`segmentation.DEFAULT_LIGHT_CONFIG`;
+0.43 CPU-s per iteration vs 1.23 for width 64 / 128 ch), 48 training scenes x 16 frames at
+320x240 rescaled by 0.5..1.2 and cropped to 160x120 (cheap iterations, while the scale range
+still covers the 320x240 inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 1600
+iterations: 695 CPU-s (1086 s wall under load) + 21 CPU-s scene generation; validation at
+320x240. Validation mIoU is noisy at high LR (0.05..0.23 until 1400) and jumps when the LR decays
+(0.385 at 1600), so the schedule must run to its end. Timing of every validation is in the meta
+(``train.history``: ``train_s``, ``cpu_s``, ``loadavg``), totals in ``train.train_cpu_s``.
 """
 
 from __future__ import annotations
