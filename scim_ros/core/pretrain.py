@@ -19,10 +19,11 @@ The "default" recipe (measured 03:00-03:17 UTC on the shared 2-core machine, loa
 thread): width-32 ResNet-18 DeepLabv3+ (OS16, 96 ch, :data:`segmentation.DEFAULT_LIGHT_CONFIG`;
 0.43 CPU-s per iteration vs 1.23 for width 64 / 128 ch), 48 training scenes x 16 frames at
 320x240 rescaled by 0.5..1.2 and cropped to 160x120 (cheap iterations, while the scale range
-still covers the 320x240 inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 1600
-iterations: 695 CPU-s (1086 s wall under load) + 21 CPU-s scene generation; validation at
-320x240. Validation mIoU is noisy at high LR (0.05..0.23 until 1400) and jumps when the LR decays
-(0.385 at 1600), so the schedule must run to its end. Timing of every validation is in the meta
+still covers the 320x240 inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 2400
+iterations: 1062 CPU-s (1440 s wall under load 3-7) + 21 CPU-s scene generation; validation at
+320x240: mIoU 0.457, eval scenes 0..2 AUROC 0.816. The same recipe with 1600 iterations (695
+CPU-s) gave val mIoU 0.385 / eval AUROC 0.814. Validation mIoU is noisy at high LR and jumps when
+the LR decays (0.16 at 1800 -> 0.457 at 2400), so the schedule must run to its end. Timing of every validation is in the meta
 (``train.history``: ``train_s``, ``cpu_s``, ``loadavg``), totals in ``train.train_cpu_s``.
 """
 
@@ -34,7 +35,6 @@ import json
 import math
 import os
 import platform
-import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -92,7 +92,8 @@ CONFIGS: dict[str, PretrainConfig] = {
     "default": PretrainConfig(
         train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
         frames_per_scene=16, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
-        batch_size=8, iterations=1600, lr=3e-3, warmup=50, val_every=200, num_threads=2,
+        batch_size=8, iterations=2400, lr=3e-3, warmup=50, val_every=200,
+        num_threads=1,  # measured at load ~3: 2 threads 5.5 s/it vs 1 thread 0.44 s/it (OMP threads wait for each other)
     ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
@@ -325,18 +326,6 @@ def poly_lr(it: int, total: int, warmup: int, power: float) -> float:
     return max(0.0, 1.0 - t) ** power
 
 
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
 
 def last_state_path(out: Path) -> Path:
     return out.with_name(out.name + ".last")
@@ -407,7 +396,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         return score
 
     def save_last(it: int) -> None:
-        _atomic_torch_save({"config": cfg.to_meta(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+        seg.atomic_torch_save({"config": cfg.to_meta(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                             "scheduler": sched.state_dict(), "gen": gen.get_state(),
                             "torch_rng": torch.get_rng_state(), "iteration": it, "best": best,
                             "best_state": best_state, "history": history, "train_time": train_time, "train_cpu": train_cpu,

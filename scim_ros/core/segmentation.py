@@ -22,13 +22,14 @@ logits"): DeepLabv3 -> output of ``classifier.2`` (BatchNorm, before the last Re
 backbone's output stride (1/8 for the torchvision layout). DeepLabv3+ -> output of the decoder's
 last BatchNorm (``classifier.fuse.4``, before the final ReLU), computed at 1/4 resolution and
 average-pooled to the 1/8 grid so both archs give ``N x F x ceil(H/8) x ceil(W/8)``.
-``F = model.feature_dim``: 256 for DeepLabv3, ``decoder_channels`` for v3+ (128 in the default model).
+``F = model.feature_dim``: 256 for DeepLabv3, ``decoder_channels`` for v3+ (96 in the default model).
 
-Default light model (:data:`DEFAULT_LIGHT_CONFIG`): ResNet-18 DeepLabv3+ at output stride 16 with
-128-channel ASPP and decoder. Measured at 320x240, batch 1, 2 threads on a quiet moment of the
-shared machine: 99 ms (NCHW) / 85 ms (channels_last) vs 269 ms for the OS-8 / 256-channel layout
-(``bench/bench_segmentation.py``). Under heavy contention channels_last and 2 threads got slower,
-so inference stays NCHW by default.
+Default light model (:data:`DEFAULT_LIGHT_CONFIG`): ResNet-18 DeepLabv3+ at output stride 16, backbone
+width 32, 96-channel ASPP and decoder (see :mod:`scim_ros.core.pretrain` for why: a training step took
+0.51 vs 1.23 CPU-s and inference 77 vs 169 CPU-ms per 320x240 frame against the width-64 / 128-channel
+layout). Inference at 320x240, batch 1, 1 thread: 102-122 ms per frame on the shared machine
+(``bench/bench_segmentation.py``). Under contention channels_last and 2 threads got slower, so
+inference stays NCHW by default.
 """
 
 from __future__ import annotations
@@ -564,12 +565,18 @@ def save_checkpoint(path: str | os.PathLike[str], model: SegmentationModel, meta
                  "output_stride": c.output_stride, "aspp_channels": c.aspp_channels,
                  "decoder_channels": c.decoder_channels, "base_width": c.base_width})
     validate_meta(meta)
-    path.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    return atomic_torch_save({"state_dict": sd, "meta": meta}, path)
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
+    """``torch.save`` to a temp file in the same folder, then rename: a killed run leaves no half file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        torch.save({"state_dict": sd, "meta": meta}, tmp)
+        torch.save(obj, tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:

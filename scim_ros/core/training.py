@@ -32,7 +32,6 @@ import copy
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -388,17 +387,6 @@ class TrainResult:
     seconds: float
 
 
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
 
 def state_path(checkpoint: str | os.PathLike) -> Path:
     """Where the resume state of a training writing ``checkpoint`` lives."""
@@ -489,7 +477,7 @@ class Trainer:
 
     def save_state(self) -> Path:
         p = state_path(self.out)
-        _atomic_torch_save(self._state(), p)
+        seg.atomic_torch_save(self._state(), p)
         return p
 
     def resume(self) -> bool:
