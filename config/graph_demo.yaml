@@ -19,6 +19,7 @@ nodes:
         max_in_flight: 2
         # colour subscribers to wait for before the first frame (segmentation, discovery, recorder): none may miss a frame
         wait_for_subscribers: 3
+        start_delay_s: 1.0     # the other topics of those nodes match a moment later
         call_finalize: true
 
   - name: segmentation

@@ -79,7 +79,9 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     rec = recorder(out, f"topics:=['{IMG}', '/camera/pose:geometry_msgs/msg/PoseStamped', '/scim/status']",
                    "stop_delay_s:=0.5")
     wait_line(rec, "recording /camera/color/image_raw")
-    pl = player(small_bag, "mode:=lossless", "wait_for_subscribers:=1")
+    # the player waits for the image subscriber; the pose subscription of the same recorder matches a
+    # moment later, so give discovery time (under load) before the first message
+    pl = player(small_bag, "mode:=lossless", "wait_for_subscribers:=1", "start_delay_s:=1.5")
     assert pl.wait(timeout=60) == 0, pl.stdout.read()
     assert rec.wait(timeout=30) == 0, rec.stdout.read()
     want = images(small_bag)

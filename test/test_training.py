@@ -68,11 +68,14 @@ def test_extension_keeps_old_outputs_identical(aux: bool) -> None:
     with torch.no_grad():
         after = model(x)
     assert after["out"].shape[1] == 42 and model.config.num_classes == 42
-    assert torch.equal(after["out"][:, :40], before["out"])
+    # The old rows of the extended layers are bit-identical copies; their outputs agree to float
+    # rounding (oneDNN may block a 42-channel conv differently from a 40-channel one, so bitwise
+    # equality of the *outputs* depends on the thread count and load).
+    assert torch.allclose(after["out"][:, :40], before["out"], rtol=0, atol=1e-5)
     assert torch.equal(after["features"], before["features"])
     if aux:
         assert after["aux"].shape[1] == 42
-        assert torch.equal(after["aux"][:, :40], before["aux"])
+        assert torch.allclose(after["aux"][:, :40], before["aux"], rtol=0, atol=1e-5)
     assert meta2["class_ids"] == list(range(1, 43)) and meta2["class_names"][-2:] == ["c1", "c2"]
     assert meta["num_classes"] == 40                               # the base meta is untouched
     new = model.get_last_layer().weight[40:]
