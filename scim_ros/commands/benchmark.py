@@ -701,7 +701,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--n-calls", type=int, default=None, help="SCIM optimisation calls (default 100, paper 200; quick 8)")
     ap.add_argument("--nakajima-calls", type=int, default=None, help="Nakajima optimisation calls (default 50; quick 6)")
     ap.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 3; quick 1)")
-    ap.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate (default: the trainer's 1e-4)")
+    ap.add_argument("--lr", type=float, default=1e-3, help="fine-tuning learning rate (default: the trainer's 1e-3; 1e-4 did not learn the novel class on the small model)")
     ap.add_argument("--model", default=None,
                     help="base checkpoint path, or a pretraining config name ('default', 'test'); default: 'default'")
     ap.add_argument("--dino", default=None, help="DINO ViT-S/16 weights: adds the dino descriptor to SCIM")
