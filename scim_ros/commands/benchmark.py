@@ -26,9 +26,7 @@ import argparse
 import copy
 import hashlib
 import json
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -191,16 +189,9 @@ class Log:
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from scim_ros.core.atomic import atomic_write_text
+
+    atomic_write_text(path, text)
 
 
 def _jsonable(res: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -317,16 +308,9 @@ def map_picture(surface: Any, up: np.ndarray, path: Path, max_points: int = 2500
         ax.view_init(elev=55, azim=-60)
         ax.set_axis_off()
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=100, format="png")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    from scim_ros.core.atomic import atomic_save_figure
+
+    return atomic_save_figure(fig, path, dpi=100)
 
 
 def pipeline_picture(path: Path, records: Sequence[Any], gts: Sequence[np.ndarray], clusters: Sequence[np.ndarray],

@@ -34,6 +34,7 @@ import math
 import os
 import tempfile
 import time
+import typing
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -1089,20 +1090,14 @@ class ClusterSearch:
 
 def _write_csv(rows: list[dict], path: str | os.PathLike) -> None:
     """Atomic CSV write (temp file in the same folder + ``os.replace``)."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".trace-", suffix=".csv", dir=folder)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from scim_ros.core.atomic import atomic_write
+
+    def write(fh: typing.IO[str]) -> None:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+    atomic_write(path, write, suffix=".csv", newline="")
 
 
 # --------------------------------------------------------------------------------------------- assignment

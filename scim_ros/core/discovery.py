@@ -37,6 +37,7 @@ import numpy as np
 from scim_ros.core import clustering
 from scim_ros.core import descriptors as ds
 from scim_ros.core import pseudolabels as pl
+from scim_ros.core.atomic import atomic_write_text
 from scim_ros.core.samples import FEATURE_STRIDE, FrameRecord, Samples, draw_samples, frame_cells, pixel_cells
 
 Progress = Callable[[dict[str, Any]], None]
@@ -282,15 +283,7 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text)
 
 
 def write_search_outputs(result: DiscoveryResult, out_dir: Path, config: DiscoveryConfig | None = None) -> None:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from scim_ros.core import classes
+from scim_ros.core.atomic import atomic_save_figure
 from scim_ros.core.evaluation import Evaluator
 from scim_ros.core.scene import Frame, Scene
 
@@ -400,13 +401,4 @@ def plot_objective_vs_truth(calls: Sequence[int], objective: Sequence[float], tr
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_save_figure(fig, path, dpi=110)
