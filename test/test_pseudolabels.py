@@ -158,3 +158,28 @@ def test_second_round_ids_continue_after_existing_novel_classes():
     assert t[41]["kind"] == "known" and t[42] == {"name": "c2", "kind": "novel", "cluster": 1, "pixels": 3}
     with pytest.raises(pl.PseudoLabelError, match="first_novel_id"):
         pl.PseudoLabeler(n_clusters=1, delta=0.5, n_labels=45, first_novel_id=41)
+
+
+def test_keep_uncertain_novel_stops_the_merge_of_an_uncertain_cluster() -> None:
+    """A novel object rendered as an absent known class (IoU > 0.5) merges under the paper's rule;
+    with ``keep_uncertain_novel`` its mostly-uncertain cluster stays a novel class."""
+    from scim_ros.core.pseudolabels import PseudoLabeler
+
+    labels = np.full((4, 8), 1, np.uint16)
+    labels[:, 4:] = 10                      # the map says "bookshelf" on the object
+    clusters = np.zeros((4, 8), np.int32)
+    clusters[:, 4:] = 1                     # the clustering separates the object
+    unc = np.full((4, 8), -9.0)
+    unc[:, 4:] = -1.0                       # ... which is uncertain (delta -5)
+    unc[0, 4] = -9.0                        # a few confident pixels on it
+    for keep, expect in ((None, {0: 1, 1: 10}), (0.5, {0: 1})):
+        lab = PseudoLabeler(n_clusters=2, delta=-5.0, keep_uncertain_novel=keep)
+        lab.update(labels, unc, clusters)
+        lab.fit()
+        assert lab.merged == expect
+        out = lab.label(labels, unc, clusters)
+        if keep is None:
+            assert set(np.unique(out[:, 4:])) == {10}
+        else:
+            assert lab.novel == {1: 41}
+            assert out[1, 5] == 41 and out[0, 4] == 10 and out[0, 0] == 1   # confident pixels keep their class

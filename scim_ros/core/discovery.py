@@ -59,6 +59,7 @@ class DiscoveryConfig:
     max_novel: int = 10                  # at most this many novel classes (41..)
     min_novel_pixels: int = 1000         # a novel class needs this many pseudo-labelled pixels
     iou_threshold: float = 0.5           # cluster merges into a class above this IoU (paper: .5)
+    keep_uncertain_novel: float | None = None  # beyond the paper: clusters this uncertain never merge (off)
     min_cluster_size: tuple[int, int] = (2, 100)   # HDBSCAN search range
     min_samples: tuple[int, int] = (1, 5)          # HDBSCAN search range
     n_neighbors: int | None = None       # candidate graph of the fast HDBSCAN path (None: clustering's default)
@@ -250,7 +251,8 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     max_label = max(int(np.max(r.rendering.labels)) if np.size(r.rendering.labels) else 0 for r in records)
     n_labels = max(pl.FIRST_NOVEL_ID, max_label + 1)
     labeler = pl.PseudoLabeler(n_clusters, delta, config.iou_threshold, config.max_novel, config.min_novel_pixels,
-                               n_labels=n_labels, first_novel_id=n_labels)
+                               n_labels=n_labels, first_novel_id=n_labels,
+                               keep_uncertain_novel=config.keep_uncertain_novel)
     clusters: list[np.ndarray] = []
     for pos, rec in enumerate(records):
         cl = assign_frame(rec, pos, records, ctx, names, samples.descriptors, sample_clusters, search.weights_,

@@ -167,6 +167,11 @@ class PseudoLabeler:
     min_novel_pixels: int = 1
     n_labels: int = NUM_CLASSES + 1      # rendered ids are < n_labels (more after class-incremental rounds)
     first_novel_id: int = FIRST_NOVEL_ID  # novel ids start here (after the ids the model already has)
+    # Beyond the paper (off by default): a cluster whose pixels are at least this uncertain (share of
+    # its pixels with uncertainty >= delta) is never merged into a known class. Why: a novel object that
+    # the model confidently-enough calls an absent known class (a TV "bookshelf") renders as that class
+    # and its cluster passes the IoU > 0.5 merge, so the paper's rule drops exactly what we look for.
+    keep_uncertain_novel: float | None = None
     cont: np.ndarray = field(init=False)
     candidate_pixels: np.ndarray = field(init=False)
     merged: dict[int, int] = field(init=False, default_factory=dict)
@@ -204,6 +209,10 @@ class PseudoLabeler:
 
     def fit(self) -> PseudoLabeler:
         self.merged = match_clusters(self.cont, self.iou_threshold)
+        if self.keep_uncertain_novel is not None:
+            totals = self.cont[:, 1:].sum(0)
+            share = self.candidate_pixels / np.maximum(totals, 1)
+            self.merged = {k: c for k, c in self.merged.items() if share[k] < self.keep_uncertain_novel}
         self.novel = select_novel(self.candidate_pixels, self.merged, self.max_novel, self.min_novel_pixels,
                                   self.first_novel_id)
         self.lut = cluster_label_lut(self.n_clusters, self.merged, self.novel)
