@@ -26,6 +26,8 @@ discovery:
     min_novel_pixels: 1000
     # a cluster merges into a known class above this IoU (paper: 0.5)
     iou_threshold: 0.5
+    # beyond the paper: a cluster with at least this share of uncertain pixels never merges into a known class (0 = off, the paper's rule)
+    keep_uncertain_novel: 0.0
     # HDBSCAN min_cluster_size search range
     min_cluster_size: [2, 100]
     # HDBSCAN min_samples search range

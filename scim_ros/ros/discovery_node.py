@@ -73,6 +73,8 @@ PARAMS: list[Param] = [
     Param("max_novel", 10, "at most this many novel classes (ids 41..)"),
     Param("min_novel_pixels", 1000, "pseudo-labelled pixels a novel class needs"),
     Param("iou_threshold", 0.5, "a cluster merges into a known class above this IoU (paper: 0.5)"),
+    Param("keep_uncertain_novel", 0.0, "beyond the paper: a cluster with at least this share of uncertain pixels "
+          "never merges into a known class (0 = off, the paper's rule)"),
     Param("min_cluster_size", [2, 100], "HDBSCAN min_cluster_size search range"),
     Param("min_samples", [1, 5], "HDBSCAN min_samples search range"),
     Param("n_neighbors", 24, "candidate graph of the fast HDBSCAN path (0 = complete graph)"),
@@ -114,7 +116,8 @@ def discovery_config(v: dict[str, Any], delta: float) -> Any:
         max_novel=int(v["max_novel"]), min_novel_pixels=int(v["min_novel_pixels"]),
         iou_threshold=float(v["iou_threshold"]), min_cluster_size=tuple(int(x) for x in v["min_cluster_size"]),
         min_samples=tuple(int(x) for x in v["min_samples"]), n_neighbors=int(v["n_neighbors"]) or None,
-        min_total_samples=int(v["min_total_samples"]), seed=int(v["seed"]))
+        min_total_samples=int(v["min_total_samples"]), seed=int(v["seed"]),
+        keep_uncertain_novel=float(v["keep_uncertain_novel"]) if float(v["keep_uncertain_novel"]) > 0 else None)
 
 
 @dataclass
