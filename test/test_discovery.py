@@ -147,32 +147,12 @@ def test_config_round_trip():
 # ------------------------------------------------------------------------------------------------
 
 
+
 def gt_predict_fn(F: int = 32, seed: int = 0, confuse: int = 1):
-    """Ground-truth-derived predictions: known classes right and confident; the television predicted as
-    ``confuse`` (wall) with high uncertainty. Features: a class embedding of what is *seen* + noise (a
-    network's features differ on an unknown object even when its label is wrong)."""
-    emb = np.random.default_rng(seed).normal(size=(41, F)).astype(np.float32)
+    """The television predicted as wall, uncertain (see experiment.oracle_predict_fn)."""
+    from scim_ros.core.experiment import oracle_predict_fn
 
-    def fn(frames):
-        labs, uncs, feats, ents = [], [], [], []
-        for f in frames:
-            gt = np.asarray(f.labels).astype(np.uint16)
-            H, W = gt.shape
-            novel = gt == TV
-            pred = gt.copy()
-            pred[novel] = confuse
-            r = np.random.default_rng([seed, int(f.index)])
-            unc = np.where(novel, 3.0, -3.0).astype(np.float32) + r.normal(0, 0.5, gt.shape).astype(np.float32)
-            unc[gt == 0] = 2.0
-            g8 = gt[4::8, 4::8][:-(-H // 8), :-(-W // 8)]
-            feats.append((emb[g8] + 0.3 * r.normal(size=g8.shape + (F,))).transpose(2, 0, 1).astype(np.float32))
-            labs.append(pred)
-            uncs.append(unc)
-            ents.append(np.where(novel, 1.5, 0.1).astype(np.float32))
-        return SimpleNamespace(labels=np.stack(labs), uncertainty=np.stack(uncs), features=np.stack(feats),
-                               entropy=np.stack(ents))
-
-    return fn
+    return oracle_predict_fn(TV, F, seed, confuse)
 
 
 @pytest.fixture(scope="module")

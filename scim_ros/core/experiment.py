@@ -402,3 +402,37 @@ def plot_objective_vs_truth(calls: Sequence[int], objective: Sequence[float], tr
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return atomic_save_figure(fig, path, dpi=110)
+
+
+def oracle_predict_fn(novel_id: int = 25, F: int = 32, seed: int = 0, confuse: int = 1) -> Callable[[Any], Any]:
+    """Ground-truth-derived "network" for tests and benchmarks of the discovery logic.
+
+    Known classes are predicted right and confidently; the novel object (``novel_id``) is predicted
+    as ``confuse`` (wall) with high uncertainty. Features: a class embedding of what is *seen* + noise
+    (a network's features differ on an unknown object even when its label is wrong). Plugs into
+    ``discovery.build_records(..., predict_fn=...)``.
+    """
+    from types import SimpleNamespace
+
+    emb = np.random.default_rng(seed).normal(size=(41, F)).astype(np.float32)
+
+    def fn(frames: Sequence[Frame]) -> SimpleNamespace:
+        labs, uncs, feats, ents = [], [], [], []
+        for f in frames:
+            gt = np.asarray(f.labels).astype(np.uint16)
+            H, W = gt.shape
+            novel = gt == novel_id
+            pred = gt.copy()
+            pred[novel] = confuse
+            r = np.random.default_rng([seed, int(f.index)])
+            unc = np.where(novel, 3.0, -3.0).astype(np.float32) + r.normal(0, 0.5, gt.shape).astype(np.float32)
+            unc[gt == 0] = 2.0
+            g8 = gt[4::8, 4::8][:-(-H // 8), :-(-W // 8)]
+            feats.append((emb[g8] + 0.3 * r.normal(size=g8.shape + (F,))).transpose(2, 0, 1).astype(np.float32))
+            labs.append(pred)
+            uncs.append(unc)
+            ents.append(np.where(novel, 1.5, 0.1).astype(np.float32))
+        return SimpleNamespace(labels=np.stack(labs), uncertainty=np.stack(uncs), features=np.stack(feats),
+                               entropy=np.stack(ents))
+
+    return fn
