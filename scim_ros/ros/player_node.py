@@ -24,6 +24,7 @@ import threading
 import time
 from typing import Any
 
+from scim_ros.ros import common
 from scim_ros.ros.params import Param, declare
 
 PARAMS: list[Param] = [
@@ -78,7 +79,6 @@ class Player:
     """The playback logic around one rclpy node (publishing happens on the caller's thread)."""
 
     def __init__(self, node: Any, cfg: dict[str, Any]) -> None:
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import Bool, String
 
         from scim_ros.core import bag as bagmod
@@ -99,8 +99,7 @@ class Player:
         self.total_frames = self.info.topics.get(cfg["frame_topic"], ("", 0))[1]
         if cfg["max_frames"] > 0:
             self.total_frames = min(self.total_frames, int(cfg["max_frames"]))
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(cfg["qos_depth"]),
-                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        qos = common.make_qos("reliable", int(cfg["qos_depth"]))
         self.pubs = {t: node.create_publisher(message_class(self.info.topics[t][0]), t, qos) for t in topics}
         self.clock_pub = None
         if cfg["publish_clock"]:
@@ -108,8 +107,7 @@ class Player:
 
             self.clock_pub = node.create_publisher(Clock, "/clock", 10)
             self._Clock = Clock
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        latched = common.latched_qos()
         self.done_pub = node.create_publisher(Bool, cfg["done_topic"], latched)
         self.status_pub = node.create_publisher(String, cfg["status_topic"], latched)
         self._Bool, self._String = Bool, String
@@ -128,10 +126,8 @@ class Player:
 
     # -- acknowledgements
     def _subscribe_acks(self) -> None:
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(10, int(self.cfg["max_in_flight"]) * 4),
-                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        qos = common.make_qos("reliable", max(10, int(self.cfg["max_in_flight"]) * 4))
         deadline = time.monotonic() + float(self.cfg["startup_timeout_s"])
         for name, typ in self._wait_specs:
             while typ is None and time.monotonic() < deadline and not self.stop.is_set():

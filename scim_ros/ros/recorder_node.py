@@ -22,6 +22,7 @@ import threading
 import time
 from typing import Any
 
+from scim_ros.ros import common
 from scim_ros.ros.params import Param, declare
 from scim_ros.ros.player_node import message_class, split_topic_spec
 
@@ -51,7 +52,6 @@ _INTERNAL = {"/rosout", "/parameter_events"}
 
 class Recorder:
     def __init__(self, node: Any, cfg: dict[str, Any]) -> None:
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import String
 
         from scim_ros.core.bag import RecordingWriter
@@ -73,8 +73,7 @@ class Recorder:
         # the writer lives in its own thread (sqlite3 connections must stay in the thread that made them)
         self.writer = RecordingWriter(cfg["bag"], storage=cfg["storage"], force=bool(cfg["force"]), flush_every_s=0)
         self._opened = threading.Event()
-        self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(cfg["qos_depth"]),
-                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        self.qos = common.make_qos("reliable", int(cfg["qos_depth"]))
         self.q: queue.Queue = queue.Queue(maxsize=max(1, int(cfg["queue_size"])))
         self.subs: dict[str, Any] = {}
         self.types: dict[str, str] = {}
@@ -93,9 +92,8 @@ class Recorder:
         self._stop_timer = node.create_timer(0.05, self._check_stop)
         self._stop_sub = None
         if cfg["stop_on_topic"]:
-            latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL
-                                 if cfg["stop_on_type"].endswith("Bool") else DurabilityPolicy.VOLATILE)
+            latched = common.make_qos("reliable", 10, "transient_local" if cfg["stop_on_type"].endswith("Bool")
+                                      else "volatile")
             self._stop_sub = node.create_subscription(message_class(cfg["stop_on_type"]), cfg["stop_on_topic"],
                                                       self._on_stop_msg, latched)
         self.thread = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
