@@ -20,7 +20,7 @@ import numpy as np
 __all__ = [
     "ConversionError", "msg_types", "stamp_to_ns", "ns_to_stamp", "make_header",
     "image_to_numpy", "numpy_to_image", "camera_info_to_intrinsics", "make_camera_info",
-    "pose_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
+    "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
     "pointcloud2_to_arrays", "arrays_to_pointcloud2", "IMAGE_ENCODINGS",
 ]
 
@@ -296,13 +296,26 @@ def pose_to_matrix(msg: Any) -> np.ndarray:
     for _ in range(3):  # Odometry.pose.pose, PoseStamped.pose
         if hasattr(pose, "pose"):
             pose = pose.pose
-    p, q = pose.position, pose.orientation
+    return _rigid(pose.position, pose.orientation, "pose", "orientation")
+
+
+def transform_to_matrix(msg: Any) -> np.ndarray:
+    """TransformStamped (or Transform) to a 4x4 matrix that maps points of ``child_frame_id`` into
+    ``header.frame_id``: what ``tf2_ros.Buffer.lookup_transform(target, source, ...)`` returns is the
+    pose of ``source`` in ``target`` (the camera-to-world pose for target = world, source = camera)."""
+    tf = getattr(msg, "transform", msg)
+    return _rigid(tf.translation, tf.rotation, "transform", "rotation")
+
+
+def _rigid(p: Any, q: Any, what: str, rot_field: str) -> np.ndarray:
+    """Translation + quaternion to a 4x4 matrix; rejects non-finite values and non-unit quaternions
+    (a non-unit quaternion gives a non-orthonormal rotation)."""
     vals = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
     if not np.all(np.isfinite(vals)):
-        raise ConversionError(f"pose has non-finite values: {vals.tolist()}")
+        raise ConversionError(f"{what} has non-finite values: {vals.tolist()}")
     n = np.linalg.norm(vals[3:])
     if abs(n - 1.0) > 1e-3:
-        raise ConversionError(f"pose orientation is not a unit quaternion (norm {n:.6f})")
+        raise ConversionError(f"{what} {rot_field} is not a unit quaternion (norm {n:.6f})")
     T = np.eye(4)
     T[:3, :3] = _quat_to_rot(*(vals[3:] / n))
     T[:3, 3] = vals[:3]

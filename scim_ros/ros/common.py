@@ -415,8 +415,14 @@ class PoseSource:
     """Camera-to-world poses by image stamp, from a pose topic (PoseStamped / Odometry) or TF.
 
     ``lookup(stamp_ns, frame_id)`` returns a 4x4 pose, :data:`BAD_POSE` (NaN: that stamp's pose
-    message was invalid, counted as ``bad_pose_msgs``) or None (not known yet). ``on_pose`` is called after each stored pose, so a
+    message or TF transform was invalid, counted as ``bad_pose_msgs``) or None (not known yet). ``on_pose`` is called after each stored pose, so a
     synchroniser can re-try groups that waited for it.
+
+    With ``pose_source: tf`` the pose is ``lookup_transform(world_frame, camera_frame, stamp)``: the
+    camera frame's pose in the world frame. A transform TF cannot give (yet) is None, so the
+    synchroniser waits and at its timeout drops the frame counting ``missing_pose``. A synchroniser
+    looks poses up by stamp alone: with ``camera_frame`` empty, the node tells the frame of each image
+    with :meth:`note_frame`.
     """
 
     def __init__(self, node: Any, values: dict[str, Any], qos: Any, counters: Counters,
@@ -436,6 +442,10 @@ class PoseSource:
         self._sub = None
         self._timer = None
         self._tf_buffer = None
+        self._tf_errors: tuple[type[BaseException], ...] = ()
+        self._frames: collections.OrderedDict[int, str] = collections.OrderedDict()  # stamp -> image frame
+        self._no_frame: collections.OrderedDict[int, None] = collections.OrderedDict()
+        self._frames_lock = threading.Lock()
         if self.source not in ("topic", "tf"):
             raise ValueError(f"pose_source must be 'topic' or 'tf', not {values['pose_source']!r}")
         if self.pose_type not in POSE_TYPES:
@@ -446,6 +456,10 @@ class PoseSource:
                                    "ROS 2 install, not with the PyPI wheels); use pose_source:=topic")
             import tf2_ros
 
+            # TransformException is the base of Lookup/Connectivity/Extrapolation/InvalidArgument/Timeout
+            base = getattr(tf2_ros, "TransformException", None)
+            self._tf_errors = (base,) if base is not None else (
+                tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException)
             self._tf_buffer = tf2_ros.Buffer()
             self._tf_listener = tf2_ros.TransformListener(self._tf_buffer, node)
         elif self.pose_type == "auto":
@@ -504,29 +518,52 @@ class PoseSource:
         """Store a pose directly (tests, offline use)."""
         self.buffer.add(stamp_ns, pose)
 
+    def note_frame(self, stamp_ns: int, frame_id: str) -> None:
+        """Remember the frame of the image with this stamp, for a TF lookup by stamp alone (bounded
+        like the pose buffer); a no-op for the topic source or an empty frame."""
+        if self._tf_buffer is None or not frame_id:
+            return
+        with self._frames_lock:
+            self._frames[int(stamp_ns)] = str(frame_id)
+            while len(self._frames) > self.buffer.maxlen:
+                self._frames.popitem(last=False)
+
     def lookup(self, stamp_ns: int, frame_id: str = "") -> np.ndarray | None:
         if self._tf_buffer is None:
             return self.buffer.lookup(stamp_ns)
         from rclpy.duration import Duration
         from rclpy.time import Time
 
-        frame = self.camera_frame or frame_id
-        if not frame:
-            self.counters.inc("drop_no_camera_frame")
-            return None
-        try:
-            tf = self._tf_buffer.lookup_transform(self.world_frame, frame, Time(nanoseconds=int(stamp_ns)),
-                                                  timeout=Duration(seconds=0.0))
-        except Exception:  # tf2 raises several exception types; not there yet is the common case
-            return None
-        from geometry_msgs.msg import Point, Pose
-
         from scim_ros import conversions as cv
 
-        t = tf.transform.translation
+        s = int(stamp_ns)
+        bad = self.buffer.lookup(s, tolerance_ns=0)  # BAD_POSE once a stamp's transform was rejected
+        if bad is not None:
+            return bad
+        with self._frames_lock:
+            frame = self.camera_frame or frame_id or self._frames.get(s, "")
+            if not frame:
+                if s not in self._no_frame:  # once per stamp: the synchroniser re-tries lookups
+                    self._no_frame[s] = None
+                    while len(self._no_frame) > self.buffer.maxlen:
+                        self._no_frame.popitem(last=False)
+                    self.counters.inc("no_camera_frame")
+                    self.node.get_logger().error(
+                        f"no camera frame for the TF pose at {s} ns: set camera_frame or give the image's "
+                        "header.frame_id", throttle_duration_sec=5.0)
+                return None
         try:
-            return cv.pose_to_matrix(Pose(position=Point(x=t.x, y=t.y, z=t.z), orientation=tf.transform.rotation))
-        except cv.ConversionError:
+            tf = self._tf_buffer.lookup_transform(self.world_frame, frame, Time(nanoseconds=s),
+                                                  timeout=Duration(seconds=0.0))
+        except self._tf_errors:  # not there (yet), or never will be: the synchroniser times the frame out
+            return None
+        try:
+            return cv.transform_to_matrix(tf)
+        except cv.ConversionError as e:  # counted once: the synchroniser may look the stamp up again
+            self.counters.inc("bad_pose_msgs")
+            self.buffer.mark_bad(s)
+            self.node.get_logger().warn(f"bad TF transform {self.world_frame} <- {frame} at {s} ns: {e}",
+                                        throttle_duration_sec=5.0)
             return BAD_POSE.copy()
 
 

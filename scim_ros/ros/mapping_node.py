@@ -248,7 +248,9 @@ class MappingNode(Node):
     # ------------------------------------------------------------------ inputs (executor threads)
     def _add(self, name: str, msg: Any) -> None:
         self.counters.inc(f"{name}_in")
-        self.sync.add(name, cv.stamp_to_ns(msg.header.stamp), msg)
+        stamp = cv.stamp_to_ns(msg.header.stamp)
+        self.pose_source.note_frame(stamp, msg.header.frame_id)  # TF mode: the image's frame is the camera's
+        self.sync.add(name, stamp, msg)
 
     def _on_info(self, msg: Any) -> None:
         try:
