@@ -8,8 +8,14 @@ run, TSDF(+colour)-only integration of the same frames into a second map; then r
 ``o3d.utility.set_max_threads``) and torch thread counts of the map at the first voxel size.  Labels are a colour quantisation
 (40 classes) and uncertainty the inverse brightness: realistic spatial structure, no network.
 
+Rendering is timed three ways on the same poses, interleaved: ``render ms`` (the map's threads),
+``ref ms`` (``fast=False``: every pixel's voxel on the float64 path, as before the optimisation,
+the baseline), and ``--render-threads`` overrides (``o3d/torch`` pairs, e.g. ``2/1``).  Every fast
+rendering is checked to equal the reference one.
+
   python bench/bench_mapping.py                      # 300 frames, 2/3/5 cm, o3d 1 / torch 1 threads
   python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2 --torch-threads 1,2
+  python bench/bench_mapping.py --voxels 0.02,0.03,0.05 --render-threads 2/1,2/2
 
 Timings on a shared machine are distorted by other load: compare the ratios of one run.
 """
@@ -56,7 +62,13 @@ def _semantics(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return labels, unc
 
 
-def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every: int, baseline: bool) -> dict:
+def _same(a, b) -> bool:
+    return (np.array_equal(a.depth, b.depth) and np.array_equal(a.labels, b.labels)
+            and np.array_equal(a.uncertainty, b.uncertainty, equal_nan=True) and np.array_equal(a.voxel_ids, b.voxel_ids))
+
+
+def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every: int, baseline: bool,
+        render_threads: list[tuple[int, int]] = ()) -> dict:
     from scim_ros.core.mapping import SemanticMap
 
     kw = dict(voxel_size=voxel, o3d_threads=o3d_threads, torch_threads=torch_threads, block_count=200000)
@@ -78,12 +90,24 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
     h, w = poses[0][1].shape
     errs = []
     sem.render(K, poses[0][0], w, h)  # first render sizes open3d's buffers (one-off, excluded)
+    t_ref, t_thr, mismatches = [], {rt: [] for rt in render_threads}, 0
+    load0 = os.getloadavg()[0]
     for T, d in poses[::render_every]:
+        t0 = time.perf_counter()
+        ref = sem.render(K, T, w, h, fast=False)
+        t_ref.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         r = sem.render(K, T, w, h)
         t_render.append(time.perf_counter() - t0)
+        mismatches += not _same(r, ref)
+        for ot, tt in render_threads:
+            t0 = time.perf_counter()
+            rt = sem.render(K, T, w, h, o3d_threads=ot, torch_threads=tt)
+            t_thr[(ot, tt)].append(time.perf_counter() - t0)
+            mismatches += not _same(rt, ref)
         ok = r.valid & (d > 0)
         errs.append(np.abs(r.depth[ok] - d[ok]))
+    load1 = os.getloadavg()[0]
     t0 = time.perf_counter()
     surf = sem.surface()
     t_surface = time.perf_counter() - t0
@@ -93,7 +117,9 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
     return {
         "voxel": voxel, "threads": o3d_threads, "torch_threads": torch_threads, "frames": len(t_sem), "size": f"{w}x{h}",
         "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
-        "render_ms": ms(t_render), "renders": len(t_render), "surface_s": t_surface, "surface_points": len(surf),
+        "render_ms": ms(t_render), "ref_render_ms": ms(t_ref), "renders": len(t_render), "render_mismatches": mismatches,
+        "render_threads_ms": {f"{a}/{b}": ms(v) for (a, b), v in t_thr.items()}, "load": (load0, load1),
+        "surface_s": t_surface, "surface_points": len(surf),
         "depth_err_median_m": float(np.median(e)), "depth_err_p90_m": float(np.percentile(e, 90)),
         "blocks": st["blocks_used"], "mb_used": st["bytes_used"] / 1e6, "mb_allocated": st["bytes_allocated"] / 1e6,
     }
@@ -107,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", default="1", help="Open3D thread counts to compare at the first voxel size")
     ap.add_argument("--render-every", type=int, default=10, help="render every n-th integrated pose")
     ap.add_argument("--torch-threads", default="1", help="torch thread counts of the map (scoped) to compare")
+    ap.add_argument("--render-threads", default="",
+                    help="extra o3d/torch thread pairs to time rendering with, e.g. 2/1,2/2 (every voxel size)")
     ap.add_argument("--synthetic", action="store_true", help="use the synthetic scene even if 7-Scenes exists")
     args = ap.parse_args(argv)
 
@@ -121,13 +149,14 @@ def main(argv: list[str] | None = None) -> int:
     voxels = [float(v) for v in args.voxels.split(",")]
     threads = [int(t) for t in args.threads.split(",")]
     tthreads = [int(t) for t in args.torch_threads.split(",")]
+    rthreads = [tuple(int(x) for x in p.split("/")) for p in args.render_threads.split(",") if p]
     print(f"data: {src}; torch default threads {torch.get_num_threads()}; cpu count {os.cpu_count()}; "
           f"load avg {os.getloadavg()[0]:.1f}", flush=True)
     rows = []
     for i, v in enumerate(voxels):
         combos = [(th, tthreads[0]) for th in threads] + [(threads[0], tt) for tt in tthreads[1:]]
         for th, tt in combos if i == 0 else combos[:1]:
-            res = run(frames(), v, th, tt, args.render_every, baseline=True)
+            res = run(frames(), v, th, tt, args.render_every, baseline=True, render_threads=rthreads)
             rows.append(res)
             print({k: (round(x, 4) if isinstance(x, float) else x) for k, x in res.items()}, flush=True)
     print()
@@ -138,6 +167,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
               f"{r['semantic_part_ms']:>11.1f} {r['tsdf_only_ms']:>12.1f} {ratio:>6.2f} {r['render_ms']:>9.1f} "
               f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}")
+    print(f"\nrendering {rows[0]['size']} (ms per frame, median; ref = fast=False, the float64 per-pixel path "
+          "as before; same poses, interleaved):")
+    extra = [k for k in rows[0]["render_threads_ms"]]
+    print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'ref ms':>8} {'render ms':>9} {'ref/new':>7} "
+          + "".join(f"{'thr ' + k + ' ms':>13}" for k in extra) + f" {'mismatch':>8} {'load avg':>13}")
+    for r in rows:
+        ratio = r["ref_render_ms"] / r["render_ms"]
+        print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['ref_render_ms']:>8.1f} "
+              f"{r['render_ms']:>9.1f} {ratio:>7.2f} " + "".join(f"{r['render_threads_ms'][k]:>13.1f}" for k in extra)
+              + f" {r['render_mismatches']:>8d} {r['load'][0]:>6.2f}-{r['load'][1]:<6.2f}")
     print(f"\ngoals: integration with semantics <= 30 ms/frame at 3 cm, rendering <= 40 ms/frame ({rows[0]['size']})")
     return 0
 

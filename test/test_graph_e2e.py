@@ -150,7 +150,8 @@ def run(tmp_path_factory):
 
     t_start = time.monotonic()
     tmp = tmp_path_factory.mktemp("e2e")
-    model = cached_base_model("test")
+    # SCIM_E2E_MODEL: run the same graph with another checkpoint (e.g. the shipped default model)
+    model = Path(os.environ["SCIM_E2E_MODEL"]) if os.environ.get("SCIM_E2E_MODEL") else cached_base_model("test")
     scene = cached_scene(0, novel=("television",), n_frames=N_FRAMES, width=W, height=H)[0]
     src = bagmod.convert_scene(scene, tmp / "scene").path
     out_bag = tmp / "pseudolabels"

@@ -217,3 +217,13 @@ def test_multi_node_process_is_not_renamed_and_params_are_keyed(tmp_path: Path) 
                                               "parameters": [{"voxel_size": 1}]}]}))
     with pytest.raises(launcher.LaunchError, match="keyed by its ros_nodes"):
         launcher.load_config(bad)
+
+
+def test_graph_env_defaults_keep_user_settings(tmp_path: Path) -> None:
+    cfg = launcher.load_config(_config(tmp_path, [{"name": "a", "arguments": ["a", "exit", "0"]}], domain_id=5, transport="default"))
+    env = launcher.graph_env(cfg, base={"PATH": "/usr/bin"})
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["ROS_DOMAIN_ID"] == "5"
+    assert env["OMP_WAIT_POLICY"] == "PASSIVE"  # spinning OpenMP threads starve the other node processes
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in env
+    env = launcher.graph_env(cfg, base={"OMP_WAIT_POLICY": "ACTIVE"})
+    assert env["OMP_WAIT_POLICY"] == "ACTIVE"

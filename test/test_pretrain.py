@@ -107,3 +107,19 @@ def test_default_config_is_the_default_architecture() -> None:
     assert cfg.model == seg.DEFAULT_LIGHT_CONFIG and cfg.file_name == seg.DEFAULT_MODEL_FILE
     assert pretrain.MODEL_DIR / cfg.file_name == seg.default_checkpoint_path() or "SCIM_MODEL" in os.environ
     assert cfg.width == 320 and cfg.height == 240  # validated at the inference resolution
+
+
+def test_class_weights_sqrt_inverse_frequency() -> None:
+    t = np.full((4, 10, 10), pretrain.IGNORE_INDEX, np.uint8)
+    t[:, :8] = 0          # 320 px of class 0
+    t[:, 8, :5] = 1       # 20 px of class 1 (16x rarer)
+    assert pretrain.class_weights(t, 40, "none") is None
+    w = pretrain.class_weights(t, 40, "sqrt_inv").numpy()
+    assert w[1] / w[0] == pytest.approx(4.0, rel=1e-5)        # sqrt(16)
+    f = np.array([320, 20]) / 340
+    assert float((w[:2] * f).sum()) == pytest.approx(1.0, rel=1e-5)  # mean weight 1 per labelled pixel
+    assert (w[2:] == 0).all()                                   # absent classes
+    with pytest.raises(ValueError, match="class_weighting"):
+        pretrain.class_weights(t, 40, "inverse")
+    with pytest.raises(ValueError, match="every target is ignore"):
+        pretrain.class_weights(np.full((2, 2), pretrain.IGNORE_INDEX, np.uint8), 40, "sqrt_inv")

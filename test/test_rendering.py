@@ -132,3 +132,168 @@ def test_bad_render_requests(boxmap):
                dict(K=K_SMALL, pose=poses[0], width=0, height=H), dict(K=K_SMALL, pose=poses[0], width=2.5, height=H)):
         with pytest.raises(MapInputError):
             m.render(**kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# the optimised voxel look-up against a straightforward reference (the pre-optimisation code)
+# ----------------------------------------------------------------------------------------------
+
+def _reference_values(m: SemanticMap, depth: np.ndarray, K: np.ndarray, pose: np.ndarray):
+    """Per pixel (label, id, uncertainty) the plain way: float64 hit points, the cell's voxel by
+    hash look-up, the first observed of the 8 nearest voxel centres when that one is unallocated
+    or unobserved, and ``SemanticMap.lookup`` / ``linear_to_ids``."""
+    import torch
+
+    h, w = depth.shape
+    labels = np.zeros(h * w, np.uint16)
+    ids = np.full(h * w, -1, np.int64)
+    unc = np.full(h * w, np.nan, np.float32)
+    pix = np.flatnonzero(depth.reshape(-1) > 0)
+    if pix.size == 0:
+        return labels.reshape(h, w), ids.reshape(h, w), unc.reshape(h, w)
+    z = depth.reshape(-1)[pix].astype(np.float64)
+    u, v = (pix % w).astype(np.float64), (pix // w).astype(np.float64)
+    pc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    xv = torch.from_numpy((pc @ pose[:3, :3].T + pose[:3, 3]) / m.voxel_size)
+    weight = torch.from_dlpack(m.grid.attribute("weight").to_dlpack()).reshape(-1)
+    lin = m._linear_of_cells(torch.floor(xv).to(torch.int64))
+    bad = (lin < 0) | (weight[lin.clamp(min=0)] <= 0)
+    for i in torch.nonzero(bad).reshape(-1).tolist():
+        base = torch.floor(xv[i] - 0.5).to(torch.int64)
+        cand = m._linear_of_cells(torch.stack([base + torch.tensor([k & 1, (k >> 1) & 1, (k >> 2) & 1])
+                                               for k in range(8)]))
+        good = [int(c) for c in cand if c >= 0 and weight[c] > 0]
+        lin[i] = good[0] if good else -1
+    ok = (lin >= 0).numpy()
+    lab, _, un = m.lookup(lin[ok])
+    labels[pix[ok]] = lab.numpy()
+    ids[pix[ok]] = m.linear_to_ids(lin[ok]).numpy()
+    unc[pix[ok]] = un.numpy()
+    return labels.reshape(h, w), ids.reshape(h, w), unc.reshape(h, w)
+
+
+def _raw_depth(m: SemanticMap, T: np.ndarray, w: int = W, h: int = H) -> np.ndarray:
+    from scim_ros.core.rendering import _raycast
+
+    blocks = frustum_blocks(m, K_SMALL, T, w, h)
+    return _raycast(m, blocks, K_SMALL, T, w, h, None, False)["depth"][:h, :w].numpy().copy()
+
+
+def _assert_matches_reference(m: SemanticMap, T: np.ndarray) -> int:
+    """render() (fast and fast=False) == reference on the ray cast's depth; returns the number of
+    hit pixels the reference had to resolve with the 8-neighbour stencil or found no voxel for."""
+    raw = _raw_depth(m, T)
+    lab, ids, unc = _reference_values(m, raw, K_SMALL, T)
+    for fast in (True, False):
+        r = render(m, K_SMALL, T, W, H, fast=fast)
+        np.testing.assert_array_equal(r.voxel_ids, ids)
+        np.testing.assert_array_equal(r.labels, lab)
+        np.testing.assert_array_equal(r.uncertainty, unc)  # NaN == NaN here
+        np.testing.assert_array_equal(r.depth, np.where(ids >= 0, raw, 0).astype(np.float32))
+    return int(((raw > 0) & (ids < 0)).sum())
+
+
+def test_fast_path_equals_reference(boxmap):
+    m, _, poses = boxmap
+    for T in poses[::4]:
+        _assert_matches_reference(m, T)
+
+
+def test_fast_path_equals_reference_with_unobserved_voxels():
+    """A map from two frames: many hits land next to never-observed voxels (the fallback)."""
+    scene = BoxScene()
+    poses = orbit_poses()
+    m = SemanticMap(voxel_size=0.04)
+    for T in poses[:2]:
+        d, lab = scene.frame(T, K_SMALL, W, H)
+        m.integrate(d, K_SMALL, T, lab, lab.astype(np.float32) / 10.0)
+    import torch
+
+    from scim_ros.core.rendering import _fast_values, _ViewBlocks
+
+    invalid = 0
+    for T in (poses[1], poses[3], look_at((2.9, 1.5, 1.4), (0.0, 1.5, 1.4))):
+        invalid += _assert_matches_reference(m, T)
+        raw = _raw_depth(m, T)
+        vb = _ViewBlocks(m, frustum_blocks(m, K_SMALL, T, W, H))
+        lab, _, _ = _fast_values(m, vb, torch.from_numpy(raw), K_SMALL, T)
+        assert 0 < int((lab < 0).sum()) < 0.05 * (raw > 0).sum()  # a few pixels go the float64 way
+    assert invalid > 0  # hits with no observed voxel around: invalid pixels, depth 0
+
+
+def test_float32_cells_decide_like_float64(boxmap):
+    """Depths perturbed by tiny amounts and depths putting hit points exactly on cell faces:
+    every pixel gets the float64 cell's voxel (undecided ones go the float64 way)."""
+    import torch
+
+    from scim_ros.core.rendering import _pixel_values
+
+    m, _, poses = boxmap
+    rng = np.random.default_rng(0)
+    T = poses[5]
+    raw = _raw_depth(m, T)
+    blocks = frustum_blocks(m, K_SMALL, T, W, H)
+    hit = raw > 0
+    for trial in range(4):
+        d = raw * (1 + rng.uniform(-1e-3, 1e-3, raw.shape)).astype(np.float32)
+        if trial >= 2:
+            # snap some hit points onto the face z = k * voxel_size (world) along their rays
+            u, v = np.meshgrid(np.arange(W), np.arange(H))
+            ray_z = (T[2, 0] * (u - K_SMALL[0, 2]) / K_SMALL[0, 0] + T[2, 1] * (v - K_SMALL[1, 2]) / K_SMALL[1, 1]
+                     + T[2, 2])
+            zw = T[2, 3] + d * ray_z
+            face = np.round(zw / m.voxel_size) * m.voxel_size
+            snap = hit & (np.abs(ray_z) > 0.1) & (rng.random(raw.shape) < 0.5)
+            d = np.where(snap, ((face - T[2, 3]) / ray_z).astype(np.float32), d)
+        d = np.where(hit, d, 0).astype(np.float32)
+        if trial >= 2:
+            from scim_ros.core.rendering import _fast_values, _ViewBlocks
+
+            lab, _, _ = _fast_values(m, _ViewBlocks(m, blocks), torch.from_numpy(d), K_SMALL, T)
+            assert int((lab < 0).sum()) > 0.3 * snap.sum()  # points on a face are left to float64
+        fast = _pixel_values(m, blocks, torch.from_numpy(d), K_SMALL, T, True)
+        ref = _reference_values(m, d, K_SMALL, T)
+        np.testing.assert_array_equal(fast[1].numpy().reshape(H, W), ref[1])
+        np.testing.assert_array_equal(fast[0].numpy().view(np.uint16).reshape(H, W), ref[0])
+        np.testing.assert_array_equal(fast[2].numpy().reshape(H, W), ref[2])
+
+
+def test_labels_with_large_and_tied_counts():
+    """uint16 counts above 32767 and ties (lowest class wins), and float32 counts, as lookup()."""
+    import torch
+
+    for counts_dtype in ("uint16", "float32"):
+        m, _, poses = box_map(voxel_size=0.08, counts_dtype=counts_dtype)
+        T = poses[0]
+        r = m.render(K_SMALL, T, W, H)
+        lin = m._linear_of_coords(torch.as_tensor(m.voxel_coords_of(np.unique(r.voxel_ids[r.valid]))))
+        cnt = torch.from_dlpack(m.grid.attribute("counts").to_dlpack()).reshape(-1, m.num_classes)
+        rng = np.random.default_rng(1)
+        pick = lin[torch.as_tensor(rng.random(lin.shape[0]) < 0.5)]
+        if counts_dtype == "uint16":
+            c16 = cnt.view(torch.int16)
+            c16[pick, 4] = torch.tensor(40000 - 65536, dtype=torch.int16)   # 40000
+            c16[pick[::2], 9] = torch.tensor(40000 - 65536, dtype=torch.int16)  # tie with class 5
+            c16[pick[1::2], 2] = torch.tensor(39999 - 65536, dtype=torch.int16)
+        else:
+            cnt[pick, 4] = 40000.0
+            cnt[pick[::2], 9] = 40000.0
+        _assert_matches_reference(m, T)
+        r = m.render(K_SMALL, T, W, H)
+        assert (r.labels == 5).sum() > 50
+
+
+def test_thread_overrides(boxmap):
+    import open3d as o3d
+    import torch
+
+    m, _, poses = boxmap
+    before = (torch.get_num_threads(), o3d.utility.get_max_threads())
+    a = m.render(K_SMALL, poses[0], W, H)
+    b = render(m, K_SMALL, poses[0], W, H, o3d_threads=2, torch_threads=1)
+    assert same_render(a, b)
+    assert (torch.get_num_threads(), o3d.utility.get_max_threads()) == before
+    rs = list(render_many(m, K_SMALL, poses[:2], W, H, o3d_threads=2))
+    assert same_render(rs[0], a)
+    with pytest.raises(MapInputError):
+        render(m, K_SMALL, poses[0], W, H, o3d_threads=0)

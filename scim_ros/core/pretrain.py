@@ -79,6 +79,9 @@ class PretrainConfig:
     model: dict[str, Any] = field(default_factory=lambda: dict(seg.DEFAULT_LIGHT_CONFIG))
     file_name: str = seg.DEFAULT_MODEL_FILE
     num_threads: int = 2
+    # per-class loss weights from the training label frequencies: "none" or "sqrt_inv"
+    # (w_c ~ f_c^-1/2, normalised to mean 1 over labelled pixels, clipped to [0.1, 10])
+    class_weighting: str = "none"
 
     def to_meta(self) -> dict[str, Any]:
         d = asdict(self)
@@ -318,6 +321,28 @@ def evaluate(segmenter: seg.Segmenter, frames: FrameSet, batch_size: int = 8) ->
 # ---------------------------------------------------------------------------------------------
 
 
+def class_weights(targets: np.ndarray, num_classes: int, method: str) -> torch.Tensor | None:
+    """Loss weights per channel from the label frequencies of the training targets (None: unweighted).
+
+    Why: mIoU averages classes, and the small ones (boxes, pillows, lamps) cover a few percent of
+    the pixels that walls and floors cover; ``sqrt_inv`` lifts them without the noise that full
+    inverse-frequency weights give the rarest classes.
+    """
+    if method == "none":
+        return None
+    if method != "sqrt_inv":
+        raise ValueError(f"class_weighting must be 'none' or 'sqrt_inv', not {method!r}")
+    t = np.asarray(targets).ravel()
+    counts = np.bincount(t[t != IGNORE_INDEX].astype(np.int64), minlength=num_classes)[:num_classes].astype(np.float64)
+    if counts.sum() == 0:
+        raise ValueError("class_weighting needs labelled training pixels; every target is ignore")
+    freq = counts / counts.sum()
+    w = np.where(counts > 0, 1.0 / np.sqrt(np.maximum(freq, 1e-12)), 0.0)
+    w /= float((w * freq).sum())  # mean weight 1 per labelled pixel
+    w = np.where(counts > 0, np.clip(w, 0.1, 10.0), 0.0)
+    return torch.tensor(w, dtype=torch.float32)
+
+
 def poly_lr(it: int, total: int, warmup: int, power: float) -> float:
     """LR factor: linear warm-up for ``warmup`` iterations, then ``(1 - t)^power`` to 0 at ``total``."""
     if it < warmup:
@@ -350,6 +375,9 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
                           novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress)
     t_data, c_data = time.perf_counter() - t_data, time.process_time() - c_data
     train_targets = labels_to_targets(train_set.labels)
+    weights = class_weights(train_targets, classes.NUM_CLASSES, cfg.class_weighting)
+    if weights is not None:
+        weights = weights.to(device)
     say(f"pretrain[{cfg.name}]: {len(train_set)} train frames from {len(cfg.train_seeds)} scenes, "
         f"{len(val_set)} val frames, data {t_data:.0f}s")
 
@@ -419,9 +447,9 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             x, y = augment_batch(train_set.rgb[idx], train_targets[idx], cfg.crop, cfg.scale_range, gen)
             x, y = normalise_float(x, meta).to(device), y.to(device)
             outd = model(x)
-            loss = F.cross_entropy(outd["out"], y, ignore_index=IGNORE_INDEX)
+            loss = F.cross_entropy(outd["out"], y, weight=weights, ignore_index=IGNORE_INDEX)
             if "aux" in outd:
-                loss = loss + 0.4 * F.cross_entropy(outd["aux"], y, ignore_index=IGNORE_INDEX)
+                loss = loss + 0.4 * F.cross_entropy(outd["aux"], y, weight=weights, ignore_index=IGNORE_INDEX)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -184,7 +184,8 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
 
 
 def graph_env(cfg: LaunchConfig, base: dict[str, str] | None = None) -> dict[str, str]:
-    """Environment shared by all nodes: discovery range, domain id, transport profile, unbuffered logs."""
+    """Environment shared by all nodes: discovery range, domain id, transport profile, unbuffered logs,
+    passive OpenMP waiting."""
     env = dict(os.environ if base is None else base)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = cfg.discovery_range
     if cfg.domain_id is not None:
@@ -200,6 +201,9 @@ def graph_env(cfg: LaunchConfig, base: dict[str, str] | None = None) -> dict[str
         env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
         env.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
     env["PYTHONUNBUFFERED"] = "1"
+    # several nodes share the cores: OpenMP threads that spin while waiting steal them from the other
+    # processes (rendering with 2 torch threads under load 3.5: 850 ms vs 105 ms with PASSIVE)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
     env.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
     return env
