@@ -30,7 +30,7 @@ setup(
     },
     zip_safe=True,
     maintainer="scim_ros developers",
-    maintainer_email="scim_ros@localhost",
+    maintainer_email="scim_ros@example.com",
     description="SCIM: simultaneous clustering, inference and mapping for open-world semantic scene understanding",
     license="BSD-3-Clause",
     entry_points={

@@ -1,6 +1,6 @@
 # The online SCIM graph: bag player -> pipeline nodes -> recorder.
 #   scim launch config/graph_online.yaml -p player.bag=bags/NAME -p recorder.bag=runs/NAME/outputs
-#   ros2 launch scim_ros scim.launch.py config:=graph_online.yaml      (full ROS install)
+#   ros2 launch scim_ros scim.launch.py config:=graph_online.yaml params:="player.bag=bags/NAME;recorder.bag=runs/NAME/outputs"  (full ROS install)
 # Parameter files are looked up next to this file; dicts override them (last wins).
 launch:
   transport: shm           # shm: Fast DDS shared memory only (config/fastdds_shm.xml); default: UDP (multi-host)

@@ -1,14 +1,28 @@
-"""``ros2 launch scim_ros scim.launch.py [config:=graph_online.yaml]`` (full ROS 2 install).
+"""``ros2 launch scim_ros scim.launch.py [config:=graph_online.yaml] [params:="player.bag=bags/x;..."]``.
 
-Builds launch_ros ``Node`` actions from the same YAML launch config that ``scim launch`` reads
-(see scim_ros/ros/launcher.py for the format), so both start the same graph: the same nodes,
-parameter files, remappings, transport profile, and the same end/required semantics (a required
+For a full ROS 2 install (``colcon build`` + ``source install/setup.bash``). Builds launch_ros ``Node``
+actions from the same YAML launch config that ``scim launch`` reads, parsed and checked by the same
+code (:func:`scim_ros.ros.launcher.load_config`), so both start the same graph: the same nodes,
+parameter files (dict parameters are written as the same keyed files), remappings, arguments, node
+environment, transport profile and discovery range, and the same end/required semantics (a required
 node failing or the ``end`` node exiting shuts the launch down).
+
+Launch arguments (the ``scim launch`` options):
+
+- ``config``: a launch config, a file name in share/scim_ros/config or a path (default graph_online.yaml)
+- ``params``: ``NODE.PARAM=VALUE`` overrides (VALUE is YAML) separated by ``;``, like ``scim launch -p``;
+  the shipped graphs need at least ``player.bag=...``
+- ``transport``: ``shm`` | ``default`` (empty: the config's ``launch.transport``)
+- ``domain_id``: ROS domain id (empty: the config's ``launch.domain_id``, else ``$ROS_DOMAIN_ID``; unlike
+  ``scim launch``, no random domain is picked, so ``ros2`` tools of the same shell see the graph)
 """
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import yaml
@@ -20,10 +34,11 @@ try:  # launch is only present in a full ROS install; the helpers below work wit
         OpaqueFunction,
         RegisterEventHandler,
         SetEnvironmentVariable,
+        UnsetEnvironmentVariable,
     )
     from launch.event_handlers import OnProcessExit
     from launch.events import Shutdown
-    from launch.substitutions import LaunchConfiguration
+    from launch.substitutions import EnvironmentVariable, LaunchConfiguration
     from launch_ros.actions import Node
 
     from launch import LaunchDescription
@@ -32,10 +47,12 @@ except ImportError:  # pragma: no cover - exercised where ROS is absent
     HAVE_LAUNCH = False
 
 PACKAGE = "scim_ros"
+SHM_PROFILE = "fastdds_shm.xml"
+PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 
 
 def config_dir() -> Path:
-    """Installed share/scim_ros/config, else the source tree's config/."""
+    """Installed share/scim_ros/config, else the config/ beside this file (source tree or share/)."""
     try:
         from ament_index_python.packages import get_package_share_directory
 
@@ -50,70 +67,110 @@ def _resolve(name: str, base: Path) -> str:
         return str(p)
     for cand in (base / p, config_dir() / p, Path.cwd() / p):
         if cand.exists():
-            return str(cand)
+            return str(cand.resolve())
     return str(base / p)
 
 
-def node_specs(config_path: str | os.PathLike) -> list[dict]:
-    """The enabled nodes of a launch config as plain dicts (name, executable, parameters, ...)."""
+def _launcher():
+    """scim_ros.ros.launcher (on PYTHONPATH once install/setup.bash is sourced)."""
+    try:
+        from scim_ros.ros import launcher
+    except ImportError as exc:
+        raise RuntimeError(f"scim_ros does not import ({exc}): source install/setup.bash of the workspace "
+                           "that built scim_ros, and install its Python dependencies (README)") from exc
+    return launcher
+
+
+def split_overrides(text: str) -> list[str]:
+    """``"a.x=1; b.y=[1, 2]"`` -> ``["a.x=1", "b.y=[1, 2]"]`` (``;`` separates, values may hold spaces)."""
+    return [s.strip() for s in str(text or "").split(";") if s.strip()]
+
+
+def _executable(raw: dict) -> str:
+    """Console script of a config entry: ``module: scim_ros.ros.player_node`` -> ``player_node``."""
+    if raw.get("executable"):
+        return os.path.basename(str(raw["executable"]))
+    return str(raw["module"]).rsplit(".", 1)[-1]
+
+
+def node_specs(config_path: str | os.PathLike, overrides: list[str] | None = None) -> list[dict]:
+    """The enabled nodes of a launch config as plain dicts, checked by ``load_config``.
+
+    Keys: name, executable, parameters (file paths as str, dicts as given), remappings ([(from, to)]),
+    arguments, env, required, end, ros_nodes (several rclpy nodes in one process: not renamed).
+    """
+    launcher = _launcher()
     path = Path(config_path)
-    data = yaml.safe_load(path.read_text())
-    base = path.resolve().parent
-    specs = []
-    for n in data.get("nodes") or []:
-        if not n.get("enabled", True):
-            continue
-        exe = n.get("executable") or str(n["module"]).rsplit(".", 1)[-1]  # scim_ros.ros.player_node -> player_node
-        params = [p if isinstance(p, dict) else _resolve(p, base) for p in n.get("parameters") or []]
-        remaps = n.get("remappings") or []
-        if isinstance(remaps, dict):
-            remaps = list(remaps.items())
-        remaps = [tuple(r.split(":=", 1)) if isinstance(r, str) else tuple(r) for r in remaps]
-        specs.append({"name": str(n["name"]), "executable": exe, "parameters": params, "remappings": remaps,
-                      "env": {str(k): str(v) for k, v in (n.get("env") or {}).items()},
-                      "required": bool(n.get("required", True)), "end": bool(n.get("end", False)),
-                      # several rclpy nodes in one process: no __node rename, dict params keyed by node name
-                      "ros_nodes": [str(r) for r in n.get("ros_nodes") or []]})
-    return specs
+    cfg = launcher.load_config(path, overrides)
+    raw = {str(n["name"]): n for n in yaml.safe_load(path.read_text())["nodes"]}
+    return [{"name": n.name, "executable": _executable(raw[n.name]),
+             "parameters": [p if isinstance(p, dict) else str(p) for p in n.params],
+             "remappings": list(n.remappings), "arguments": list(n.args), "env": dict(n.env),
+             "required": n.required, "end": n.end, "ros_nodes": list(n.ros_nodes)}
+            for n in cfg.nodes if n.enabled]
 
 
 def launch_options(config_path: str | os.PathLike) -> dict:
+    """The ``launch:`` section of a launch config (transport, domain_id, discovery_range, ...)."""
     data = yaml.safe_load(Path(config_path).read_text())
     return dict(data.get("launch") or {})
 
 
-def _keyed_params_file(p: dict) -> str:
-    """``{node: {param: value}}`` of a multi-node process as a params file (launch_ros would apply a dict to all)."""
-    import tempfile
-
-    fd, name = tempfile.mkstemp(prefix="scim_launch_", suffix=".yaml")
-    with os.fdopen(fd, "w") as f:
-        yaml.safe_dump({k: {"ros__parameters": v} for k, v in p.items()}, f)
-    return name
-
-
-def _setup(context, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003 - launch's OpaqueFunction signature
-    cfg = LaunchConfiguration("config").perform(context)
-    path = Path(_resolve(cfg, config_dir()))
+def environment(config_path: str | os.PathLike, transport: str = "", domain_id: str = "") -> dict[str, str | None]:
+    """Graph-wide environment like ``launcher.graph_env``: name -> value, None = unset it."""
+    path = Path(config_path)
     opts = launch_options(path)
-    actions = [SetEnvironmentVariable("ROS_AUTOMATIC_DISCOVERY_RANGE", str(opts.get("discovery_range", "LOCALHOST")))]
-    if opts.get("domain_id") is not None:
-        actions.append(SetEnvironmentVariable("ROS_DOMAIN_ID", str(opts["domain_id"])))
-    if str(opts.get("transport", "shm")) == "shm":
-        prof = _resolve("fastdds_shm.xml", path.parent)
-        actions += [SetEnvironmentVariable("FASTRTPS_DEFAULT_PROFILES_FILE", prof),
-                    SetEnvironmentVariable("FASTDDS_DEFAULT_PROFILES_FILE", prof)]
-    for spec in node_specs(path):
-        params = spec["parameters"]
-        if spec["ros_nodes"]:
-            params = [_keyed_params_file(p) if isinstance(p, dict) else p for p in params]
+    env: dict[str, str | None] = {"ROS_AUTOMATIC_DISCOVERY_RANGE": str(opts.get("discovery_range", "LOCALHOST"))}
+    dom = domain_id if str(domain_id).strip() else opts.get("domain_id")
+    if dom is not None:
+        env["ROS_DOMAIN_ID"] = str(int(dom))
+    transport = str(transport).strip() or str(opts.get("transport", "shm"))
+    if transport not in ("shm", "default"):
+        raise ValueError(f"{path}: transport must be 'shm' or 'default', not {transport!r}")
+    prof = _resolve(SHM_PROFILE, path.resolve().parent) if transport == "shm" else None
+    for var in PROFILE_VARS:
+        env[var] = prof
+    env["PYTHONUNBUFFERED"] = "1"  # node logs arrive as they are written, not when a pipe buffer fills
+    return env
+
+
+def params_files(spec: dict, tmpdir: Path) -> list[str]:
+    """Parameter files of a node; dicts become files keyed like ``scim launch`` writes them.
+
+    launch_ros would write a dict as ``/**`` parameters (every node of the process) and flatten nested
+    keys, which is wrong for a multi-node process whose dicts are keyed by its rclpy node names.
+    """
+    out = []
+    for i, p in enumerate(spec["parameters"]):
+        if isinstance(p, dict):
+            doc = ({k: {"ros__parameters": v} for k, v in p.items()} if spec["ros_nodes"]
+                   else {spec["name"]: {"ros__parameters": p}})
+            f = tmpdir / f"{spec['name']}_{i}.yaml"
+            f.write_text(yaml.safe_dump(doc))
+            p = str(f)
+        out.append(p)
+    return out
+
+
+def _setup(context, *args, **kwargs):  # launch's OpaqueFunction signature: (context, *args, **kwargs)
+    path = Path(_resolve(LaunchConfiguration("config").perform(context), config_dir()))
+    overrides = split_overrides(LaunchConfiguration("params").perform(context))
+    env = environment(path, LaunchConfiguration("transport").perform(context),
+                      LaunchConfiguration("domain_id").perform(context))
+    actions = [SetEnvironmentVariable(k, v) if v is not None else UnsetEnvironmentVariable(k) for k, v in env.items()]
+    # the SHM profile is a Fast DDS one: keep the user's RMW, default to Fast DDS like `scim launch`
+    actions.append(SetEnvironmentVariable("RMW_IMPLEMENTATION",
+                                          EnvironmentVariable("RMW_IMPLEMENTATION", default_value="rmw_fastrtps_cpp")))
+    tmpdir = Path(tempfile.mkdtemp(prefix="scim_launch_"))
+    atexit.register(shutil.rmtree, tmpdir, True)  # nodes read their files at start; gone when launch exits
+    for spec in node_specs(path, overrides):
         node = Node(package=PACKAGE, executable=spec["executable"],
                     name=None if spec["ros_nodes"] else spec["name"], output="screen",
-                    parameters=params, remappings=spec["remappings"],
-                    additional_env=spec["env"] or None)
+                    parameters=params_files(spec, tmpdir), remappings=spec["remappings"],
+                    arguments=spec["arguments"] or None, additional_env=spec["env"] or None)
         actions.append(node)
 
-        def on_exit(event, _ctx, spec=spec):  # noqa: ANN001
+        def on_exit(event, _ctx, spec=spec):
             rc = event.returncode
             if (rc != 0 and spec["required"]) or (rc == 0 and spec["end"]):
                 return [EmitEvent(event=Shutdown(reason=f"{spec['name']} exited with {rc}"))]
@@ -123,11 +180,16 @@ def _setup(context, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003 - launch's
     return actions
 
 
-def generate_launch_description():  # noqa: ANN201 - returns launch.LaunchDescription
+def generate_launch_description():  # -> launch.LaunchDescription
     if not HAVE_LAUNCH:
         raise RuntimeError("ros2 launch is not installed; use `scim launch CONFIG.yaml` instead")
     return LaunchDescription([
         DeclareLaunchArgument("config", default_value="graph_online.yaml",
                               description="launch config (file name in share/scim_ros/config, or a path)"),
+        DeclareLaunchArgument("params", default_value="",
+                              description="NODE.PARAM=VALUE overrides separated by ';' (e.g. player.bag=bags/x)"),
+        DeclareLaunchArgument("transport", default_value="", description="shm | default (empty: from the config)"),
+        DeclareLaunchArgument("domain_id", default_value="",
+                              description="ROS domain id (empty: from the config, else $ROS_DOMAIN_ID)"),
         OpaqueFunction(function=_setup),
     ])
