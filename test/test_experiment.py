@@ -199,9 +199,90 @@ def test_compile_from_clusters_uses_scim_rules() -> None:
     out, table = bm.compile_from_clusters([rec, rec], [clusters, clusters], delta=1.0, min_novel_pixels=4)
     assert table[41]["kind"] == "novel"
     assert np.all(out[0][:, :4] == 1) and np.all(out[0][:, 4:6] == 2) and np.all(out[0][:, 6:] == 41)
+    with pytest.raises(ValueError, match="2 records but 1 cluster frames"):
+        bm.compile_from_clusters([rec, rec], [clusters], delta=1.0)
 
 
-def _fake_scene(name: str, seed: int, scim_new: float) -> dict:
+def test_uncertain_cluster_rule_keeps_an_uncertain_cluster_out_of_a_known_class() -> None:
+    """The map renders the uncertain object as "floor": the paper's IoU > 0.5 rule merges its cluster
+    into floor; with the rule (share >= 0.6 uncertain) it stays out and becomes novel id 41."""
+    H, W = 8, 8
+    labels = np.ones((H, W), np.uint16)
+    labels[:, 4:] = 2                      # the object (cols 6, 7) is rendered as floor
+    unc = np.full((H, W), 0.1, np.float32)
+    unc[:, 6:] = 5.0
+    unc[0, 6] = 0.1                        # one confident pixel: the cluster is 15/16 uncertain
+    clusters = np.zeros((H, W), np.int32)
+    clusters[:, 4:] = 1                    # floor and object: one cluster, IoU 1 with floor
+    rec = SimpleNamespace(rendering=SimpleNamespace(labels=labels, uncertainty=unc,
+                                                    voxel_ids=np.arange(H * W).reshape(H, W)))
+    paper, t_paper = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4)
+    assert 41 not in t_paper and np.all(paper[0][:, 4:] == 2)             # merged: the object is lost
+    # the cluster is 15/32 uncertain: below a share of 0.6 it still merges
+    same, t_same = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4,
+                                            keep_uncertain_novel=0.6)
+    assert bm.same_pseudolabels(same, t_same, paper, t_paper)
+    clusters[:, 4:6] = 2                   # floor alone; the object alone in cluster 1 ...
+    labels[:, 6:] = 3                      # ... rendered as cabinet: IoU 1 with cabinet, merges under the paper's rule
+    paper, t_paper = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4)
+    assert 41 not in t_paper and np.all(paper[0][:, 6:] == 3)
+    kept, t_kept = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4,
+                                            keep_uncertain_novel=0.6)
+    assert t_kept[41]["kind"] == "novel" and t_kept[41]["cluster"] == 1
+    assert np.all(kept[0][1:, 6:] == 41) and kept[0][0, 6] == 3             # the confident pixel keeps its class
+    assert np.all(kept[0][:, :6] == paper[0][:, :6])                          # nothing else changes
+    assert not bm.same_pseudolabels(kept, t_kept, paper, t_paper)
+    _, lab = bm.compile_labeler([rec], [clusters], delta=1.0, min_novel_pixels=4, keep_uncertain_novel=0.6)
+    assert 1 not in lab.merged and lab.novel == {1: 41}
+
+
+def _rule_records(n: int = 12, H: int = 48, W: int = 48, F: int = 16) -> list:
+    """Wall | floor | object; the map renders the unsure object as cabinet (the paper's rule merges it)."""
+    from scim_ros.core import samples as sm
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(3, F))
+    region = np.zeros((H, W), int)
+    region[:, W // 3:2 * W // 3] = 1
+    region[:, 2 * W // 3:] = 2
+    recs = []
+    for i in range(n):
+        labels = np.array([1, 2, 3])[region].astype(np.uint16)
+        unc = (0.1 + 0.1 * rng.random((H, W))).astype(np.float32)
+        unc[region == 2] += 2.0
+        rendering = SimpleNamespace(depth=np.full((H, W), 2.0, np.float32), labels=labels, uncertainty=unc,
+                                    voxel_ids=(np.arange(H * W).reshape(H, W) + i * H * W).astype(np.int64))
+        reg8 = region[4::8, 4::8]
+        feats = (centres[reg8] + 0.3 * rng.normal(size=reg8.shape + (F,))).transpose(2, 0, 1).astype(np.float32)
+        col = np.array([[200, 50, 50], [50, 200, 50], [50, 50, 200]], np.uint8)[region]
+        recs.append(sm.FrameRecord(index=i, stamp_ns=i * 10**8, color=col, pose=np.eye(4),
+                                   K=np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]),
+                                   rendering=rendering, pred_labels=labels.copy(), features=feats))
+    return recs
+
+
+def test_uncertain_cluster_rule_recompiles_the_clusters_of_a_discovery_run() -> None:
+    """What the benchmark does for its beyond-the-paper row: run_discovery once, then recompile its clusters.
+
+    Without the rule the recompilation is run_discovery's own pseudo-labels; with it the object is novel.
+    """
+    from scim_ros.core import discovery as dc
+
+    recs = _rule_records()
+    res = dc.run_discovery(recs, None, dc.DiscoveryConfig(
+        frame_step=2, samples_per_frame=30, descriptors=("segmentation", "visual"), n_calls=10, delta=1.0,
+        min_novel_pixels=50, seed=0))
+    assert res.n_novel == 0                                     # the paper's rule folds the object into cabinet
+    n = int(res.params["n_clusters"])
+    same, t_same = bm.compile_from_clusters(recs, res.clusters, 1.0, 50, n_clusters=n)
+    assert bm.same_pseudolabels(same, t_same, res.pseudolabels, res.classes)
+    kept, t_kept = bm.compile_from_clusters(recs, res.clusters, 1.0, 50, keep_uncertain_novel=0.6, n_clusters=n)
+    assert [k for k, v in t_kept.items() if v["kind"] == "novel"] == [41]
+    P = np.stack(kept)
+    assert np.mean(P[:, :, 32:] == 41) > 0.95 and np.all(P[:, :, :32] == np.stack(res.pseudolabels)[:, :, :32])
+
+
+def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None) -> dict:
     per = {"1": 0.8, "2": 0.7, str(TV): 0.4}
     r = {"miou": 0.6, "out_iou": 0.5, "v_measure": 0.6, "per_class_iou": per}
     base = {"miou": 0.5, "out_iou": 0.0, "v_measure": 0.5, "per_class_iou": {**per, str(TV): 0.0}}
@@ -214,6 +295,10 @@ def _fake_scene(name: str, seed: int, scim_new: float) -> dict:
     ablation = {"base model": {"info": {"3D": "-"}, "result": base},
                 "clustering: seg + geom": {"info": {"3D": "-", "seg": "0.70", "geom": "0.30"}, "result": weak},
                 "pseudo-labels: seg + geom": {"info": {"3D": "yes", "seg": "0.70", "geom": "0.30"}, "result": r}}
+    if rule is not None:     # the beyond-the-paper row
+        adaptation[bm.M_SCIM_UNC] = {"training": rule, "new": rule}
+        ablation["pseudo-labels: seg + geom" + bm.UNC_SUFFIX] = {
+            "info": {"3D": "yes", "seg": "0.70", "geom": "0.30"}, "keep_uncertain_novel": 0.6, "result": rule}
     return {"name": name, "seed": seed, "novel": TV, "novel_name": "television", "novel_pixels_training": 1234,
             "class_pixels": {"1": 100, "2": 50, str(TV): 10}, "adaptation": adaptation, "ablation": ablation,
             "pictures": {"pipeline": "pipeline.png", "comparison_training": "comparison_training.png",
@@ -233,10 +318,51 @@ def test_report_and_goals_from_hand_made_scene_results(tmp_path: Path) -> None:
     assert "| variant | 3D | seg | geom | wall | floor | television* | mIoU | V |" in text
     res = json.loads((tmp_path / "results.json").read_text())
     assert [g["met"] for g in res["goals"]] == [True, True, True]
+    assert "Beyond the paper" not in text and bm.M_SCIM_UNC not in text and res["beyond_paper"] is None
     # SCIM worse than the base model on one new trajectory: the first goal fails and says where
     bad = [good[0], _fake_scene("synth_1_television", 1, 0.45)]
     gl = bm.goals(bad, ex.average_results([{m: sc["adaptation"][m] for m in sc["adaptation"]} for sc in bad]))
     assert not gl[0]["met"] and "synth_1_television new: 45.0 vs 50.0" in gl[0]["detail"]
+
+
+def test_report_adds_the_uncertain_cluster_row_but_judges_the_papers_scim(tmp_path: Path) -> None:
+    cfg = bm.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
+    awful = {"miou": 0.1, "out_iou": 0.0, "v_measure": 0.1, "per_class_iou": {"1": 0.1, "2": 0.1, str(TV): 0.0}}
+    great = {"miou": 0.9, "out_iou": 0.8, "v_measure": 0.9, "per_class_iou": {"1": 0.9, "2": 0.9, str(TV): 0.8}}
+    for variant, n_met in ((awful, 3), (great, 3)):
+        scenes = [_fake_scene("synth_0_television", 0, 0.55, variant),
+                  _fake_scene("synth_1_television", 1, 0.57, variant)]
+        text = bm.write_report(tmp_path, cfg, scenes, seconds=1.0).read_text()
+        assert text.count("**met**") == n_met                   # the variant never changes a goal
+        table = text.split("## Adaptation (the paper's Table 1)")[1].split("## Goals")[0]
+        lines = [ln for ln in table.splitlines() if ln.startswith("|")]
+        assert lines[-2] == f"|  | {bm.M_SCIM_NOFM} | 50 | 60 | 50 | 56 |"      # the paper's rows come first
+        v = f"{100 * variant['out_iou']:.0f} | {100 * variant['miou']:.0f}"
+        assert lines[-1] == f"|  | {bm.M_SCIM_UNC} | {v} | {v} |"
+        assert sum(bm.M_SCIM_UNC in ln for ln in lines) == 3    # two scenes and the average
+        assert "**Beyond the paper:**" in text and "not the paper's method" in text and "60% of the pixels" in text
+        assert f"The goals judge the paper's method, the row '{bm.M_SCIM}'" in text
+        assert ("_not a goal (beyond the paper)_ — " + bm.M_SCIM_UNC + ", share 0.6, on average: training: out IoU "
+                f"{100 * variant['out_iou']:.1f} (SCIM 50.0)") in text
+        assert "| pseudo-labels: seg + geom + uncertain-cluster rule | yes | 0.70 | 0.30 |" in text
+        res = json.loads((tmp_path / "results.json").read_text())
+        assert res["beyond_paper"]["keep_uncertain_novel"] == 0.6
+        assert res["beyond_paper"]["average"]["training"]["miou"] == pytest.approx(variant["miou"])
+        assert [g["met"] for g in res["goals"]] == [True, True, True]
+
+
+def test_keep_uncertain_novel_option_and_cache_key() -> None:
+    ap = bm.build_parser()
+    cfg, _ = bm.config_from_args(ap.parse_args(["--quick"]))
+    assert cfg.keep_uncertain_novel == bm.DEFAULT_KEEP_UNCERTAIN == 0.6
+    off, _ = bm.config_from_args(ap.parse_args(["--quick", "--keep-uncertain-novel", "0"]))
+    assert off.keep_uncertain_novel == 0 and off.key() != cfg.key()
+    # off: the key of a configuration without the variant, so scene.json files from before it are reused
+    d = {k: v for k, v in bm.asdict(off).items() if k not in ("threads", "opt_points", "keep_uncertain_novel")}
+    assert off.key() == bm.hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    for bad in ("1.5", "-0.1", "nan"):
+        with pytest.raises(bm.BenchmarkError, match="--keep-uncertain-novel"):
+            bm.config_from_args(ap.parse_args(["--quick", "--keep-uncertain-novel", bad]))
 
 
 @pytest.mark.slow
@@ -252,9 +378,11 @@ def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
     assert rc == 0
     text = out.read_text()
     assert "## Adaptation (the paper's Table 1)" in text and "## Ablation" in text and "## Goals" in text
-    for method in (bm.M_BASE, bm.M_NAK_GEOM, bm.M_NAK_SEG, bm.M_UHL, bm.M_UHL_MAP, bm.M_SCIM, bm.M_SCIM_NOFM):
+    for method in bm.METHODS:
         assert f"| {method} |" in text
     assert "pseudo-labels: seg + geom + visual" in text and "clustering: seg + geom + visual" in text
+    assert "| pseudo-labels: seg + geom + visual + uncertain-cluster rule | yes |" in text
+    assert "**Beyond the paper:**" in text and "_not a goal (beyond the paper)_" in text
     scene = tmp_path / "scenes" / "synth_0_television"
     for pic in ("pipeline.png", "comparison_training.png", "comparison_new.png", "map.png", "optimisation.png"):
         assert (scene / pic).stat().st_size > 1000, pic
@@ -262,6 +390,14 @@ def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
     res = json.loads((tmp_path / "results.json").read_text())
     sc = res["scenes"][0]
     assert sc["adaptation"][bm.M_SCIM_NOFM]["same_as"] == bm.M_SCIM
+    unc = sc["discovery"]["seg + geom + visual" + bm.UNC_SUFFIX]
+    assert unc["keep_uncertain_novel"] == 0.6
+    # the rule either changed a merge (own fine-tuned model) or changed nothing (SCIM's model reused)
+    if unc["same_as_scim"]:
+        assert sc["adaptation"][bm.M_SCIM_UNC]["same_as"] == bm.M_SCIM and not unc["unmerged_clusters"]
+    else:
+        assert Path(sc["adaptation"][bm.M_SCIM_UNC]["checkpoint"]).is_file()
+    assert 0.0 <= sc["adaptation"][bm.M_SCIM_UNC]["new"]["miou"] <= 1.0
     assert 0.0 <= sc["adaptation"][bm.M_BASE]["training"]["miou"] <= 1.0
     assert len(sc["optimisation"]["call"]) >= 3
     # a re-run with the same configuration reuses the finished scene

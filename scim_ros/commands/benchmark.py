@@ -11,6 +11,10 @@ training trajectory ``_00``); everything else shares those records:
 - Nakajima (MCL; seg + geom and seg only): its clusters are compiled into pseudo-labels with
   SCIM's own rules (``core.pseudolabels.PseudoLabeler``) so the comparison is fair;
 - Uhlemeyer (with and without the map);
+- beyond the paper (``--keep-uncertain-novel``, on by default, 0 = off): the clusters of the SCIM
+  row recompiled with one extra pseudo-label rule (a cluster with at least that share of uncertain
+  pixels never merges into a known class; ``PseudoLabeler(keep_uncertain_novel=...)``), no new
+  optimisation; its own Table-1 row and ablation line, never used by the goals;
 - "adapted X": the base model fine-tuned (``core.training.train``) on X's pseudo-labels of
   ``_00``, then evaluated (``core.experiment.evaluate_model``) on ``_00`` and on the new ``_01``.
 
@@ -48,9 +52,14 @@ M_UHL = "adapted Uhlemeyer"
 M_UHL_MAP = "adapted Uhlemeyer + map"
 M_SCIM = "SCIM (all descriptors)"
 M_SCIM_NOFM = "SCIM without foundation features"
+M_SCIM_UNC = "SCIM + uncertain-cluster rule (beyond the paper)"
 BASELINES = (M_NAK_GEOM, M_NAK_SEG, M_UHL, M_UHL_MAP)
+METHODS = (M_BASE, M_NAK_GEOM, M_NAK_SEG, M_UHL, M_UHL_MAP, M_SCIM, M_SCIM_NOFM, M_SCIM_UNC)   # Table 1 order
 METHOD_SLUGS = {M_NAK_GEOM: "nakajima_seg_geom", M_NAK_SEG: "nakajima_seg", M_UHL: "uhlemeyer",
-                M_UHL_MAP: "uhlemeyer_map", M_SCIM: "scim", M_SCIM_NOFM: "scim_no_foundation"}
+                M_UHL_MAP: "uhlemeyer_map", M_SCIM: "scim", M_SCIM_NOFM: "scim_no_foundation",
+                M_SCIM_UNC: "scim_uncertain_rule"}
+UNC_SUFFIX = " + uncertain-cluster rule"   # ablation line of the variant: "pseudo-labels: <SCIM set>" + this
+DEFAULT_KEEP_UNCERTAIN = 0.6
 
 
 class BenchmarkError(ValueError):
@@ -131,6 +140,8 @@ class BenchConfig:
     resnet_arch: str = "resnet101"
     min_novel_pixels: int = 1000
     opt_points: int = 40             # traced calls re-evaluated for the optimisation figure
+    # beyond the paper: share of uncertain pixels from which a SCIM cluster never merges (0 = no such row)
+    keep_uncertain_novel: float = DEFAULT_KEEP_UNCERTAIN
     model: str = ""
     model_digest: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -151,6 +162,8 @@ class BenchConfig:
         d = asdict(self)
         d.pop("threads")
         d.pop("opt_points")
+        if not d["keep_uncertain_novel"]:   # variant off: the key of a configuration without it (old caches)
+            d.pop("keep_uncertain_novel")
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -201,13 +214,36 @@ def _jsonable(res: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 def compile_from_clusters(records: Sequence[Any], clusters: Sequence[np.ndarray], delta: float,
-                          min_novel_pixels: int = 1000, max_novel: int = 10, iou_threshold: float = 0.5
+                          min_novel_pixels: int = 1000, max_novel: int = 10, iou_threshold: float = 0.5,
+                          keep_uncertain_novel: float | None = None, n_clusters: int | None = None
                           ) -> tuple[list[np.ndarray], dict[int, dict[str, Any]]]:
-    """Pseudo-labels from any dense clustering with SCIM's rules (used for Nakajima: a fair comparison)."""
+    """Pseudo-labels from any dense clustering with SCIM's rules.
+
+    Used for Nakajima (its clusters get SCIM's rules: a fair comparison) and for the beyond-the-paper
+    variant (SCIM's own clusters recompiled with ``keep_uncertain_novel``: a cluster with at least this
+    share of uncertain pixels never merges). With ``keep_uncertain_novel=None`` and SCIM's clusters it
+    gives ``run_discovery``'s pseudo-labels (same labeler, same ids: novel ids after the rendered ones).
+    """
+    out, labeler = compile_labeler(records, clusters, delta, min_novel_pixels, max_novel, iou_threshold,
+                                   keep_uncertain_novel, n_clusters)
+    return out, labeler.classes()
+
+
+def compile_labeler(records: Sequence[Any], clusters: Sequence[np.ndarray], delta: float,
+                    min_novel_pixels: int = 1000, max_novel: int = 10, iou_threshold: float = 0.5,
+                    keep_uncertain_novel: float | None = None, n_clusters: int | None = None
+                    ) -> tuple[list[np.ndarray], Any]:
+    """:func:`compile_from_clusters` returning the fitted ``PseudoLabeler`` (its merges and novel ids)."""
     from scim_ros.core import pseudolabels as pl
 
-    n_clusters = max((int(np.max(c)) for c in clusters if np.size(c)), default=-1) + 1
-    labeler = pl.PseudoLabeler(max(n_clusters, 0), delta, iou_threshold, max_novel, min_novel_pixels)
+    if len(records) != len(clusters):
+        raise ValueError(f"compile_from_clusters: {len(records)} records but {len(clusters)} cluster frames")
+    top = max((int(np.max(c)) for c in clusters if np.size(c)), default=-1) + 1
+    n_clusters = max(top, int(n_clusters or 0), 0)
+    max_label = max((int(np.max(r.rendering.labels)) for r in records if np.size(r.rendering.labels)), default=0)
+    n_labels = max(pl.FIRST_NOVEL_ID, max_label + 1)
+    labeler = pl.PseudoLabeler(n_clusters, delta, iou_threshold, max_novel, min_novel_pixels, n_labels=n_labels,
+                               first_novel_id=n_labels, keep_uncertain_novel=keep_uncertain_novel)
     hits = []
     for rec, cl in zip(records, clusters):
         r = rec.rendering
@@ -217,7 +253,14 @@ def compile_from_clusters(records: Sequence[Any], clusters: Sequence[np.ndarray]
     labeler.fit()
     out = [labeler.label(rec.rendering.labels, rec.rendering.uncertainty, cl, hit)
            for rec, cl, hit in zip(records, clusters, hits)]
-    return out, labeler.classes()
+    return out, labeler
+
+
+def same_pseudolabels(a: Sequence[np.ndarray], table_a: dict[int, Any], b: Sequence[np.ndarray],
+                      table_b: dict[int, Any]) -> bool:
+    """Whether two compilations are identical (then fine-tuning on either gives the same model)."""
+    return (len(a) == len(b) and {int(k): v for k, v in table_a.items()} == {int(k): v for k, v in table_b.items()}
+            and all(np.array_equal(x, y) for x, y in zip(a, b)))
 
 
 def objective_vs_truth(result: Any, gts: Sequence[np.ndarray], points: int = 40, seed: int = 0,
@@ -314,9 +357,10 @@ def map_picture(surface: Any, up: np.ndarray, path: Path, max_points: int = 2500
 
 
 def pipeline_picture(path: Path, records: Sequence[Any], gts: Sequence[np.ndarray], clusters: Sequence[np.ndarray],
-                     pseudolabels: Sequence[np.ndarray], n_frames: int = 3) -> Path:
+                     pseudolabels: Sequence[np.ndarray], n_frames: int = 3,
+                     extra: dict[str, Sequence[np.ndarray]] | None = None) -> Path:
     """Training trajectory: rgb / ground truth / base prediction / rendered map / rendered uncertainty /
-    SCIM clusters / SCIM pseudo-labels, a few frames."""
+    SCIM clusters / SCIM pseudo-labels (then ``extra``: title -> label images per record), a few frames."""
     from scim_ros.core import experiment as ex
 
     picks = np.unique(np.linspace(0, len(records) - 1, n_frames).round().astype(int))
@@ -325,9 +369,9 @@ def pipeline_picture(path: Path, records: Sequence[Any], gts: Sequence[np.ndarra
         r = records[i]
         rows.append([r.color, ex.colorize(gts[i]), ex.colorize(r.pred_labels), ex.colorize(r.rendering.labels),
                      ex.heat(r.rendering.uncertainty), ex.colorize(ex.cluster_ids(clusters[i])),
-                     ex.colorize(pseudolabels[i])])
+                     ex.colorize(pseudolabels[i]), *[ex.colorize(imgs[i]) for imgs in (extra or {}).values()]])
     titles = ["rgb", "ground truth", "base prediction", "rendered map", "rendered uncertainty", "SCIM clusters",
-              "SCIM pseudo-labels"]
+              "SCIM pseudo-labels", *(extra or {})]
     return ex.save_png(path, ex.side_by_side(rows, titles))
 
 
@@ -473,7 +517,45 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         adapt(M_SCIM_NOFM, nofm.pseudolabels, nofm.classes)
     else:   # the same descriptors: the same pseudo-labels and the same adapted model
         adaptation[M_SCIM_NOFM] = {**adaptation[M_SCIM], "same_as": M_SCIM}
-    pipeline_picture(scene_dir / "pipeline.png", records, gts, scim_res.clusters, scim_res.pseudolabels)
+
+    # --- beyond the paper: SCIM's clusters, pseudo-labels recompiled with the uncertain-cluster rule -----
+    extra_pics: dict[str, Sequence[np.ndarray]] = {}
+    if cfg.keep_uncertain_novel > 0:
+        t1 = time.perf_counter()
+        label = variant_label(cfg.scim_descriptors)
+        share = float(cfg.keep_uncertain_novel)
+        log(f"SCIM + uncertain-cluster rule (beyond the paper): the {label} clusters recompiled, clusters with "
+            f">= {100 * share:.0f}% uncertain pixels never merge")
+        unc_imgs, labeler = compile_labeler(records, scim_res.clusters, float(delta), cfg.min_novel_pixels,
+                                            keep_uncertain_novel=share, n_clusters=int(scim_res.params["n_clusters"]))
+        unc_table = labeler.classes()
+        pls = evaluate(experiment.records_to_eval_pairs(records, gts, unc_imgs))
+        weights = {NAMES_SHORT.get(k, k): f"{v:.2f}" for k, v in scim_res.weights.items()}
+        ablation[f"pseudo-labels: {label}{UNC_SUFFIX}"] = {
+            "kind": "pseudolabels", "descriptors": list(cfg.scim_descriptors), "beyond_paper": True,
+            "keep_uncertain_novel": share, "info": {"3D": "yes", **weights}, "result": _jsonable(pls)}
+        identical = same_pseudolabels(unc_imgs, unc_table, scim_res.pseudolabels, scim_res.classes)
+        unmerged = sorted(int(k) for k in set(scim_res.merged) - set(labeler.merged))
+        discovery[f"{label}{UNC_SUFFIX}"] = {
+            "keep_uncertain_novel": share, "same_as_scim": identical, "unmerged_clusters": unmerged,
+            "merged": {str(k): int(v) for k, v in labeler.merged.items()},
+            "novel": {str(k): int(v) for k, v in labeler.novel.items()},
+            "pseudolabels_eval": experiment.summary_of(pls),
+            "classes": {str(k): v for k, v in unc_table.items()}}
+        n_novel = sum(1 for v in unc_table.values() if v.get("kind") == "novel")
+        log.info(f"{len(unmerged)} cluster(s) kept from merging, {n_novel} novel class(es) (SCIM: "
+                 f"{scim_res.n_novel}); pseudo-labels mIoU "
+                 f"{experiment.pct(pls['miou'])} out IoU {experiment.pct(pls['out_iou'])}")
+        timings["discovery uncertain-cluster rule"] = round(time.perf_counter() - t1, 1)
+        if identical:   # the rule changed nothing: the same pseudo-labels, the same adapted model
+            log.info("the rule changes no merge here: the SCIM model is reused")
+            adaptation[M_SCIM_UNC] = {**adaptation[M_SCIM], "same_as": M_SCIM}
+        else:
+            adapt(M_SCIM_UNC, unc_imgs, unc_table)
+        extra_pics["pseudo-labels + rule"] = unc_imgs
+    pipeline_picture(scene_dir / "pipeline.png", records, gts, scim_res.clusters, scim_res.pseudolabels,
+                     extra=extra_pics)
+    extra_pics.clear()
     kept.clear()
     del scim_res
 
@@ -522,6 +604,8 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
     shown = {"base": segmenter, "SCIM": adapted_models[M_SCIM], "Nakajima seg+geom": adapted_models[M_NAK_GEOM],
              "Nakajima seg": adapted_models[M_NAK_SEG], "Uhlemeyer": adapted_models[M_UHL],
              "Uhlemeyer+map": adapted_models[M_UHL_MAP]}
+    if M_SCIM_UNC in adapted_models:
+        shown["SCIM + rule"] = adapted_models[M_SCIM_UNC]
     for t, traj in (("training", trajs[0]), ("new", trajs[1])):
         experiment.comparison_picture(scene_dir / f"comparison_{t}.png", traj, shown)
         pics[f"comparison_{t}"] = f"comparison_{t}.png"
@@ -586,17 +670,54 @@ def goals(scenes: Sequence[dict[str, Any]], average: dict[str, Any]) -> list[dic
     return out
 
 
+def rule_text(share: float) -> str:
+    """What the beyond-the-paper row is, in the report's words."""
+    return (f"**Beyond the paper:** the row '{M_SCIM_UNC}' is not the paper's method. It reuses the clustering "
+            f"of '{M_SCIM}' (the same descriptors, optimised weights and HDBSCAN parameters: no new optimisation) "
+            "and recompiles only its pseudo-labels with one extra rule: a cluster of which at least "
+            f"{100 * share:.0f}% of the pixels (those the map renders with a class) are uncertain (rendered "
+            "uncertainty >= delta) never merges into a "
+            "known class, even when its IoU with a rendered class is above 0.5 (the paper's merge rule); it can "
+            "then become a novel class (if it has enough uncertain pixels). Why: a novel object that the map "
+            "renders as a known class passes the paper's merge rule, so its cluster is folded into that class "
+            "and lost to the pseudo-labels. The model is then fine-tuned and evaluated like the SCIM row (where "
+            "the rule changes no merge, the SCIM model is reused). Off with `--keep-uncertain-novel 0`.")
+
+
+def variant_note(scenes: Sequence[dict[str, Any]], average: dict[str, Any]) -> dict[str, Any] | None:
+    """The beyond-the-paper row against the paper's SCIM row on average (None when the row was not run)."""
+    if not scenes or any(M_SCIM_UNC not in sc["adaptation"] for sc in scenes):
+        return None
+    shares = {float(sc["ablation"].get(k, {}).get("keep_uncertain_novel", 0.0))
+              for sc in scenes for k in sc["ablation"] if k.endswith(UNC_SUFFIX)}
+    share = shares.pop() if len(shares) == 1 else float("nan")
+
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f}"
+
+    parts = []
+    for t in ("training", "new"):
+        u, s = average[M_SCIM_UNC][t], average[M_SCIM][t]
+        parts.append(f"{t}: out IoU {f(u['out_iou'])} (SCIM {f(s['out_iou'])}), mIoU {f(u['miou'])} "
+                     f"(SCIM {f(s['miou'])})")
+    same = [sc["name"] for sc in scenes if sc["adaptation"][M_SCIM_UNC].get("same_as") == M_SCIM]
+    text = (f"{M_SCIM_UNC}, share {share:g}, on average: " + "; ".join(parts)
+            + (f"; the rule changed no merge in {', '.join(same)}" if same else ""))
+    return {"keep_uncertain_novel": share, "average": average[M_SCIM_UNC], "unchanged_scenes": same, "text": text}
+
+
 def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any]], seconds: float) -> Path:
     """``report.md`` + ``results.json`` from the scene results."""
     from scim_ros.core import experiment as ex
 
     sections = {}
     for sc in scenes:
-        sections[f"{sc['novel_name']} / {sc['name']}"] = {
-            m: sc["adaptation"][m] for m in (M_BASE, M_NAK_GEOM, M_NAK_SEG, M_UHL, M_UHL_MAP, M_SCIM, M_SCIM_NOFM)}
+        sections[f"{sc['novel_name']} / {sc['name']}"] = {m: sc["adaptation"][m] for m in METHODS
+                                                          if m in sc["adaptation"]}
     average = ex.average_results(list(sections.values()))
     sections_avg = {**sections, f"average over {len(scenes)} scenes": average}
     gl = goals(scenes, average)
+    note = variant_note(scenes, average)
 
     fm = ", ".join(cfg.foundation)
     lines = [f"# SCIM benchmark ({len(scenes)} synthetic scenes)", "",
@@ -612,14 +733,24 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
         lines.append("**No foundation-model weights were given** (`--dino` / `--imagenet`): the rows "
                      f"'{M_SCIM}' and '{M_SCIM_NOFM}' use the same descriptors (segmentation + geometric + "
                      "visual), the same pseudo-labels and the same adapted model.")
+    if note is not None:
+        lines += ["", rule_text(note["keep_uncertain_novel"])]
     lines += ["", "## Adaptation (the paper's Table 1)", "", ex.adaptation_table(sections_avg), "", "## Goals", ""]
+    if note is not None:
+        lines += [f"The goals judge the paper's method, the row '{M_SCIM}'; the row '{M_SCIM_UNC}' is not "
+                  "judged (its line below is for comparison only).", ""]
     for g in gl:
         lines.append(f"- **{'met' if g['met'] else 'NOT met'}** — {g['goal']}: {g['detail']}")
+    if note is not None:
+        lines.append(f"- _not a goal (beyond the paper)_ — {note['text']}")
     lines += ["", "## Ablation of the information sources (the paper's Tables 2 and 3)", "",
               "Evaluated on the training trajectory. _clustering_ rows: the dense clusters evaluated unsupervised "
               "(Hungarian matching; noise = no prediction); _pseudo-labels_ rows: the compiled pseudo-labels "
               "(supervised ids locked). The descriptor columns are the optimised weights of the fused distance; "
-              "3D = uses the map. Nakajima's clusters are compiled with SCIM's pseudo-label rules.", ""]
+              "3D = uses the map. Nakajima's clusters are compiled with SCIM's pseudo-label rules."
+              + (f" _pseudo-labels: ...{UNC_SUFFIX}_ (beyond the paper): the clusters of the SCIM row above it "
+                 f"compiled with the uncertain-cluster rule (share {note['keep_uncertain_novel']:g})."
+                 if note is not None else ""), ""]
     for sc in scenes:
         cp = {int(k): v for k, v in sc["class_pixels"].items()}
         top = sorted((c for c in cp if c != sc["novel"]), key=lambda c: -cp[c])[:9]
@@ -638,7 +769,9 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
         p = sc["pictures"]
         lines += [f"### {sc['name']}", "",
                   "Training trajectory: ground truth, base prediction, rendered map and its uncertainty, SCIM "
-                  "clusters and pseudo-labels:", "", f"![pipeline]({rel}/{p['pipeline']})", "",
+                  "clusters and pseudo-labels" + (" (last column: the pseudo-labels with the uncertain-cluster rule, "
+                                                  "beyond the paper)" if M_SCIM_UNC in sc["adaptation"] else "")
+                  + ":", "", f"![pipeline]({rel}/{p['pipeline']})", "",
                   "Predictions of the base and the adapted models (last column: the base model's uncertainty), "
                   "training and new trajectory:", "",
                   f"![comparison training]({rel}/{p['comparison_training']})", "",
@@ -665,7 +798,8 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
     report = out_dir / "report.md"
     _atomic_text(report, "\n".join(lines))
     _atomic_text(out_dir / "results.json", json.dumps(
-        {"config": asdict(cfg), "scenes": scenes, "average": average, "goals": gl, "seconds": round(seconds, 1)},
+        {"config": asdict(cfg), "scenes": scenes, "average": average, "goals": gl, "beyond_paper": note,
+         "seconds": round(seconds, 1)},
         indent=1, default=float))
     return report
 
@@ -695,6 +829,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="descriptor sets of the ablation, ';'-separated, each ','-separated "
                          "(default: segmentation;segmentation,geometric;segmentation,visual;"
                          "segmentation,geometric,visual; quick: segmentation;segmentation,geometric,visual)")
+    ap.add_argument("--keep-uncertain-novel", type=float, default=DEFAULT_KEEP_UNCERTAIN, metavar="SHARE",
+                    help="beyond the paper: adds the row 'SCIM + uncertain-cluster rule' (SCIM's clusters, "
+                         "pseudo-labels recompiled so that a cluster with at least SHARE uncertain pixels never "
+                         f"merges into a known class); 0 = no such row (default {DEFAULT_KEEP_UNCERTAIN})")
     ap.add_argument("--quick", action="store_true", help="smoke-test configuration (few frames, few calls, 1 epoch)")
     ap.add_argument("--out", default=str(REPO / "runs" / "benchmark" / "report.md"),
                     help="report path (pictures, results.json and scenes/ go next to it)")
@@ -738,7 +876,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         seed=args.seed, lr=args.lr, threads=args.threads, foundation=foundation,
         dino_weights=args.dino, imagenet_weights=args.imagenet, resnet_arch=args.resnet_arch,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250,
-        opt_points=10 if q else 40, **kw)
+        opt_points=10 if q else 40, keep_uncertain_novel=float(args.keep_uncertain_novel), **kw)
+    if not 0.0 <= cfg.keep_uncertain_novel <= 1.0:
+        raise BenchmarkError(f"--keep-uncertain-novel {args.keep_uncertain_novel:g}: a share in 0..1 (0 = off)")
     if cfg.n_calls < 1 or cfg.nakajima_calls < 1 or cfg.epochs < 1:
         raise BenchmarkError("--n-calls, --nakajima-calls and --epochs must be >= 1")
     return cfg, parse_scenes(args.scenes or DEFAULT_SCENES)
