@@ -5,6 +5,12 @@ Checks: finalize before any frame is refused; every colour frame of the bag gets
 pseudo-label in the recorded bag (with its stamp); finalize while running answers "already
 running"; the novel object (a television) gets a novel id (41..) whose pseudo-label IoU with the
 ground-truth object is >= 0.5 (test model of ``core.pretrain``).
+
+Knobs for investigating the novel-IoU check: ``SCIM_E2E_MODEL`` (another checkpoint, e.g. the default
+model) and ``SCIM_E2E_CALLS`` (optimisation calls, default 12). Measured (session 2): the check passes
+with the default model (IoU 0.56) and with 1 of 4 small test-model variants; with 40 calls the
+objective, which only sees confident samples, chose a small min_cluster_size that split the TV into
+10 novel classes (IoU <= 0.09).
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ OVERRIDES = {
     "segmentation": {"threads": 1, "feature_every": 2, "status_period_s": 0.5},
     "mapping": {"voxel_size": 0.05, "threads": 1, "publish_period_s": 0.5, "status_period_s": 0.5},
     "rendering": {},
-    "discovery": {"threads": 1, "frame_step": 2, "samples_per_frame": 60, "n_calls": 12,
+    "discovery": {"threads": 1, "frame_step": 2, "samples_per_frame": 60, "n_calls": int(os.environ.get("SCIM_E2E_CALLS", "12")),
                   "min_novel_pixels": 200, "out_dir": ""},
 }
 
