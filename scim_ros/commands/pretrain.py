@@ -18,7 +18,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--iterations", type=int, default=None, help="number of iterations (overrides --epochs)")
     ap.add_argument("--resume", action="store_true", help="continue from <out>.last (optimizer/scheduler/RNG state)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: the config's, 1; 2 only pays on an idle machine)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: the config's: 2 for default, 1 for test; on a busy machine 1 can be faster)")
     ap.add_argument("--seed", type=int, default=None, help="training seed")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     args = ap.parse_args(argv)

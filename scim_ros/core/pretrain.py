@@ -96,7 +96,9 @@ CONFIGS: dict[str, PretrainConfig] = {
         train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
         frames_per_scene=16, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
         batch_size=8, iterations=2400, lr=3e-3, warmup=50, val_every=200,
-        num_threads=1,  # measured at load ~3: 2 threads 5.5 s/it vs 1 thread 0.44 s/it (OMP threads wait for each other)
+        # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
+        # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
+        num_threads=2,
     ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(

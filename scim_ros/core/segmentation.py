@@ -665,8 +665,9 @@ class Segmenter:
             x = preprocess(rgb, self.meta, self.device, self.channels_last)
             out = self.model(x)
             logits = out["out"].float()
-            pred = logits.argmax(1)
-            u = unc.compute_uncertainty(logits, self.uncertainty_method, prediction=pred, **self.uncertainty_params)
+            ml, pred = logits.max(1)  # one reduction for label and max logit (argmax alone cost 9 ms at 320x240)
+            u = unc.compute_uncertainty(logits, self.uncertainty_method, prediction=pred, max_logits=ml,
+                                        **self.uncertainty_params)
             ent = u if self.uncertainty_method == "entropy" else unc.softmax_entropy(logits)
             return {"logits": logits, "features": out["features"].float().contiguous(), "labels": self._ids[pred],
                     "uncertainty": u, "entropy": ent}

@@ -133,12 +133,19 @@ def max_logit(logits: torch.Tensor) -> torch.Tensor:
 
 def sml_uncertainty(logits: torch.Tensor, prediction: torch.Tensor | None = None, boundary_width: int = 4,
                     boundary_iteration: int = 4, kernel_size: int = 7, dilation: int = 6, sigma: float = 1.0,
-                    suppress_boundaries: bool = True, smooth: bool = True) -> torch.Tensor:
-    """Minus the post-processed max logit, ``N x H x W`` (no standardisation, as in the paper)."""
+                    suppress_boundaries: bool = True, smooth: bool = True,
+                    max_logits: torch.Tensor | None = None) -> torch.Tensor:
+    """Minus the post-processed max logit, ``N x H x W`` (no standardisation, as in the paper).
+
+    ``max_logits`` (with ``prediction``): the caller's ``logits.max(1)``, so the 40-channel reduction
+    runs once per frame (it costs as much as the whole post-processing at 320x240)."""
     _check_logits(logits)
-    ml, pred = logits.max(dim=1)
-    if prediction is not None:
-        pred = prediction
+    if max_logits is not None and prediction is not None:
+        ml, pred = max_logits, prediction
+    else:
+        ml, pred = logits.max(dim=1)
+        if prediction is not None:
+            pred = prediction
     score = ml.float()
     if suppress_boundaries:
         score = boundary_suppression(score, pred, boundary_width, boundary_iteration)
@@ -163,8 +170,9 @@ def compute_uncertainty(logits: torch.Tensor, method: str = "sml", prediction: t
         return sml_uncertainty(logits, prediction, **params)
     if method == "maxlogit":
         _check_logits(logits)
-        return -max_logit(logits).float()
-    return softmax_entropy(logits, **params)
+        ml = params.get("max_logits")
+        return -(max_logit(logits) if ml is None else ml).float()
+    return softmax_entropy(logits, **{k: v for k, v in params.items() if k != "max_logits"})
 
 
 def confident(uncertainty: torch.Tensor | np.ndarray, delta: float) -> torch.Tensor | np.ndarray:
