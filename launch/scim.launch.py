@@ -131,6 +131,8 @@ def environment(config_path: str | os.PathLike, transport: str = "", domain_id: 
     for var in PROFILE_VARS:
         env[var] = prof
     env["PYTHONUNBUFFERED"] = "1"  # node logs arrive as they are written, not when a pipe buffer fills
+    # node processes share the cores: spinning OpenMP threads starve the others (the user's value wins)
+    env["OMP_WAIT_POLICY"] = os.environ.get("OMP_WAIT_POLICY", "PASSIVE")
     return env
 
 

@@ -15,15 +15,18 @@ exact. At the end the best state is calibrated (uncertainty ``delta``, see
 
 ``cached_base_model(config)`` trains once into ``<repo>/cache/models`` under a file lock.
 
-The "default" recipe (measured 03:00-03:17 UTC on the shared 2-core machine, load 5-9, 1 torch
-thread): width-32 ResNet-18 DeepLabv3+ (OS16, 96 ch, :data:`segmentation.DEFAULT_LIGHT_CONFIG`;
-0.43 CPU-s per iteration vs 1.23 for width 64 / 128 ch), 48 training scenes x 16 frames at
-320x240 rescaled by 0.5..1.2 and cropped to 160x120 (cheap iterations, while the scale range
-still covers the 320x240 inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 2400
-iterations: 1062 CPU-s (1440 s wall under load 3-7) + 21 CPU-s scene generation; validation at
-320x240: mIoU 0.457, eval scenes 0..2 AUROC 0.816. The same recipe with 1600 iterations (695
-CPU-s) gave val mIoU 0.385 / eval AUROC 0.814. Validation mIoU is noisy at high LR and jumps when
-the LR decays (0.16 at 1800 -> 0.457 at 2400), so the schedule must run to its end. Timing of every validation is in the meta
+The "default" recipe: width-32 ResNet-18 DeepLabv3+ (OS16, 96 ch,
+:data:`segmentation.DEFAULT_LIGHT_CONFIG`), 48 training scenes x 16 frames at 320x240 rescaled by
+0.5..1.2 and cropped to 160x120 (cheap iterations; the scale range still covers the 320x240
+inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 2400 iterations, 2 torch threads.
+Measured on the 2-core machine at load ~2 (session 2, inside ``./scim.sh demo`` on an empty cache):
+scenes 36 s, training 591 s wall (4.06 it/s, 1176 CPU-s), val mIoU 0.450 on known classes, AUROC
+novel vs known 0.831, base-model step 673 s in all. With 1 thread the same recipe took 1440 s
+under load 3-7 (val mIoU 0.457). Probes of 700 iterations (2 threads, load 2-4): lr 3e-3 0.247,
+lr 1e-3 0.239, lr 1e-3 + ``class_weighting="sqrt_inv"`` 0.248 (AUROC 0.665 vs 0.775), lr 3e-3 +
+sqrt_inv 0.200 (AUROC 0.565): class weighting lifts no mIoU and costs uncertainty quality, so it
+stays off. Validation mIoU is noisy at high LR and jumps when the LR decays (0.22 at 2000 ->
+0.45 at 2400), so the schedule must run to its end. Timing of every validation is in the meta
 (``train.history``: ``train_s``, ``cpu_s``, ``loadavg``), totals in ``train.train_cpu_s``.
 """
 
