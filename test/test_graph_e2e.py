@@ -8,7 +8,8 @@ ground-truth object is >= 0.5 (test model of ``core.pretrain``).
 
 Knobs for investigating the novel-IoU check: ``SCIM_E2E_MODEL`` (another checkpoint, e.g. the default
 model) and ``SCIM_E2E_CALLS`` (optimisation calls, default 12). Measured (session 2): the check passes
-with the default model (IoU 0.56) and with 1 of 4 small test-model variants; with 40 calls the
+with session 1's default model (IoU 0.56), not with session 2's (the TV split over 10
+novel clusters, IoU 0.01), and with 1 of 4 small test-model variants; with 40 calls the
 objective, which only sees confident samples, chose a small min_cluster_size that split the TV into
 10 novel classes (IoU <= 0.09).
 """
