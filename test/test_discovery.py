@@ -20,8 +20,10 @@ TV = 25
 # ------------------------------------------------------------------------------------------------
 
 
-def fake_records(n: int = 16, novel: bool = True, H: int = 48, W: int = 48, F: int = 16, seed: int = 0):
-    """Wall | floor | object; the map labels the object half floor, half cabinet and is unsure of it."""
+def fake_records(n: int = 16, novel: bool = True, H: int = 48, W: int = 48, F: int = 16, seed: int = 0,
+                 split: bool = True, colour_noise: bool = True):
+    """Wall | floor | object; the map labels the object half floor, half cabinet and is unsure of it
+    (``split=False``: all cabinet, which the paper's merge rule folds into cabinet)."""
     rng = np.random.default_rng(seed)
     centres = rng.normal(size=(3, F))
     region = np.zeros((H, W), int)
@@ -32,7 +34,8 @@ def fake_records(n: int = 16, novel: bool = True, H: int = 48, W: int = 48, F: i
         labels = np.array([1, 2, 3])[region].astype(np.uint16)
         unc = (0.1 + 0.1 * rng.random((H, W))).astype(np.float32)
         if novel:
-            labels[(region == 2) & (np.arange(H)[:, None] % 16 < 8)] = 2
+            if split:
+                labels[(region == 2) & (np.arange(H)[:, None] % 16 < 8)] = 2
             unc[region == 2] += 2.0
         vox = (np.arange(H * W).reshape(H, W) + i * H * W).astype(np.int64)
         rendering = SimpleNamespace(depth=np.full((H, W), 2.0, np.float32), labels=labels, uncertainty=unc,
@@ -40,7 +43,8 @@ def fake_records(n: int = 16, novel: bool = True, H: int = 48, W: int = 48, F: i
         reg8 = region[4::8, 4::8]
         feats = (centres[reg8] + 0.3 * rng.normal(size=reg8.shape + (F,))).transpose(2, 0, 1).astype(np.float32)
         col = np.array([[200, 50, 50], [50, 200, 50], [50, 50, 200]], np.uint8)[region]
-        col = np.clip(col.astype(int) + rng.integers(-10, 10, col.shape), 0, 255).astype(np.uint8)
+        if colour_noise:
+            col = np.clip(col.astype(int) + rng.integers(-10, 10, col.shape), 0, 255).astype(np.uint8)
         recs.append(sm.FrameRecord(index=i, stamp_ns=i * 10**8, color=col, pose=np.eye(4),
                                    K=np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]),
                                    rendering=rendering, pred_labels=labels.copy(), features=feats))

@@ -236,29 +236,11 @@ def test_uncertain_cluster_rule_keeps_an_uncertain_cluster_out_of_a_known_class(
     assert 1 not in lab.merged and lab.novel == {1: 41}
 
 
-def _rule_records(n: int = 12, H: int = 48, W: int = 48, F: int = 16) -> list:
+def _rule_records(n: int = 12) -> list:
     """Wall | floor | object; the map renders the unsure object as cabinet (the paper's rule merges it)."""
-    from scim_ros.core import samples as sm
+    from test_discovery import fake_records
 
-    rng = np.random.default_rng(0)
-    centres = rng.normal(size=(3, F))
-    region = np.zeros((H, W), int)
-    region[:, W // 3:2 * W // 3] = 1
-    region[:, 2 * W // 3:] = 2
-    recs = []
-    for i in range(n):
-        labels = np.array([1, 2, 3])[region].astype(np.uint16)
-        unc = (0.1 + 0.1 * rng.random((H, W))).astype(np.float32)
-        unc[region == 2] += 2.0
-        rendering = SimpleNamespace(depth=np.full((H, W), 2.0, np.float32), labels=labels, uncertainty=unc,
-                                    voxel_ids=(np.arange(H * W).reshape(H, W) + i * H * W).astype(np.int64))
-        reg8 = region[4::8, 4::8]
-        feats = (centres[reg8] + 0.3 * rng.normal(size=reg8.shape + (F,))).transpose(2, 0, 1).astype(np.float32)
-        col = np.array([[200, 50, 50], [50, 200, 50], [50, 50, 200]], np.uint8)[region]
-        recs.append(sm.FrameRecord(index=i, stamp_ns=i * 10**8, color=col, pose=np.eye(4),
-                                   K=np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]),
-                                   rendering=rendering, pred_labels=labels.copy(), features=feats))
-    return recs
+    return fake_records(n=n, split=False, colour_noise=False)
 
 
 def test_uncertain_cluster_rule_recompiles_the_clusters_of_a_discovery_run() -> None:
