@@ -1,4 +1,5 @@
-"""Player node, multi-process: lossless pacing by a downstream node, real-time rate, end announcement."""
+"""Player node, multi-process: lossless pacing by a downstream node, real-time rate, end announcement,
+`use_sim_time` on its `/clock`."""
 
 from __future__ import annotations
 
@@ -183,3 +184,56 @@ def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -
     assert res.returncode == 1 and "does not exist" in res.stdout + res.stderr
     res = run_player(f"bag:={small_bag}", "mode:=fast")
     assert res.returncode == 1 and "mode" in res.stdout + res.stderr
+
+
+def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
+    """A node with ``use_sim_time`` takes its time from the player's ``/clock`` (the bag's stamps), not the wall."""
+    import threading
+
+    import rclpy
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+
+    from scim_ros.ros import common
+
+    stamps = sorted(bag_images(small_bag))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("sim_time_probe", context=ctx,
+                             parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+    seen: list[tuple[int, int]] = []  # (header stamp, node time) per image
+    node.create_subscription(Image, "/camera/color/image_raw",
+                             lambda m: seen.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                                    node.get_clock().now().nanoseconds)),
+                             common.make_qos("reliable", 100))
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    stop_spin = threading.Event()
+
+    def spin() -> None:
+        while not stop_spin.is_set():
+            ex.spin_once(timeout_sec=0.05)
+
+    spinner = threading.Thread(target=spin)
+    spinner.start()
+    try:
+        time.sleep(1.0)  # discovery
+        res = run_player(f"bag:={small_bag}", "mode:=realtime", "rate:=2.0", "done_linger_s:=0.5")
+        time.sleep(0.5)
+        end_time = node.get_clock().now().nanoseconds
+        assert node.get_clock().ros_time_is_active
+    finally:
+        stop_spin.set()
+        spinner.join(5)
+        node.destroy_node()
+        ex.shutdown()
+        rclpy.shutdown(context=ctx)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert len(seen) == N_FRAMES
+    period = stamps[1] - stamps[0]
+    times = [t for _s, t in seen if t > 0]
+    assert len(times) >= N_FRAMES - 2  # /clock arrives with the first frame at the latest
+    # the node's clock is bag time: within a frame period of each image's stamp, never wall-clock time
+    assert all(abs(t - s) <= period for s, t in seen if t > 0), seen[:5]
+    assert times == sorted(times)
+    assert end_time == stamps[-1]
