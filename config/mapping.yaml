@@ -56,6 +56,8 @@ mapping:
     world_frame: "map"
     # camera optical frame of the TF lookup; empty = the image's header.frame_id
     camera_frame: ""
+    # history the TF buffer keeps, seconds (pose_source 'tf'; tf2's default is 10): labels may lag their images by up to this much
+    tf_cache_s: 60.0
     # input QoS reliability: 'reliable' (default; best-effort loses most large images between processes with Fast DDS's default transport) or 'best_effort'
     qos_reliability: "reliable"
     # input QoS history depth (KEEP_LAST)

@@ -68,6 +68,7 @@ class FakeBuffer:
     """Exact-stamp transform store with tf2's lookup semantics and exception types."""
 
     def __init__(self, cache_time=None, node=None) -> None:
+        self.cache_time = cache_time
         self.edges: dict[tuple[str, str], dict[int, TransformStamped]] = {}
         self.calls: list[tuple[str, str, int, int]] = []
         self.fail_with: BaseException | None = None
@@ -201,6 +202,15 @@ def test_tf_pose_equals_transform_camera_in_world(fake_tf2, node):
         cv.check_pose_matrix(T)
     # target = world frame, source = camera frame (camera pose in map), at the image stamp, no blocking wait
     assert buf.calls == [("map", "cam_optical", s, 0) for s in poses]
+
+
+def test_tf_buffer_history_from_parameter(fake_tf2, node):
+    _, buf = tf_source(node)
+    assert buf.cache_time.nanoseconds == 60 * 10**9  # default: 60 s, not tf2's 10 s
+    _, buf = tf_source(node, tf_cache_s=5.5)
+    assert buf.cache_time.nanoseconds == 5_500_000_000
+    with pytest.raises(ValueError, match="tf_cache_s"):
+        tf_source(node, tf_cache_s=0.0)
 
 
 def test_tf_frame_order_is_world_then_camera(fake_tf2, node):

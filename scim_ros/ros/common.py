@@ -399,6 +399,8 @@ POSE_PARAMS: list[Param] = [
     Param("pose_buffer", 2000, "poses kept for stamp lookup"),
     Param("world_frame", "map", "world frame of the TF lookup (pose_source 'tf')"),
     Param("camera_frame", "", "camera optical frame of the TF lookup; empty = the image's header.frame_id"),
+    Param("tf_cache_s", 60.0, "history the TF buffer keeps, seconds (pose_source 'tf'; tf2's default is 10): "
+          "labels may lag their images by up to this much"),
 ]
 POSE_TYPES = ("auto", "pose_stamped", "odometry")
 
@@ -460,7 +462,12 @@ class PoseSource:
             base = getattr(tf2_ros, "TransformException", None)
             self._tf_errors = (base,) if base is not None else (
                 tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException)
-            self._tf_buffer = tf2_ros.Buffer()
+            from rclpy.duration import Duration
+
+            cache_s = float(values.get("tf_cache_s", 60.0))
+            if not cache_s > 0:
+                raise ValueError(f"tf_cache_s must be > 0 seconds, got {cache_s}")
+            self._tf_buffer = tf2_ros.Buffer(cache_time=Duration(nanoseconds=int(cache_s * 1e9)))
             self._tf_listener = tf2_ros.TransformListener(self._tf_buffer, node)
         elif self.pose_type == "auto":
             self._timer = node.create_timer(0.2, self._resolve_type, callback_group=callback_group)
