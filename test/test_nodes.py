@@ -245,6 +245,23 @@ def test_mapping_integrates_and_publishes_voxels(h):
     assert np.mean(r.labels[right] == 5) > 0.95 and np.mean(r.labels[:, :10][hit[:, :10]] == 0) > 0.9
 
 
+def test_mapping_burst_of_frames_keeps_every_frame(h):
+    """Frames published back to back: each stream keeps its order through the executor threads (one
+    mutually exclusive callback group per stream), so nothing is dropped as superseded or late."""
+    from geometry_msgs.msg import PoseStamped
+
+    store, mapping, _rendering, pubs = start_mapping(h)
+    assert len({id(g) for g in mapping.stream_groups.values()}) == len(mapping.stream_groups) >= 3
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    stamps = [3_000_000_000 + i * 33_333_333 for i in range(8)]  # within the input QoS depth (10)
+    for i, s in enumerate(stamps):
+        send(pubs, frame_msgs(s, x=0.01 * i))
+    assert h.spin_until(lambda: len(keyframes) == len(stamps), 60), mapping.counters.snapshot()
+    assert [cv.stamp_to_ns(m.header.stamp) for m in keyframes] == stamps
+    snap = mapping.counters.snapshot()
+    assert not {k: v for k, v in snap.items() if k.startswith("drop_") and v}, snap
+
+
 def test_mapping_bad_messages_are_counted_drops(h):
     from geometry_msgs.msg import PoseStamped
 

@@ -220,12 +220,19 @@ class MappingNode(Node):
         self._unfinished = 0  # synchronised frames not integrated (or dropped) yet
         sub = self.create_subscription
         g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
-        sub(Image, DEPTH_TOPIC, g("depth_in", lambda m: self._add("depth", m)), qos, callback_group=self.cbg)
-        sub(Image, LABELS_TOPIC, g("labels_in", lambda m: self._add("labels", m)), qos, callback_group=self.cbg)
+        # one mutually exclusive group per synchronised stream: the synchroniser assumes each stream
+        # arrives in stamp order (FIFO); in the reentrant group two executor threads could hand it two
+        # messages of one topic out of order, and the older would be dropped as superseded / late
+        self.stream_groups = {t: MutuallyExclusiveCallbackGroup() for t in topics}
+        sub(Image, DEPTH_TOPIC, g("depth_in", lambda m: self._add("depth", m)), qos,
+            callback_group=self.stream_groups["depth"])
+        sub(Image, LABELS_TOPIC, g("labels_in", lambda m: self._add("labels", m)), qos,
+            callback_group=self.stream_groups["labels"])
         sub(Image, UNCERTAINTY_TOPIC, g("uncertainty_in", lambda m: self._add("uncertainty", m)), qos,
-            callback_group=self.cbg)
+            callback_group=self.stream_groups["uncertainty"])
         if v["integrate_color"]:
-            sub(Image, COLOR_TOPIC, g("color_in", lambda m: self._add("color", m)), qos, callback_group=self.cbg)
+            sub(Image, COLOR_TOPIC, g("color_in", lambda m: self._add("color", m)), qos,
+                callback_group=self.stream_groups["color"])
         sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos, callback_group=self.cbg)
         self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, common.make_qos("reliable", 1))
         self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, common.make_qos("reliable", 100))
