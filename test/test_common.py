@@ -219,3 +219,34 @@ def test_status_publisher_json():
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+
+
+def test_guarded_counts_errors_but_not_shutdown() -> None:
+    from scim_ros.ros.common import guarded
+
+    logged: list[str] = []
+
+    class Logger:
+        def error(self, msg: str, **_kw) -> None:
+            logged.append(msg)
+
+    class Node:
+        def get_logger(self) -> Logger:
+            return Logger()
+
+    class InvalidHandle(RuntimeError):  # rclpy's type name for a handle of a node being destroyed
+        pass
+
+    def fail(exc: Exception):
+        def fn() -> None:
+            raise exc
+        return fn
+
+    c = Counters()
+    assert guarded(Node(), c, "tick", lambda: 7)() == 7
+    assert guarded(Node(), c, "tick", fail(ValueError("bad")))() is None
+    assert c.get("error_tick") == 1 and logged == ["tick failed: ValueError: bad"]
+    guarded(Node(), c, "tick", fail(InvalidHandle("cannot use Destroyable because destruction was requested")))()
+    assert c.get("error_tick") == 1 and len(logged) == 1  # shutdown, not an error
+    guarded(Node(), c, "tick", fail(InvalidHandle("other")))()
+    assert c.get("error_tick") == 2

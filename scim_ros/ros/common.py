@@ -620,6 +620,8 @@ def guarded(node: Any, counters: Counters, name: str, fn: Callable[..., Any]) ->
         try:
             return fn(*args, **kwargs)
         except Exception as e:
+            if type(e).__name__ == "InvalidHandle" and "destruction was requested" in str(e):
+                return None  # a timer firing while the node is being destroyed: shutdown, not an error
             counters.inc(f"error_{name}")
             node.get_logger().error(f"{name} failed: {type(e).__name__}: {e}", throttle_duration_sec=5.0)
             return None
