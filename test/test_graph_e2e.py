@@ -118,8 +118,12 @@ class Probe:
         self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.status: list[dict] = []
-        self.node.create_subscription(String, "/scim/status", lambda m: self.status.append(json.loads(m.data)),
-                                      common.make_qos("reliable", 100))  # volatile: matches every publisher
+        on_status = lambda m: self.status.append(json.loads(m.data))  # noqa: E731
+        # volatile: matches every publisher (the recorder's is volatile); transient-local as well: the nodes'
+        # StatusPublisher keeps its last stages, so a "ready" sent before the probe was matched still arrives
+        self.node.create_subscription(String, "/scim/status", on_status, common.make_qos("reliable", 100))
+        self.node.create_subscription(String, "/scim/status", on_status,
+                                      common.make_qos("reliable", 100, "transient_local"))
         self.finalize_cli = self.node.create_client(Trigger, "/scim/finalize")
         self._Trigger = Trigger
 
