@@ -47,7 +47,6 @@ except ImportError:  # pragma: no cover - exercised where ROS is absent
     HAVE_LAUNCH = False
 
 PACKAGE = "scim_ros"
-SHM_PROFILE = "fastdds_shm.xml"
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 
 
@@ -110,29 +109,29 @@ def node_specs(config_path: str | os.PathLike, overrides: list[str] | None = Non
             for n in cfg.nodes if n.enabled]
 
 
-def launch_options(config_path: str | os.PathLike) -> dict:
-    """The ``launch:`` section of a launch config (transport, domain_id, discovery_range, ...)."""
-    data = yaml.safe_load(Path(config_path).read_text())
-    return dict(data.get("launch") or {})
+GRAPH_VARS = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "PYTHONUNBUFFERED", "OMP_WAIT_POLICY")
 
 
 def environment(config_path: str | os.PathLike, transport: str = "", domain_id: str = "") -> dict[str, str | None]:
-    """Graph-wide environment like ``launcher.graph_env``: name -> value, None = unset it."""
+    """Graph-wide environment of ``launcher.graph_env`` (name -> value, None = unset it) with two
+    differences: no random domain id (without one in the config or the arguments the shell's
+    ``$ROS_DOMAIN_ID`` is kept, so ros2 tools of that shell see the graph), and the SHM profile is
+    also found in the installed share/scim_ros/config."""
+    launcher = _launcher()
     path = Path(config_path)
-    opts = launch_options(path)
-    env: dict[str, str | None] = {"ROS_AUTOMATIC_DISCOVERY_RANGE": str(opts.get("discovery_range", "LOCALHOST"))}
-    dom = domain_id if str(domain_id).strip() else opts.get("domain_id")
-    if dom is not None:
-        env["ROS_DOMAIN_ID"] = str(int(dom))
-    transport = str(transport).strip() or str(opts.get("transport", "shm"))
-    if transport not in ("shm", "default"):
-        raise ValueError(f"{path}: transport must be 'shm' or 'default', not {transport!r}")
-    prof = _resolve(SHM_PROFILE, path.resolve().parent) if transport == "shm" else None
-    for var in PROFILE_VARS:
-        env[var] = prof
-    env["PYTHONUNBUFFERED"] = "1"  # node logs arrive as they are written, not when a pipe buffer fills
-    # node processes share the cores: spinning OpenMP threads starve the others (the user's value wins)
-    env["OMP_WAIT_POLICY"] = os.environ.get("OMP_WAIT_POLICY", "PASSIVE")
+    cfg = launcher.load_config(path)
+    if str(transport).strip():
+        if str(transport).strip() not in ("shm", "default"):
+            raise ValueError(f"{path}: transport must be 'shm' or 'default', not {transport!r}")
+        cfg.transport = str(transport).strip()
+    if str(domain_id).strip():
+        cfg.domain_id = int(domain_id)
+    full = launcher.graph_env(cfg, {k: v for k, v in os.environ.items() if k == "OMP_WAIT_POLICY"})
+    env: dict[str, str | None] = {k: full[k] for k in GRAPH_VARS if k in full}
+    if cfg.domain_id is None:
+        env.pop("ROS_DOMAIN_ID", None)
+    prof = _resolve(launcher.SHM_PROFILE, path.resolve().parent) if cfg.transport == "shm" else None
+    env.update(dict.fromkeys(PROFILE_VARS, prof))
     return env
 
 

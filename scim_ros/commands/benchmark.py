@@ -234,16 +234,15 @@ def compile_labeler(records: Sequence[Any], clusters: Sequence[np.ndarray], delt
                     keep_uncertain_novel: float | None = None, n_clusters: int | None = None
                     ) -> tuple[list[np.ndarray], Any]:
     """:func:`compile_from_clusters` returning the fitted ``PseudoLabeler`` (its merges and novel ids)."""
+    from scim_ros.core import discovery
     from scim_ros.core import pseudolabels as pl
 
     if len(records) != len(clusters):
         raise ValueError(f"compile_from_clusters: {len(records)} records but {len(clusters)} cluster frames")
     top = max((int(np.max(c)) for c in clusters if np.size(c)), default=-1) + 1
     n_clusters = max(top, int(n_clusters or 0), 0)
-    max_label = max((int(np.max(r.rendering.labels)) for r in records if np.size(r.rendering.labels)), default=0)
-    n_labels = max(pl.FIRST_NOVEL_ID, max_label + 1)
-    labeler = pl.PseudoLabeler(n_clusters, delta, iou_threshold, max_novel, min_novel_pixels, n_labels=n_labels,
-                               first_novel_id=n_labels, keep_uncertain_novel=keep_uncertain_novel)
+    labeler = discovery.new_labeler(records, n_clusters, delta, iou_threshold, max_novel, min_novel_pixels,
+                                    keep_uncertain_novel)
     hits = []
     for rec, cl in zip(records, clusters):
         r = rec.rendering

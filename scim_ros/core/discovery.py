@@ -247,12 +247,8 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
         timings[f"search_{k}"] = float(v)
 
     t0 = time.perf_counter()
-    # after a class-incremental round the map may already render ids 41..: new novel ids come after them
-    max_label = max(int(np.max(r.rendering.labels)) if np.size(r.rendering.labels) else 0 for r in records)
-    n_labels = max(pl.FIRST_NOVEL_ID, max_label + 1)
-    labeler = pl.PseudoLabeler(n_clusters, delta, config.iou_threshold, config.max_novel, config.min_novel_pixels,
-                               n_labels=n_labels, first_novel_id=n_labels,
-                               keep_uncertain_novel=config.keep_uncertain_novel)
+    labeler = new_labeler(records, n_clusters, delta, config.iou_threshold, config.max_novel,
+                          config.min_novel_pixels, config.keep_uncertain_novel)
     clusters: list[np.ndarray] = []
     for pos, rec in enumerate(records):
         cl = assign_frame(rec, pos, records, ctx, names, samples.descriptors, sample_clusters, search.weights_,
@@ -282,6 +278,17 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     if out_path is not None:
         write_search_outputs(result, out_path, config)
     return result
+
+
+def new_labeler(records: Sequence[Any], n_clusters: int, delta: float, iou_threshold: float = 0.5,
+                max_novel: int = 10, min_novel_pixels: int = 1000,
+                keep_uncertain_novel: float | None = None) -> pl.PseudoLabeler:
+    """The pseudo-labeler of a trajectory: after a class-incremental round the map may already
+    render ids 41..; new novel ids come after the largest rendered id."""
+    max_label = max((int(np.max(r.rendering.labels)) for r in records if np.size(r.rendering.labels)), default=0)
+    n_labels = max(pl.FIRST_NOVEL_ID, max_label + 1)
+    return pl.PseudoLabeler(n_clusters, delta, iou_threshold, max_novel, min_novel_pixels, n_labels=n_labels,
+                            first_novel_id=n_labels, keep_uncertain_novel=keep_uncertain_novel)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

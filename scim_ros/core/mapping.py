@@ -644,17 +644,29 @@ class SemanticMap:
         """(n, 3) int32 block coordinates of the allocated blocks."""
         return self._active()[1].cpu().numpy().astype(np.int32)
 
-    def _linear_of_coords(self, coords: torch.Tensor) -> torch.Tensor:
-        """Flat voxel index (buf * res3 + local) of integer voxel coords (N, 3), -1 where unallocated."""
+    def _split_cells(self, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Integer voxel coords (N, 3) -> (block coords, local coords in the block)."""
+        blk = torch.div(coords, self.block_resolution, rounding_mode="floor")
+        return blk, coords - blk * self.block_resolution
+
+    def _flat_index(self, buf: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
+        """Flat voxel index ``buf * res3 + local`` (x fastest); -1 where ``buf < 0`` (no block)."""
         r = self.block_resolution
-        if coords.shape[0] == 0:
-            return torch.zeros((0,), dtype=torch.int64, device=self._tdev)
-        blk = torch.div(coords, r, rounding_mode="floor")
-        loc = coords - blk * r
+        lin = buf * self._res3 + (loc[:, 2] * r + loc[:, 1]) * r + loc[:, 0]
+        return torch.where(buf >= 0, lin, torch.full_like(lin, -1))
+
+    def _find_blocks(self, blk: torch.Tensor) -> torch.Tensor:
+        """Buffer index (int64) of block coords (N, 3) in the hash map, -1 where unallocated."""
         buf, ok = self._vbg.hashmap().find(_to_o3d(blk.to(torch.int32)))
         buf_t = _to_torch(buf).to(torch.int64)
-        lin = buf_t * self._res3 + (loc[:, 2] * r + loc[:, 1]) * r + loc[:, 0]
-        return torch.where(_to_torch(ok), lin, torch.full_like(lin, -1))
+        return torch.where(_to_torch(ok), buf_t, torch.full_like(buf_t, -1))
+
+    def _linear_of_coords(self, coords: torch.Tensor) -> torch.Tensor:
+        """Flat voxel index (buf * res3 + local) of integer voxel coords (N, 3), -1 where unallocated."""
+        if coords.shape[0] == 0:
+            return torch.zeros((0,), dtype=torch.int64, device=self._tdev)
+        blk, loc = self._split_cells(coords)
+        return self._flat_index(self._find_blocks(blk), loc)
 
     def linear_to_ids(self, lin: torch.Tensor) -> torch.Tensor:
         """Global voxel ids of flat voxel indices (buf * res3 + local); -1 stays -1."""
@@ -718,19 +730,14 @@ class SemanticMap:
 
     def _linear_of_cells(self, cells: torch.Tensor) -> torch.Tensor:
         """Like ``_linear_of_coords`` for many points in few blocks: one hash look-up per block."""
-        r = self.block_resolution
         if cells.shape[0] == 0:
             return torch.zeros((0,), dtype=torch.int64, device=self._tdev)
-        blk = torch.div(cells, r, rounding_mode="floor")
-        loc = cells - blk * r
+        blk, loc = self._split_cells(cells)
         code = ((blk[:, 0] + 2**20) << 42) | ((blk[:, 1] + 2**20) << 21) | (blk[:, 2] + 2**20)
         ucode, inv = torch.unique(code, return_inverse=True)
         ublk = torch.stack([(ucode >> 42) - 2**20, ((ucode >> 21) & (2**21 - 1)) - 2**20,
                             (ucode & (2**21 - 1)) - 2**20], 1)
-        buf, ok = self._vbg.hashmap().find(_to_o3d(ublk.to(torch.int32)))
-        buf_t = torch.where(_to_torch(ok), _to_torch(buf).to(torch.int64), torch.full_like(ucode, -1))[inv]
-        lin = buf_t * self._res3 + (loc[:, 2] * r + loc[:, 1]) * r + loc[:, 0]
-        return torch.where(buf_t >= 0, lin, torch.full_like(lin, -1))
+        return self._flat_index(self._find_blocks(ublk)[inv], loc)
 
     # ------------------------------------------------------------------ outputs
     def render(self, K: np.ndarray, pose: np.ndarray, width: int, height: int, **kwargs: Any):

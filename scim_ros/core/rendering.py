@@ -97,6 +97,8 @@ def frustum_blocks(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: in
     return _to_o3d(keys[keep].to(torch.int32))
 
 
+_CORNERS = [[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)]  # unit-cube corners, x fastest
+
 _FRAG = 16  # open3d's range-map fragment size (range-map pixels)
 _DOWN = 8   # range_map_down_factor
 
@@ -107,7 +109,7 @@ def _needed_fragments(smap: SemanticMap, keys: torch.Tensor, K: np.ndarray, E: n
         return 0
     tdev = keys.device
     bsize = smap.voxel_size * smap.block_resolution
-    off = torch.tensor([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=torch.float64, device=tdev)
+    off = torch.tensor(_CORNERS, dtype=torch.float64, device=tdev)
     corners = (keys.to(torch.float64)[:, None, :] + off[None]) * bsize                     # (n, 8, 3)
     c = corners @ torch.as_tensor(E[:3, :3], dtype=torch.float64, device=tdev).T + torch.as_tensor(
         E[:3, 3], dtype=torch.float64, device=tdev)
@@ -203,8 +205,7 @@ class _ViewBlocks:
         keys = _to_torch(blocks).to(torch.int64)
         tdev = keys.device
         self.n = int(keys.shape[0])
-        buf, ok = smap.grid.hashmap().find(blocks)
-        self.buf = torch.where(_to_torch(ok), _to_torch(buf).to(torch.int64), torch.full_like(keys[:, 0], -1))
+        self.buf = smap._find_blocks(keys)
         lo = keys.min(0).values - 1
         dims = keys.max(0).values - lo + 2
         self.lo = [int(v) for v in lo]
@@ -223,15 +224,13 @@ class _ViewBlocks:
         smap = self.smap
         if self.table is None or cells.shape[0] == 0:
             return smap._linear_of_cells(cells)
-        r, res3 = smap.block_resolution, smap._res3
-        blk = torch.div(cells, r, rounding_mode="floor")
-        loc = cells - blk * r
+        res3 = smap._res3
+        blk, loc = smap._split_cells(cells)
         rel = (blk - torch.tensor(self.lo, device=cells.device)).clamp(min=0)
         rel = torch.minimum(rel, torch.tensor(self.dims, device=cells.device) - 1)  # the padding: not a view block
         base = self.table.index_select(0, (rel[:, 0] * self.dims[1] + rel[:, 1]) * self.dims[2] + rel[:, 2])
         slot = torch.div(base, res3, rounding_mode="floor").clamp(min=0)
-        lin = torch.where(base >= 0, self.buf.index_select(0, slot) * res3 + (loc[:, 2] * r + loc[:, 1]) * r
-                          + loc[:, 0], -1)
+        lin = smap._flat_index(torch.where(base >= 0, self.buf.index_select(0, slot), -1), loc)
         miss = (lin < 0).nonzero().squeeze(1)
         if miss.numel():  # not a view block: ask the hash map (unallocated stays -1)
             lin[miss] = smap._linear_of_cells(cells[miss])
@@ -259,7 +258,7 @@ def _exact_voxels(smap: SemanticMap, vb: _ViewBlocks, pix: torch.Tensor, z: torc
     bi = bad.nonzero().squeeze(1)
     if bi.numel():
         base = torch.floor(xv[bi] - 0.5).to(torch.int64)  # stencil of the 8 nearest voxel centres
-        off = torch.tensor([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=torch.int64, device=tdev)
+        off = torch.tensor(_CORNERS, dtype=torch.int64, device=tdev)
         cand = vb.linear((base[:, None, :] + off[None]).reshape(-1, 3)).reshape(-1, 8)
         good = (cand >= 0) & (w.index_select(0, cand.clamp(min=0).reshape(-1)).reshape(-1, 8) > 0)
         first = torch.argmax(good.to(torch.uint8), dim=1)

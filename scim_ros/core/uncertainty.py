@@ -163,16 +163,16 @@ def softmax_entropy(logits: torch.Tensor, normalise: bool = False) -> torch.Tens
 
 
 def compute_uncertainty(logits: torch.Tensor, method: str = "sml", prediction: torch.Tensor | None = None,
-                        **params: Any) -> torch.Tensor:
-    """Uncertainty ``N x H x W`` (higher = more uncertain) by ``method`` in :data:`METHODS`."""
+                        max_logits: torch.Tensor | None = None, **params: Any) -> torch.Tensor:
+    """Uncertainty ``N x H x W`` (higher = more uncertain) by ``method`` in :data:`METHODS`;
+    ``max_logits``: the caller's ``logits.max(1).values`` (with ``prediction``), not recomputed."""
     check_method(method)
     if method == "sml":
-        return sml_uncertainty(logits, prediction, **params)
+        return sml_uncertainty(logits, prediction, max_logits=max_logits, **params)
     if method == "maxlogit":
         _check_logits(logits)
-        ml = params.get("max_logits")
-        return -(max_logit(logits) if ml is None else ml).float()
-    return softmax_entropy(logits, **{k: v for k, v in params.items() if k != "max_logits"})
+        return -(max_logit(logits) if max_logits is None else max_logits).float()
+    return softmax_entropy(logits, **params)
 
 
 def confident(uncertainty: torch.Tensor | np.ndarray, delta: float) -> torch.Tensor | np.ndarray:
