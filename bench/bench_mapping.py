@@ -8,10 +8,11 @@ run, TSDF(+colour)-only integration of the same frames into a second map; then r
 ``o3d.utility.set_max_threads``) and torch thread counts of the map at the first voxel size.  Labels are a colour quantisation
 (40 classes) and uncertainty the inverse brightness: realistic spatial structure, no network.
 
-Rendering is timed three ways on the same poses, interleaved: ``render ms`` (the map's threads),
-``ref ms`` (``fast=False``: every pixel's voxel on the float64 path, as before the optimisation,
-the baseline), and ``--render-threads`` overrides (``o3d/torch`` pairs, e.g. ``2/1``).  Every fast
-rendering is checked to equal the reference one.
+Rendering is timed four ways on the same poses, interleaved: ``render ms`` (the default ``mesh``
+method, the map's threads), ``raycast ms`` (open3d's TSDF ray caster, the previous default: the
+baseline), ``ref ms`` (mesh with ``fast=False``: every pixel's voxel on the float64 path), and
+``--render-threads`` overrides (``o3d/torch`` pairs, e.g. ``2/1``).  Every fast rendering is
+checked to equal the reference one; coverage and depth error are reported for both methods.
 
   python bench/bench_mapping.py                      # 300 frames, 2/3/5 cm, o3d 1 / torch 1 threads
   python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2 --torch-threads 1,2
@@ -88,9 +89,12 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
             t_base.append(time.perf_counter() - t0)
         poses.append((T, d))
     h, w = poses[0][1].shape
-    errs = []
-    sem.render(K, poses[0][0], w, h)  # first render sizes open3d's buffers (one-off, excluded)
-    t_ref, t_thr, mismatches = [], {rt: [] for rt in render_threads}, 0
+    errs, errs_rc, cover, cover_rc = [], [], [], []
+    sem.render(K, poses[0][0], w, h, method="raycast")  # first ray cast sizes open3d's buffers (one-off, excluded)
+    t0 = time.perf_counter()
+    sem.render(K, poses[0][0], w, h)  # first mesh render: marching cubes once for the finished map
+    t_first_mesh = time.perf_counter() - t0
+    t_ref, t_rc, t_thr, mismatches = [], [], {rt: [] for rt in render_threads}, 0
     load0 = os.getloadavg()[0]
     for T, d in poses[::render_every]:
         t0 = time.perf_counter()
@@ -99,25 +103,35 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
         t0 = time.perf_counter()
         r = sem.render(K, T, w, h)
         t_render.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        rc = sem.render(K, T, w, h, method="raycast")
+        t_rc.append(time.perf_counter() - t0)
         mismatches += not _same(r, ref)
         for ot, tt in render_threads:
             t0 = time.perf_counter()
             rt = sem.render(K, T, w, h, o3d_threads=ot, torch_threads=tt)
             t_thr[(ot, tt)].append(time.perf_counter() - t0)
             mismatches += not _same(rt, ref)
-        ok = r.valid & (d > 0)
-        errs.append(np.abs(r.depth[ok] - d[ok]))
+        for out, e, c in ((r, errs, cover), (rc, errs_rc, cover_rc)):
+            ok = out.valid & (d > 0)
+            e.append(np.abs(out.depth[ok] - d[ok]))
+            c.append(out.valid[d > 0].mean())
     load1 = os.getloadavg()[0]
     t0 = time.perf_counter()
     surf = sem.surface()
     t_surface = time.perf_counter() - t0
     st = sem.stats()
     e = np.concatenate(errs) if errs else np.zeros(1)
+    e_rc = np.concatenate(errs_rc) if errs_rc else np.zeros(1)
     ms = lambda v: 1e3 * float(np.median(v)) if len(v) else float("nan")  # noqa: E731
     return {
         "voxel": voxel, "threads": o3d_threads, "torch_threads": torch_threads, "frames": len(t_sem), "size": f"{w}x{h}",
         "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
-        "render_ms": ms(t_render), "ref_render_ms": ms(t_ref), "renders": len(t_render), "render_mismatches": mismatches,
+        "render_ms": ms(t_render), "ref_render_ms": ms(t_ref), "raycast_render_ms": ms(t_rc),
+        "first_mesh_render_ms": 1e3 * t_first_mesh, "renders": len(t_render), "render_mismatches": mismatches,
+        "coverage": float(np.mean(cover)) if cover else float("nan"),
+        "coverage_raycast": float(np.mean(cover_rc)) if cover_rc else float("nan"),
+        "depth_err_median_raycast_m": float(np.median(e_rc)),
         "render_threads_ms": {f"{a}/{b}": ms(v) for (a, b), v in t_thr.items()}, "load": (load0, load1),
         "surface_s": t_surface, "surface_points": len(surf),
         "depth_err_median_m": float(np.median(e)), "depth_err_p90_m": float(np.percentile(e, 90)),
@@ -167,16 +181,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
               f"{r['semantic_part_ms']:>11.1f} {r['tsdf_only_ms']:>12.1f} {ratio:>6.2f} {r['render_ms']:>9.1f} "
               f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}")
-    print(f"\nrendering {rows[0]['size']} (ms per frame, median; ref = fast=False, the float64 per-pixel path "
-          "as before; same poses, interleaved):")
+    print(f"\nrendering {rows[0]['size']} (ms per frame, median; render = the default 'mesh' method, raycast = "
+          "open3d's TSDF ray caster (the baseline), ref = mesh with fast=False, the float64 per-pixel path; same poses, "
+          "interleaved; 1st mesh = the first render of the finished map, marching cubes included; coverage = share of "
+          "valid-depth pixels hit; depth err = median |rendered - measured|):")
     extra = [k for k in rows[0]["render_threads_ms"]]
-    print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'ref ms':>8} {'render ms':>9} {'ref/new':>7} "
-          + "".join(f"{'thr ' + k + ' ms':>13}" for k in extra) + f" {'mismatch':>8} {'load avg':>13}")
+    print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'raycast ms':>10} {'render ms':>9} {'rc/new':>6} {'ref ms':>7} "
+          f"{'1st mesh':>8} " + "".join(f"{'thr ' + k + ' ms':>13}" for k in extra)
+          + f" {'cover':>6} {'cover rc':>8} {'err':>6} {'err rc':>6} {'mismatch':>8} {'load avg':>13}")
     for r in rows:
-        ratio = r["ref_render_ms"] / r["render_ms"]
-        print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['ref_render_ms']:>8.1f} "
-              f"{r['render_ms']:>9.1f} {ratio:>7.2f} " + "".join(f"{r['render_threads_ms'][k]:>13.1f}" for k in extra)
-              + f" {r['render_mismatches']:>8d} {r['load'][0]:>6.2f}-{r['load'][1]:<6.2f}")
+        ratio = r["raycast_render_ms"] / r["render_ms"]
+        print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['raycast_render_ms']:>10.1f} "
+              f"{r['render_ms']:>9.1f} {ratio:>6.2f} {r['ref_render_ms']:>7.1f} {r['first_mesh_render_ms']:>8.1f} "
+              + "".join(f"{r['render_threads_ms'][k]:>13.1f}" for k in extra)
+              + f" {r['coverage']:>6.3f} {r['coverage_raycast']:>8.3f} {r['depth_err_median_m'] * 100:>4.2f}cm"
+              f" {r['depth_err_median_raycast_m'] * 100:>4.2f}cm {r['render_mismatches']:>8d}"
+              f" {r['load'][0]:>6.2f}-{r['load'][1]:<6.2f}")
     print(f"\ngoals: integration with semantics <= 30 ms/frame at 3 cm, rendering <= 40 ms/frame ({rows[0]['size']})")
     return 0
 

@@ -36,6 +36,8 @@ mapping:
     publish_period_s: 1.0
     # TSDF weight a voxel needs to be published
     voxels_weight_threshold: 1.0
+    # how renders find the surface: 'mesh' (marching cubes once per map state + Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)
+    render_method: "mesh"
     # file of the save / load services (.npz); empty = the services answer failure
     map_path: ""
     # frame of /scim/map/voxels

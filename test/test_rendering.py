@@ -22,9 +22,13 @@ def _check_invalid_convention(r: Rendering) -> None:
     assert (r.depth[r.valid] > 0).all()
 
 
-def test_dtypes_and_invalid_values(boxmap):
+METHODS = ("mesh", "raycast")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_dtypes_and_invalid_values(boxmap, method):
     m, _, poses = boxmap
-    r = m.render(K_SMALL, poses[2], W, H, normals=True)
+    r = m.render(K_SMALL, poses[2], W, H, normals=True, method=method)
     assert r.depth.shape == (H, W) and r.depth.dtype == np.float32
     assert r.labels.dtype == np.uint16 and r.uncertainty.dtype == np.float32 and r.voxel_ids.dtype == np.int64
     assert r.normals.shape == (H, W, 3)
@@ -49,40 +53,44 @@ def test_view_of_nothing_and_empty_map(boxmap):
     _check_invalid_convention(r)
 
 
-def test_partial_view_has_explicit_invalid_pixels(boxmap):
+@pytest.mark.parametrize("method", METHODS)
+def test_partial_view_has_explicit_invalid_pixels(boxmap, method):
     m, scene, poses = boxmap
     # level view from a mapped pose: the upper part of the image sees never-observed wall
     T = look_at((2.0 + 0.9, 1.5, 1.4), (0.0, 1.5, 1.4))
-    r = m.render(K_SMALL, T, W, H)
+    r = m.render(K_SMALL, T, W, H, method=method)
     _check_invalid_convention(r)
     assert 0.05 < r.valid.mean() < 0.95
     d, lab = scene.frame(T, K_SMALL, W, H)
     assert (r.labels[r.valid] == lab[r.valid]).mean() > 0.8
 
 
-def test_labels_without_votes_are_zero_and_uncertainty_nan():
+@pytest.mark.parametrize("method", METHODS)
+def test_labels_without_votes_are_zero_and_uncertainty_nan(method):
     scene = BoxScene()
     T = orbit_poses()[0]
     d, lab = scene.frame(T, K_SMALL, W, H)
     m = SemanticMap(voxel_size=0.05)
     m.integrate(d, K_SMALL, T)  # geometry only
-    r = m.render(K_SMALL, T, W, H)
-    assert r.valid.mean() > 0.9
+    r = m.render(K_SMALL, T, W, H, method=method)
+    # one frame: marching cubes misses the cells at the edges of the observed band
+    assert r.valid.mean() > (0.85 if method == "mesh" else 0.9)
     assert (r.labels == 0).all() and np.isnan(r.uncertainty).all()
     assert (r.voxel_ids[r.valid] >= 0).all()
 
 
-def test_other_resolution_and_odd_sizes(boxmap):
+@pytest.mark.parametrize("method", METHODS)
+def test_other_resolution_and_odd_sizes(boxmap, method):
     m, scene, poses = boxmap
     K2 = K_SMALL.copy()
     K2[:2] *= 2
     K2[0, 2], K2[1, 2] = 2 * W / 2 - 0.5, 2 * H / 2 - 0.5
-    r2 = m.render(K2, poses[1], 2 * W, 2 * H)
+    r2 = m.render(K2, poses[1], 2 * W, 2 * H, method=method)
     d2, lab2 = scene.frame(poses[1], K2, 2 * W, 2 * H)
     ok = r2.valid & (d2 > 0)
     assert ok.mean() > 0.9 and (r2.labels[ok] == lab2[ok]).mean() > 0.9
     # sizes that are not multiples of 8 render every row and column
-    r = m.render(K_SMALL, poses[1], W - 3, H - 5)
+    r = m.render(K_SMALL, poses[1], W - 3, H - 5, method=method)
     assert r.depth.shape == (H - 5, W - 3)
     assert r.valid[-8:].mean() > 0.9 and r.valid[:, -8:].mean() > 0.9
 
@@ -90,13 +98,14 @@ def test_other_resolution_and_odd_sizes(boxmap):
 def test_deterministic_and_tiling_agrees(boxmap):
     m, scene, poses = boxmap
     T = poses[0]
-    a = m.render(K_SMALL, T, W, H)
-    b = m.render(K_SMALL, T, W, H)
+    assert same_render(m.render(K_SMALL, T, W, H, method="mesh"), m.render(K_SMALL, T, W, H, method="mesh"))
+    a = m.render(K_SMALL, T, W, H, method="raycast")
+    b = m.render(K_SMALL, T, W, H, method="raycast")
     assert same_render(a, b)
     cap = m._frag_capacity
     try:
         m._frag_capacity = 40  # pretend the fragment buffer is tiny: the view is split into tiles
-        t = m.render(K_SMALL, T, W, H)
+        t = m.render(K_SMALL, T, W, H, method="raycast")
     finally:
         m._frag_capacity = cap
     assert np.array_equal(a.valid, t.valid)
@@ -172,20 +181,22 @@ def _reference_values(m: SemanticMap, depth: np.ndarray, K: np.ndarray, pose: np
     return labels.reshape(h, w), ids.reshape(h, w), unc.reshape(h, w)
 
 
-def _raw_depth(m: SemanticMap, T: np.ndarray, w: int = W, h: int = H) -> np.ndarray:
-    from scim_ros.core.rendering import _raycast
+def _raw_depth(m: SemanticMap, T: np.ndarray, w: int = W, h: int = H, method: str = "raycast") -> np.ndarray:
+    from scim_ros.core.rendering import _mesh_cast, _raycast
 
+    if method == "mesh":
+        return _mesh_cast(m, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"].numpy().copy()
     blocks = frustum_blocks(m, K_SMALL, T, w, h)
-    return _raycast(m, blocks, K_SMALL, T, w, h, None, False)["depth"][:h, :w].numpy().copy()
+    return _raycast(m, blocks, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"][:h, :w].numpy().copy()
 
 
-def _assert_matches_reference(m: SemanticMap, T: np.ndarray) -> int:
-    """render() (fast and fast=False) == reference on the ray cast's depth; returns the number of
-    hit pixels the reference had to resolve with the 8-neighbour stencil or found no voxel for."""
-    raw = _raw_depth(m, T)
+def _assert_matches_reference(m: SemanticMap, T: np.ndarray, method: str = "raycast") -> int:
+    """render() (fast and fast=False) == reference on the method's surface depth; returns the number
+    of hit pixels the reference had to resolve with the 8-neighbour stencil or found no voxel for."""
+    raw = _raw_depth(m, T, method=method)
     lab, ids, unc = _reference_values(m, raw, K_SMALL, T)
     for fast in (True, False):
-        r = render(m, K_SMALL, T, W, H, fast=fast)
+        r = render(m, K_SMALL, T, W, H, fast=fast, method=method)
         np.testing.assert_array_equal(r.voxel_ids, ids)
         np.testing.assert_array_equal(r.labels, lab)
         np.testing.assert_array_equal(r.uncertainty, unc)  # NaN == NaN here
@@ -193,10 +204,11 @@ def _assert_matches_reference(m: SemanticMap, T: np.ndarray) -> int:
     return int(((raw > 0) & (ids < 0)).sum())
 
 
-def test_fast_path_equals_reference(boxmap):
+@pytest.mark.parametrize("method", METHODS)
+def test_fast_path_equals_reference(boxmap, method):
     m, _, poses = boxmap
     for T in poses[::4]:
-        _assert_matches_reference(m, T)
+        _assert_matches_reference(m, T, method)
 
 
 def test_fast_path_equals_reference_with_unobserved_voxels():
@@ -213,6 +225,7 @@ def test_fast_path_equals_reference_with_unobserved_voxels():
 
     invalid = 0
     for T in (poses[1], poses[3], look_at((2.9, 1.5, 1.4), (0.0, 1.5, 1.4))):
+        _assert_matches_reference(m, T, "mesh")
         invalid += _assert_matches_reference(m, T)
         raw = _raw_depth(m, T)
         vb = _ViewBlocks(m, frustum_blocks(m, K_SMALL, T, W, H))
@@ -278,7 +291,8 @@ def test_labels_with_large_and_tied_counts():
         else:
             cnt[pick, 4] = 40000.0
             cnt[pick[::2], 9] = 40000.0
-        _assert_matches_reference(m, T)
+        for method in METHODS:
+            _assert_matches_reference(m, T, method)
         r = m.render(K_SMALL, T, W, H)
         assert (r.labels == 5).sum() > 50
 
@@ -297,3 +311,79 @@ def test_thread_overrides(boxmap):
     assert same_render(rs[0], a)
     with pytest.raises(MapInputError):
         render(m, K_SMALL, poses[0], W, H, o3d_threads=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# the mesh method (marching cubes + Embree) against the geometry and against the ray caster
+# ----------------------------------------------------------------------------------------------
+
+def test_mesh_method_is_accurate_and_covers_like_the_ray_caster(boxmap):
+    m, scene, poses = boxmap
+    assert m.render_method == "mesh"  # the default
+    cover, err, acc = {k: [] for k in METHODS}, {k: [] for k in METHODS}, {k: [] for k in METHODS}
+    for T in poses:
+        d, lab = scene.frame(T, K_SMALL, W, H)
+        for method in METHODS:
+            r = m.render(K_SMALL, T, W, H, method=method)
+            ok = r.valid & (d > 0)
+            cover[method].append(r.valid.mean())
+            err[method].append(np.median(np.abs(r.depth[ok] - d[ok])))
+            acc[method].append((r.labels[ok] == lab[ok]).mean())
+    vs = m.voxel_size
+    # marching cubes interpolates the zero crossing; open3d's caster samples voxels: ~10x the error
+    assert np.median(err["mesh"]) < 0.1 * vs and np.median(err["raycast"]) < 0.4 * vs
+    assert np.median(err["mesh"]) < 0.5 * np.median(err["raycast"])
+    assert np.mean(cover["mesh"]) > np.mean(cover["raycast"]) - 0.03  # cells with an unobserved corner
+    assert np.mean(acc["mesh"]) > 0.95 and np.mean(acc["mesh"]) > np.mean(acc["raycast"]) - 0.02
+
+
+def test_mesh_follows_the_map_and_its_copies(tmp_path):
+    scene = BoxScene()
+    poses = orbit_poses()
+    m = SemanticMap(voxel_size=0.05)
+    for T in poses[:3]:
+        d, lab = scene.frame(T, K_SMALL, W, H)
+        m.integrate(d, K_SMALL, T, lab, lab.astype(np.float32) / 10.0)
+    T = poses[7]  # a view of mostly unmapped room
+    before = m.render(K_SMALL, T, W, H)
+    d, lab = scene.frame(T, K_SMALL, W, H)
+    m.integrate(d, K_SMALL, T, lab, lab.astype(np.float32) / 10.0)
+    after = m.render(K_SMALL, T, W, H)  # the cached surface is not reused after integrate
+    assert after.valid.mean() > before.valid.mean() + 0.1
+    assert same_render(after, m.render(K_SMALL, T, W, H, weight_threshold=m.render_weight_threshold))
+    m.save(tmp_path / "map.npz")
+    m2 = SemanticMap.load(tmp_path / "map.npz")
+    assert m2.render_method == "mesh"
+    assert same_render(after, m2.render(K_SMALL, T, W, H))
+    # a higher weight threshold is a different surface (fewer cells), not the cached one
+    assert m.render(K_SMALL, T, W, H, weight_threshold=3.0).valid.mean() < after.valid.mean()
+
+
+def test_mesh_rays_use_integer_pixel_centres():
+    from scim_ros.core.rendering import _pixel_rays
+
+    T = look_at((0.3, -0.2, 1.0), (1.0, 2.0, 0.5))
+    rays = _pixel_rays(K_SMALL, T, W, H).numpy()
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    dirs = np.stack([(u - K_SMALL[0, 2]) / K_SMALL[0, 0], (v - K_SMALL[1, 2]) / K_SMALL[1, 1], np.ones((H, W))], -1)
+    np.testing.assert_allclose(rays[..., 3:], dirs @ T[:3, :3].T, atol=1e-5)
+    np.testing.assert_allclose(rays[..., :3], np.broadcast_to(T[:3, 3], (H, W, 3)), atol=1e-6)
+
+
+def test_mesh_method_keeps_the_near_limit(boxmap):
+    m, _, _ = boxmap
+    # 5 cm above the box top (closer than depth_min = 0.1 m), looking down at it
+    T = look_at((2.0, 1.5, 0.80), (2.0, 1.5, 0.0), up=(0, 1, 0))
+    for method in METHODS:
+        r = m.render(K_SMALL, T, W, H, method=method)
+        assert (r.depth[r.valid] >= m.depth_min).all()
+        if method == "mesh":  # the rays start inside the box, where nothing was observed
+            assert not r.valid[H // 2 - 5:H // 2 + 5, W // 2 - 5:W // 2 + 5].any()
+
+
+def test_render_method_errors(boxmap):
+    m, _, poses = boxmap
+    with pytest.raises(MapInputError, match="render method"):
+        m.render(K_SMALL, poses[0], W, H, method="splat")
+    with pytest.raises(MapInputError, match="render_method"):
+        SemanticMap(render_method="splat")

@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--voxel-size", type=float, default=0.03, help="map voxel size in metres (paper: 0.03)")
     ap.add_argument("--depth-max", type=float, default=5.0)
+    ap.add_argument("--render-method", choices=("mesh", "raycast"), default="mesh",
+                    help="how the map is rendered into each pose (see core.rendering)")
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the bag")
     ap.add_argument("--keep-features", choices=("auto", "all", "sampled"), default="auto",
                     help="keep segmentation features of all frames (fast) or only of sampled ones and recompute "
@@ -101,7 +103,7 @@ def main(argv: list[str]) -> int:
             if args.keep_features == "sampled" or need > (1 << 30):
                 feature_step = args.frame_step
         smap = SemanticMap(voxel_size=args.voxel_size, depth_max=args.depth_max, num_classes=max(segmenter.class_ids),
-                           o3d_threads=args.threads, torch_threads=args.threads)
+                           o3d_threads=args.threads, torch_threads=args.threads, render_method=args.render_method)
         last = {"stage": None, "t": 0.0}
 
         def progress(ev: dict) -> None:

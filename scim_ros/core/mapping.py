@@ -53,6 +53,7 @@ __all__ = [
 ]
 
 MAX_VOXEL_ID = 2**31 - 1  # ids must fit the 32SC1 render topic
+RENDER_METHODS = ("mesh", "raycast")  # see scim_ros.core.rendering
 _FORMAT = "scim_ros.semantic_map/1"
 _ATTRS = ("tsdf", "weight", "color", "counts", "unc_mean", "unc_weight")
 _U16_MAX = 65535
@@ -256,6 +257,7 @@ class SemanticMap:
         counts_dtype: str = "uint16",
         semantic_band_voxels: float | None = None,
         render_weight_threshold: float = 1.0,
+        render_method: str = "mesh",
     ) -> None:
         if not (voxel_size > 0 and math.isfinite(voxel_size)):
             raise MapInputError(f"voxel_size must be > 0, got {voxel_size}")
@@ -267,6 +269,8 @@ class SemanticMap:
             raise MapInputError(f"block_resolution must be 4, 8 or 16, got {block_resolution}")
         if int(num_classes) < 1:
             raise MapInputError(f"num_classes must be >= 1, got {num_classes}")
+        if render_method not in RENDER_METHODS:
+            raise MapInputError(f"render_method must be one of {RENDER_METHODS}, got {render_method!r}")
         if counts_dtype not in ("uint16", "float32"):
             raise MapInputError(f"counts_dtype must be 'uint16' or 'float32', got {counts_dtype!r}")
         res3 = block_resolution**3
@@ -286,6 +290,7 @@ class SemanticMap:
         self.counts_dtype = counts_dtype
         self.semantic_band_voxels = None if semantic_band_voxels is None else float(semantic_band_voxels)
         self.render_weight_threshold = float(render_weight_threshold)
+        self.render_method = render_method
         for name, n in (("o3d_threads", o3d_threads), ("torch_threads", torch_threads)):
             if n is not None and int(n) < 1:
                 raise MapInputError(f"{name} must be >= 1 or None, got {n}")
@@ -311,6 +316,8 @@ class SemanticMap:
         self._local = torch.stack([xx, yy, zz], -1).reshape(-1, 3).to(self._tdev)  # (res3, 3) x,y,z; row = linear idx
         self._c = _Counters()
         self._frag_capacity: int | None = None  # open3d range-map buffer, sized by rendering on first use
+        self._revision = 0  # bumped by every change of the grid: keys rendering's cached surface mesh
+        self._mesh_cache: Any = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -333,7 +340,7 @@ class SemanticMap:
                     depth_max=self.depth_max, block_resolution=self.block_resolution,
                     block_count=self.block_count, num_classes=self.num_classes, clear_radius=self.clear_radius,
                     counts_dtype=self.counts_dtype, semantic_band_voxels=self.semantic_band_voxels,
-                    render_weight_threshold=self.render_weight_threshold)
+                    render_weight_threshold=self.render_weight_threshold, render_method=self.render_method)
 
     # ------------------------------------------------------------------ memory
     def _bytes_per_block(self) -> int:
@@ -470,6 +477,7 @@ class SemanticMap:
             sem_s = self._integrate_frame(bc, d, K, E_np, labels, uncertainty, color)
         t2 = time.perf_counter()
         c = self._c
+        self._revision += 1
         c.frames_integrated += 1
         c.invalid_depth_pixels += n_bad
         c.last_integrate_ms = (t2 - t0) * 1e3
@@ -912,4 +920,5 @@ class SemanticMap:
                     _writable(_to_torch(m._vbg.attribute(a)))[buf_t] = _writable(
                         torch.from_numpy(z[f"attr_{a}"])).to(m._tdev)
                 m._uid[buf_t] = torch.from_numpy(z["uids"]).to(m._tdev)
+            m._revision += 1
         return m

@@ -1,7 +1,17 @@
 """Paper step 3: render the semantic map back into camera poses.
 
-Open3D's ``VoxelBlockGrid.ray_cast`` finds the first zero crossing along each pixel ray
-(depth).  The voxel of a pixel is the one whose *cell* contains the hit point (the map stores
+The depth of each pixel is the first zero crossing of the TSDF along its ray, found one of two
+ways (``method``, default the map's ``render_method``):
+
+* ``"mesh"`` (default): the map's zero-level surface is extracted once by marching cubes
+  (``extract_triangle_mesh``, cached until the map changes) and every ray is intersected with
+  it by Embree (``RaycastingScene``).  Measured on 300 real 7-Scenes frames at 3 cm, 640x480,
+  2 threads: 23 ms per pose for the cast vs ~60 ms for Open3D's ray caster, depth closer to the
+  measured depth (median 8-11 mm vs 11-13 mm), 1-2 % fewer pixels hit (marching cubes needs all
+  8 corners of a cell observed); extraction ~26 ms once per map state.
+* ``"raycast"``: Open3D's ``VoxelBlockGrid.ray_cast`` marching the TSDF directly.
+
+The voxel of a pixel is the one whose *cell* contains the hit point (the map stores
 voxel ``i`` at the cell centre, see ``mapping``), i.e. the nearest voxel; if it is unallocated
 or was never observed, the first observed voxel of the 8 nearest centres is used.  Label
 (argmax of its class counts, ties to the lowest id), uncertainty (its running mean) and the
@@ -36,6 +46,7 @@ import open3d.core as o3c
 import torch
 
 from scim_ros.core.mapping import (
+    RENDER_METHODS,
     MapInputError,
     SemanticMap,
     _to_o3d,
@@ -395,23 +406,27 @@ def _pixel_values(smap: SemanticMap, blocks: o3c.Tensor, depth: torch.Tensor, K:
 
 def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int, *,
            weight_threshold: float | None = None, normals: bool = False, o3d_threads: int | None = None,
-           torch_threads: int | None = None, fast: bool = True) -> Rendering:
+           torch_threads: int | None = None, fast: bool = True, method: str | None = None) -> Rendering:
     """Ray-cast ``smap`` into the camera ``K`` (3x3) at ``pose`` (4x4 camera-to-world).
 
     ``o3d_threads`` / ``torch_threads`` override the map's thread counts for this call (rendering
     at finalize runs alone, so it may use more threads than integration).  ``fast=False``
     computes every pixel's voxel on the straightforward float64 path (same result; kept for
-    checks and benchmarks)."""
+    checks and benchmarks).  ``method`` ("mesh" or "raycast", default the map's
+    ``render_method``) picks how the surface depth is found, see the module docstring."""
+    method = smap.render_method if method is None else method
+    if method not in RENDER_METHODS:
+        raise MapInputError(f"render method must be one of {RENDER_METHODS}, got {method!r}")
     for name, n in (("o3d_threads", o3d_threads), ("torch_threads", torch_threads)):
         if n is not None and int(n) < 1:
             raise MapInputError(f"{name} must be >= 1 or None, got {n}")
     with thread_limits(smap.torch_threads if torch_threads is None else torch_threads,
                        smap.o3d_threads if o3d_threads is None else o3d_threads):
-        return _render(smap, K, pose, width, height, weight_threshold, normals, fast)
+        return _render(smap, K, pose, width, height, weight_threshold, normals, fast, method)
 
 
 def _render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int,
-            weight_threshold: float | None, normals: bool, fast: bool = True) -> Rendering:
+            weight_threshold: float | None, normals: bool, fast: bool = True, method: str = "raycast") -> Rendering:
     K = check_intrinsics(K)
     pose = check_pose(pose)
     if int(width) != width or int(height) != height or width < 1 or height < 1:
@@ -420,7 +435,11 @@ def _render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heig
     blocks = frustum_blocks(smap, K, pose, width, height)
     if blocks.shape[0] == 0:
         return _empty(width, height, normals)
-    full = _raycast(smap, blocks, K, pose, width, height, weight_threshold, normals)
+    wt = smap.render_weight_threshold if weight_threshold is None else float(weight_threshold)
+    if method == "mesh":
+        full = _mesh_cast(smap, K, pose, width, height, wt, normals)
+    else:
+        full = _raycast(smap, blocks, K, pose, width, height, wt, normals)
     depth = full["depth"][:height, :width].contiguous()
     labels, ids, unc = _pixel_values(smap, blocks, depth, K, pose, fast)
     ids = ids.view(height, width)
@@ -439,13 +458,83 @@ def _render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heig
     )
 
 
+def _surface_scene(smap: SemanticMap, wt: float) -> o3d.t.geometry.RaycastingScene | None:
+    """The map's zero-level surface (marching cubes over voxels of weight >= ``wt``, in world
+    coordinates) in an Embree scene; cached on the map until the grid changes (``_revision``),
+    so rendering every pose of a finished map extracts it once.  None: no surface."""
+    key = (smap._revision, wt)
+    cache = smap._mesh_cache
+    if cache is not None and cache[0] == key:
+        return cache[1]
+    # open3d keeps voxels of weight > threshold; ours are weight >= wt, and always observed (> 0)
+    below = float(np.nextafter(np.float32(wt), np.float32(-np.inf))) if wt > 0 else 0.0
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = smap.grid.extract_triangle_mesh(below).to(o3c.Device("CPU:0"))
+    scene = None
+    if mesh.triangle.indices.shape[0] > 0:
+        # the grid frame puts voxel i at i * voxel_size; the world has it at the cell centre
+        verts = mesh.vertex.positions.to(o3c.float32) + 0.5 * smap.voxel_size
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(verts, mesh.triangle.indices.to(o3c.uint32))
+    smap._mesh_cache = (key, scene)
+    return scene
+
+
+def _pixel_rays(K: np.ndarray, pose: np.ndarray, width: int, height: int) -> o3c.Tensor:
+    """(H, W, 6) float32 world rays (origin, direction with camera z = 1, so t_hit is the depth)
+    through the integer pixel centres, as ``_exact_voxels`` has them; open3d's helper puts
+    pixel centres at ``u + 0.5``, hence the shifted principal point."""
+    Kc = np.array(K, dtype=np.float64)
+    Kc[0, 2] += 0.5
+    Kc[1, 2] += 0.5
+    return o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3c.Tensor(Kc), o3c.Tensor(np.linalg.inv(pose)),
+                                                              width, height)
+
+
+def _mesh_cast(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int, wt: float,
+               normals: bool) -> dict[str, torch.Tensor]:
+    """First hit of each pixel ray (integer pixel centres, as ``_exact_voxels``) with the map's
+    surface mesh within [depth_min, depth_max]: the same dict as ``_raycast`` (depth = z)."""
+    tdev = smap._tdev
+    out = {"depth": torch.zeros((height, width), dtype=torch.float32, device=tdev),
+           "normal": torch.zeros((height, width, 3) if normals else (height, width, 0), dtype=torch.float32,
+                                 device=tdev)}
+    scene = _surface_scene(smap, wt)
+    if scene is None:
+        return out
+    rays = _pixel_rays(K, pose, width, height)
+    r = rays.numpy()  # a view
+    # the ray caster starts at depth_min: surfaces closer are not seen.  A point at depth z lies
+    # within z * max|direction| of the camera, so when the surface is farther than that for
+    # z = depth_min no ray can hit it that close and the rays may start at the camera.
+    reach = smap.depth_min * float(np.sqrt(1.0 + ((max(K[0, 2], width - 1 - K[0, 2]) / K[0, 0]) ** 2)
+                                                + ((max(K[1, 2], height - 1 - K[1, 2]) / K[1, 1]) ** 2)))
+    near = float(scene.compute_distance(o3c.Tensor(pose[None, :3, 3].astype(np.float32))).numpy()[0])
+    shift = 0.0
+    if smap.depth_min > 0 and near < reach:
+        r[..., :3] += smap.depth_min * r[..., 3:]
+        shift = smap.depth_min
+    ans = scene.cast_rays(rays, nthreads=int(o3d.utility.get_max_threads()))  # the call's thread limit
+    z = torch.from_numpy(ans["t_hit"].numpy())
+    if shift:
+        z += shift
+    z = torch.where((z >= smap.depth_min) & (z <= smap.depth_max), z, 0.0)  # inf: no hit
+    out["depth"].copy_(z)
+    if normals:
+        R = torch.as_tensor(pose[:3, :3], dtype=torch.float32)
+        n = torch.from_numpy(ans["primitive_normals"].numpy()) @ R  # world -> camera
+        dirs = torch.from_numpy(r[..., 3:]) @ R  # camera frame
+        flip = (n * dirs).sum(-1, keepdim=True) < 0  # open3d's convention: pointing into the surface
+        out["normal"].copy_(torch.where(flip, -n, n) * (z > 0)[..., None])
+    return out
+
+
 def _raycast(smap: SemanticMap, blocks: o3c.Tensor, K: np.ndarray, pose: np.ndarray, width: int, height: int,
-             weight_threshold: float | None, normals: bool) -> dict[str, torch.Tensor]:
+             wt: float, normals: bool) -> dict[str, torch.Tensor]:
     """Open3D's ray cast of ``blocks`` into a size padded to multiples of 8: {"depth": (H8, W8),
     "normal": (H8, W8, 3) (zeros unless ``normals``)} float32, depth 0 where nothing was hit."""
     E = np.linalg.inv(pose)
     cap = _fragment_capacity(smap)
-    wt = smap.render_weight_threshold if weight_threshold is None else float(weight_threshold)
     attrs = ["depth"] + (["normal"] if normals else [])
     # open3d reads the range map at (x/8, y/8): render a size padded to multiples of 8, then crop
     W8, H8 = -(-width // _DOWN) * _DOWN, -(-height // _DOWN) * _DOWN

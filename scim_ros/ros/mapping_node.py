@@ -77,6 +77,8 @@ PARAMS: list[Param] = [
     # outputs
     Param("publish_period_s", 1.0, "seconds between /scim/map/voxels messages (0 = never)"),
     Param("voxels_weight_threshold", 1.0, "TSDF weight a voxel needs to be published"),
+    Param("render_method", "mesh", "how renders find the surface: 'mesh' (marching cubes once per map state + "
+                                   "Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)"),
     Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure"),
     Param("frame_id", "map", "frame of /scim/map/voxels"),
     Param("status_period_s", 2.0, "seconds between /scim/status messages"),
@@ -173,7 +175,8 @@ def map_kwargs(v: dict[str, Any]) -> dict[str, Any]:
                 depth_min=float(v["depth_min"]), depth_max=float(v["depth_max"]),
                 block_resolution=int(v["block_resolution"]), block_count=int(v["block_count"]),
                 num_classes=int(v["num_classes"]), device=str(v["map_device"]),
-                clear_radius=float(v["clear_radius"]) or None, o3d_threads=threads, torch_threads=threads)
+                clear_radius=float(v["clear_radius"]) or None, o3d_threads=threads, torch_threads=threads,
+                render_method=str(v["render_method"]))
 
 
 def depth_to_metres(msg: Any) -> np.ndarray:
