@@ -28,6 +28,8 @@ discovery:
     iou_threshold: 0.5
     # beyond the paper: a cluster with at least this share of uncertain pixels never merges into a known class (0 = off, the paper's rule)
     keep_uncertain_novel: 0.0
+    # beyond the paper: keep the search call with the fewest clusters among those within this of the best objective (0 = the paper's argmax)
+    select_tolerance: 0.08
     # HDBSCAN min_cluster_size search range
     min_cluster_size: [2, 100]
     # HDBSCAN min_samples search range

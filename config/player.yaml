@@ -23,6 +23,8 @@ player:
     publish_clock: true
     # wait until the frame topic has this many subscribers before starting
     wait_for_subscribers: 1
+    # wait until every played topic (not only the frame topic) has wait_for_subscribers subscribers, e.g. for a recorder of all of them
+    subscribers_on_all_topics: false
     # how long to wait for subscribers / acknowledging publishers
     startup_timeout_s: 20.0
     # extra settling time before the first message

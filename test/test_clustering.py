@@ -208,6 +208,25 @@ def test_search_beats_defaults_writes_trace(tmp_path, planted):
     assert (tmp_path / "trace.png").stat().st_size > 1000
 
 
+def test_select_tolerance_keeps_the_coarsest_near_best_call(planted):
+    d = planted
+    plain = ClusterSearch(n_calls=30, seed=0).fit(d["descs"], d["confident"], d["labels"])
+    tol = 0.05
+    cs = ClusterSearch(n_calls=30, seed=0, select_tolerance=tol).fit(d["descs"], d["confident"], d["labels"])
+    objs = np.array([r["objective"] for r in cs.trace_])
+    assert list(objs) == [r["objective"] for r in plain.trace_]  # the search itself is unchanged
+    assert plain.selected_call_ == int(np.argmax(objs))
+    near = [r for r in cs.trace_ if r["objective"] >= objs.max() - tol]
+    chosen = cs.trace_[cs.selected_call_]
+    assert chosen["objective"] >= objs.max() - tol
+    assert chosen["n_clusters"] == min(r["n_clusters"] for r in near)
+    assert chosen["n_clusters"] <= plain.trace_[plain.selected_call_]["n_clusters"]
+    assert cs.best_params_ == {"min_cluster_size": chosen["min_cluster_size"], "min_samples": chosen["min_samples"]}
+    assert cs.best_objective_ == chosen["objective"]
+    with pytest.raises(ClusteringInputError, match="select_tolerance"):
+        ClusterSearch(n_calls=2, select_tolerance=-0.1).fit(d["descs"], d["confident"], d["labels"])
+
+
 def test_search_all_confident_same_class():
     d = planted_descriptors(200, dims=(6,), n_classes=3, n_novel=0, seed=1)
     cs = ClusterSearch(n_calls=12, seed=0).fit(d["descs"], np.ones(200, bool), np.ones(200, int))

@@ -79,9 +79,10 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     rec = recorder(out, f"topics:=['{IMG}', '/camera/pose:geometry_msgs/msg/PoseStamped', '/scim/status']",
                    "stop_delay_s:=0.5")
     wait_line(rec, "recording /camera/color/image_raw")
-    # the player waits for the image subscriber; the pose subscription of the same recorder matches a
-    # moment later, so give discovery time (under load) before the first message
-    pl = player(small_bag, "mode:=lossless", "wait_for_subscribers:=1", "start_delay_s:=1.5")
+    # the player waits until the recorder's image and pose subscriptions are both matched (the pose one
+    # can match seconds later under load: 0 of 60 poses recorded in 1 of ~10 full-suite runs before)
+    pl = player(small_bag, "mode:=lossless", "topics:=['/camera/color/image_raw', '/camera/pose']", "wait_for_subscribers:=1",
+                "subscribers_on_all_topics:=true", "start_delay_s:=0.2", "startup_timeout_s:=30.0")
     assert pl.wait(timeout=60) == 0, pl.stdout.read()
     assert rec.wait(timeout=30) == 0, rec.stdout.read()
     want = images(small_bag)

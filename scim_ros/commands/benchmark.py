@@ -142,6 +142,8 @@ class BenchConfig:
     opt_points: int = 40             # traced calls re-evaluated for the optimisation figure
     # beyond the paper: share of uncertain pixels from which a SCIM cluster never merges (0 = no such row)
     keep_uncertain_novel: float = DEFAULT_KEEP_UNCERTAIN
+    # beyond the paper: SCIM keeps the fewest-clusters call within this of the best objective (0 = argmax)
+    select_tolerance: float = 0.08   # = core.discovery.SELECT_TOLERANCE (test_experiment checks)
     model: str = ""
     model_digest: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -483,7 +485,8 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         log(f"SCIM discovery: {label} ({cfg.n_calls} optimisation calls)")
         dcfg = dc.DiscoveryConfig(frame_step=cfg.frame_step, samples_per_frame=cfg.samples_per_frame,
                                   descriptors=names, n_calls=cfg.n_calls, delta=float(delta), seed=cfg.seed,
-                                  min_novel_pixels=cfg.min_novel_pixels, descriptor_settings=settings)
+                                  min_novel_pixels=cfg.min_novel_pixels, descriptor_settings=settings,
+                                  select_tolerance=cfg.select_tolerance)
         res = dc.run_discovery(records, surface, dcfg, out_dir=scene_dir / f"discovery_{variant_slug(names)}")
         clus = experiment.evaluate_clusters(gts, res.clusters, novel_ids)
         pls = evaluate(experiment.records_to_eval_pairs(records, gts, res.pseudolabels))
@@ -732,6 +735,10 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
         lines.append("**No foundation-model weights were given** (`--dino` / `--imagenet`): the rows "
                      f"'{M_SCIM}' and '{M_SCIM_NOFM}' use the same descriptors (segmentation + geometric + "
                      "visual), the same pseudo-labels and the same adapted model.")
+    if cfg.select_tolerance > 0:
+        lines += ["", f"**SCIM's parameter choice (beyond the paper):** of the search calls whose objective is within "
+                      f"{cfg.select_tolerance:g} of the best, the one with the fewest clusters is kept (the paper keeps "
+                      "the best; `--select-tolerance 0`)."]
     if note is not None:
         lines += ["", rule_text(note["keep_uncertain_novel"])]
     lines += ["", "## Adaptation (the paper's Table 1)", "", ex.adaptation_table(sections_avg), "", "## Goals", ""]
@@ -832,6 +839,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="beyond the paper: adds the row 'SCIM + uncertain-cluster rule' (SCIM's clusters, "
                          "pseudo-labels recompiled so that a cluster with at least SHARE uncertain pixels never "
                          f"merges into a known class); 0 = no such row (default {DEFAULT_KEEP_UNCERTAIN})")
+    ap.add_argument("--select-tolerance", type=float, default=0.08,
+                    help="beyond the paper: SCIM keeps the search call with the fewest clusters among those within "
+                         "this of the best objective (0 = the paper's argmax; default 0.08)")
     ap.add_argument("--quick", action="store_true", help="smoke-test configuration (few frames, few calls, 1 epoch)")
     ap.add_argument("--out", default=str(REPO / "runs" / "benchmark" / "report.md"),
                     help="report path (pictures, results.json and scenes/ go next to it)")
@@ -875,7 +885,10 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         seed=args.seed, lr=args.lr, threads=args.threads, foundation=foundation,
         dino_weights=args.dino, imagenet_weights=args.imagenet, resnet_arch=args.resnet_arch,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250,
-        opt_points=10 if q else 40, keep_uncertain_novel=float(args.keep_uncertain_novel), **kw)
+        opt_points=10 if q else 40, keep_uncertain_novel=float(args.keep_uncertain_novel),
+        select_tolerance=float(args.select_tolerance), **kw)
+    if cfg.select_tolerance < 0:
+        raise BenchmarkError(f"--select-tolerance {args.select_tolerance:g} must be >= 0")
     if not 0.0 <= cfg.keep_uncertain_novel <= 1.0:
         raise BenchmarkError(f"--keep-uncertain-novel {args.keep_uncertain_novel:g}: a share in 0..1 (0 = off)")
     if cfg.n_calls < 1 or cfg.nakajima_calls < 1 or cfg.epochs < 1:

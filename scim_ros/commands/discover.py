@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--resnet-weights", default=None, help="ImageNet ResNet state dict (for the imagenet descriptor)")
     ap.add_argument("--resnet-arch", default="resnet101", choices=("resnet50", "resnet101"))
     ap.add_argument("--max-novel", type=int, default=10)
+    ap.add_argument("--select-tolerance", type=float, default=0.08,
+                    help="beyond the paper: fewest clusters among calls within this of the best objective "
+                         "(0 = the paper's argmax; default core.discovery.SELECT_TOLERANCE)")
     ap.add_argument("--min-novel-pixels", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--voxel-size", type=float, default=0.03, help="map voxel size in metres (paper: 0.03)")
@@ -74,7 +77,7 @@ def main(argv: list[str]) -> int:
         ds.check_names(names)
         config_kw = dict(frame_step=args.frame_step, samples_per_frame=args.samples_per_frame, descriptors=names,
                          n_calls=args.n_calls, max_novel=args.max_novel, min_novel_pixels=args.min_novel_pixels,
-                         seed=args.seed,
+                         seed=args.seed, select_tolerance=args.select_tolerance,
                          descriptor_settings=ds.DescriptorSettings(dino_weights=args.dino_weights,
                                                                    resnet_weights=args.resnet_weights,
                                                                    resnet_arch=args.resnet_arch))

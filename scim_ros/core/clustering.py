@@ -943,6 +943,7 @@ class ClusterSearch:
     gp_refit_every: int = 10
     cache_size: int = 48
     fixed_weights: dict[str, float] | None = None
+    select_tolerance: float = 0.0
     trace_: list[dict] = field(default_factory=list, init=False, repr=False)
 
     # -- public --------------------------------------------------------------------------------------
@@ -975,6 +976,8 @@ class ClusterSearch:
             raise ClusteringInputError("no confident samples with a class (label > 0): nothing to optimise against")
         if self.n_calls < 1:
             raise ClusteringInputError(f"n_calls must be >= 1, got {self.n_calls}")
+        if not (self.select_tolerance >= 0 and math.isfinite(self.select_tolerance)):
+            raise ClusteringInputError(f"select_tolerance must be finite and >= 0, got {self.select_tolerance}")
         self.alphas_ = dict(self.alphas) if self.alphas is not None else compute_scales(
             descs, conf, lab, quantile=self.quantile, max_pairs=self.max_pairs, seed=self.seed)
         t_scales = time.perf_counter() - t_start
@@ -1035,8 +1038,16 @@ class ClusterSearch:
                 self.progress(call + 1, self.n_calls, best)
             if self.trace_csv is not None and ((call + 1) % 20 == 0 or call + 1 == self.n_calls):
                 _write_csv(self.trace_, self.trace_csv)
-        i_best = int(np.argmax([r["objective"] for r in self.trace_]))
+        objs = np.array([r["objective"] for r in self.trace_])
+        i_best = int(np.argmax(objs))
+        if self.select_tolerance > 0:
+            # beyond the paper: among calls within the tolerance of the best objective, the coarsest
+            # clustering (fewest clusters, then the higher objective). The objective only sees confident
+            # samples: settings that split uncertain objects into many small clusters cost it nothing.
+            near = np.flatnonzero(objs >= objs[i_best] - self.select_tolerance)
+            i_best = int(min(near, key=lambda i: (self.trace_[i]["n_clusters"], -objs[i], i)))
         rb = self.trace_[i_best]
+        self.selected_call_ = i_best
         self.best_objective_ = float(rb["objective"])
         self.best_params_ = {"min_cluster_size": rb["min_cluster_size"], "min_samples": rb["min_samples"]}
         self.weights_ = {k: rb[f"w_{k}"] for k in self.names_}

@@ -47,6 +47,16 @@ class DiscoveryError(ValueError):
     """Discovery cannot run on this input (no records, too few samples, missing delta, ...)."""
 
 
+# Beyond the paper: the search keeps the call with the fewest clusters among those whose objective is
+# within this of the best (0 = the paper's argmax).  The objective only sees confident samples, so
+# settings that shred an uncertain object into many small clusters (or noise) cost it nothing and
+# near-ties are common (e.g. 0.420 with 61 clusters vs 0.412 with 13).  Measured with
+# bench/bench_select_tolerance.py (40 frames, 60 calls, seeds 0-4): pseudo-label out IoU on the
+# benchmark scenes 53.3 -> 69.2 (the value was picked there), on the held-out scenes 3-5 19.8 -> 20.9
+# (seeds 0-2); mIoU 45.9 -> 47.2 / 44.4 -> 44.6.
+SELECT_TOLERANCE = 0.08
+
+
 @dataclass
 class DiscoveryConfig:
     """Parameters of discovery (paper defaults where the paper gives them)."""
@@ -60,6 +70,7 @@ class DiscoveryConfig:
     min_novel_pixels: int = 1000         # a novel class needs this many pseudo-labelled pixels
     iou_threshold: float = 0.5           # cluster merges into a class above this IoU (paper: .5)
     keep_uncertain_novel: float | None = None  # beyond the paper: clusters this uncertain never merge (off)
+    select_tolerance: float = SELECT_TOLERANCE  # beyond the paper: fewest clusters within this of the best (0 = argmax)
     min_cluster_size: tuple[int, int] = (2, 100)   # HDBSCAN search range
     min_samples: tuple[int, int] = (1, 5)          # HDBSCAN search range
     n_neighbors: int | None = None       # candidate graph of the fast HDBSCAN path (None: clustering's default)
@@ -233,7 +244,7 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     extra = {"n_neighbors": int(config.n_neighbors)} if config.n_neighbors is not None else {}
     search = clustering.ClusterSearch(
         n_calls=config.n_calls, min_cluster_size=tuple(config.min_cluster_size),
-        min_samples=tuple(config.min_samples), seed=config.seed,
+        min_samples=tuple(config.min_samples), seed=config.seed, select_tolerance=float(config.select_tolerance),
         trace_csv=(out_path / "trace.csv") if out_path is not None else None,
         progress=lambda i, n, best: _emit(progress, "search", i, n, best=float(best)), **extra)
     try:

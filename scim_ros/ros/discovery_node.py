@@ -75,6 +75,8 @@ PARAMS: list[Param] = [
     Param("iou_threshold", 0.5, "a cluster merges into a known class above this IoU (paper: 0.5)"),
     Param("keep_uncertain_novel", 0.0, "beyond the paper: a cluster with at least this share of uncertain pixels "
           "never merges into a known class (0 = off, the paper's rule)"),
+    Param("select_tolerance", 0.08, "beyond the paper: keep the search call with the fewest clusters among those "
+          "within this of the best objective (0 = the paper's argmax)"),
     Param("min_cluster_size", [2, 100], "HDBSCAN min_cluster_size search range"),
     Param("min_samples", [1, 5], "HDBSCAN min_samples search range"),
     Param("n_neighbors", 24, "candidate graph of the fast HDBSCAN path (0 = complete graph)"),
@@ -117,7 +119,8 @@ def discovery_config(v: dict[str, Any], delta: float) -> Any:
         iou_threshold=float(v["iou_threshold"]), min_cluster_size=tuple(int(x) for x in v["min_cluster_size"]),
         min_samples=tuple(int(x) for x in v["min_samples"]), n_neighbors=int(v["n_neighbors"]) or None,
         min_total_samples=int(v["min_total_samples"]), seed=int(v["seed"]),
-        keep_uncertain_novel=float(v["keep_uncertain_novel"]) if float(v["keep_uncertain_novel"]) > 0 else None)
+        keep_uncertain_novel=float(v["keep_uncertain_novel"]) if float(v["keep_uncertain_novel"]) > 0 else None,
+        select_tolerance=float(v["select_tolerance"]))
 
 
 @dataclass

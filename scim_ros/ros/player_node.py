@@ -40,6 +40,8 @@ PARAMS: list[Param] = [
     Param("qos_depth", 100, "publisher history depth (reliable, volatile)"),
     Param("publish_clock", True, "publish rosgraph_msgs/Clock with the bag time"),
     Param("wait_for_subscribers", 1, "wait until the frame topic has this many subscribers before starting"),
+    Param("subscribers_on_all_topics", False, "wait until every played topic (not only the frame topic) has "
+                                              "wait_for_subscribers subscribers, e.g. for a recorder of all of them"),
     Param("startup_timeout_s", 20.0, "how long to wait for subscribers / acknowledging publishers"),
     Param("start_delay_s", 0.2, "extra settling time before the first message"),
     Param("max_frames", 0, "stop after this many frames (0: whole bag)"),
@@ -193,8 +195,9 @@ class Player:
         deadline = time.monotonic() + float(self.cfg["startup_timeout_s"])
         need = int(self.cfg["wait_for_subscribers"])
         fpub = self.pubs.get(self.cfg["frame_topic"])
+        watched = list(self.pubs.values()) if self.cfg["subscribers_on_all_topics"] else [fpub] if fpub else []
         while not self.stop.is_set() and time.monotonic() < deadline:
-            subs_ok = fpub is None or fpub.get_subscription_count() >= need
+            subs_ok = all(p.get_subscription_count() >= need for p in watched)
             acks_ok = all(self.node.count_publishers(t) > 0 for t in self.wait_topics)
             if subs_ok and acks_ok:
                 break
