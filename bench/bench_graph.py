@@ -55,15 +55,20 @@ def offline(scene_path: Path, model: Path, threads: int, voxel_size: float, n: i
             "segment_ms": 1000 * t_seg / len(frames), "integrate_ms": 1000 * t_map / len(frames)}
 
 
-def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp: Path) -> dict:
+def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp: Path, transport: str = "shm",
+           voxels_period: float = 2.0) -> dict:
     import rclpy
     from std_msgs.msg import String
 
     from scim_ros.ros import common
 
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(threads),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(200 + os.getpid() % 30)))
+    from scim_ros.ros.launcher import LaunchConfig, graph_env
+
+    # the environment `scim launch` gives its nodes (LOCALHOST discovery, the transport, passive OpenMP
+    # waiting), so the figure is the one users get; --transport default measures without shared memory
+    env = graph_env(LaunchConfig(path=REPO / "config" / "graph_online.yaml", nodes=[], transport=transport,
+                                 domain_id=int(os.environ.get("ROS_DOMAIN_ID", str(200 + os.getpid() % 30)))),
+                    dict(os.environ, OMP_NUM_THREADS=str(threads)))
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
 
     def params(node: str, **kw) -> Path:
@@ -74,7 +79,7 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
         return p
 
     seg_p = params("segmentation", model_path=str(model), threads=threads, feature_every=0)
-    map_p = params("mapping", voxel_size=voxel_size, threads=threads, publish_period_s=2.0)
+    map_p = params("mapping", voxel_size=voxel_size, threads=threads, publish_period_s=voxels_period)
     procs: list[subprocess.Popen] = []
     logs = []
 
@@ -89,9 +94,15 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     rclpy.init()
     node = rclpy.create_node("bench_probe")
     done: list[dict] = []
-    node.create_subscription(String, "/scim/status",
-                             lambda m: done.append(d) if (d := json.loads(m.data)).get("state") == "done" else None,
-                             common.make_qos("reliable", 50, "transient_local"))
+    last: dict[str, dict] = {}  # node -> its latest status (counters: frames in / out, drops)
+
+    def on_status(m: String) -> None:
+        d = json.loads(m.data)
+        last[str(d.get("node"))] = d
+        if d.get("state") == "done":
+            done.append(d)
+
+    node.create_subscription(String, "/scim/status", on_status, common.make_qos("reliable", 50, "transient_local"))
     try:
         start("mapping", ["--params-file", str(map_p)])
         start("segmentation", ["--params-file", str(seg_p)])
@@ -107,7 +118,11 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
         if not done:
             raise RuntimeError("player finished without a done status:\n" + (tmp / "player.log").read_text()[-2000:])
         d = done[-1]
-        return {"frames": d["frames"], "seconds": d["seconds"], "fps": d["fps"], "timeouts": d["timeouts"]}
+        for _ in range(40):  # the nodes' next status messages (counters after the last frame)
+            rclpy.spin_once(node, timeout_sec=0.1)
+        counters = {n: s.get("counters", {}) for n, s in last.items() if n in ("segmentation", "mapping")}
+        return {"frames": d["frames"], "seconds": d["seconds"], "fps": d["fps"], "timeouts": d["timeouts"],
+                "counters": counters}
     finally:
         for p in procs:
             if p.poll() is None:
@@ -132,6 +147,8 @@ def main() -> int:
     ap.add_argument("--model", default="", help="checkpoint (default: the default one if cached, else the test model)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--voxel-size", type=float, default=0.05)
+    ap.add_argument("--transport", choices=("shm", "default"), default="shm", help="as scim launch's transport:=")
+    ap.add_argument("--voxels-period", type=float, default=2.0, help="mapping publish_period_s of /scim/map/voxels (0 = never)")
     a = ap.parse_args()
 
     from scim_ros.core import bag as bagmod
@@ -152,10 +169,12 @@ def main() -> int:
         off = offline(scene, model, a.threads, a.voxel_size, a.frames)
         print(f"offline (one process, segment + integrate): {off['fps']:.2f} frames/s "
               f"({off['segment_ms']:.0f} ms segment + {off['integrate_ms']:.0f} ms integrate per frame)")
-        on = online(bag, model, a.threads, a.voxel_size, a.frames, tmp)
+        on = online(bag, model, a.threads, a.voxel_size, a.frames, tmp, a.transport, a.voxels_period)
         print(f"online graph (player lossless + segmentation + mapping): {on['fps']:.2f} frames/s "
               f"({on['frames']} frames, {on['timeouts']} timeouts)")
         print(f"ratio online / offline: {on['fps'] / off['fps']:.2f}")
+        for n, c in on["counters"].items():
+            print(f"{n} counters: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items()) if not k.endswith("_ms")))
     return 0
 
 

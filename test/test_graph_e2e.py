@@ -11,7 +11,10 @@ model) and ``SCIM_E2E_CALLS`` (optimisation calls, default 12). Measured (sessio
 with session 1's default model (IoU 0.56), not with session 2's (the TV split over 10
 novel clusters, IoU 0.01), and with 1 of 4 small test-model variants; with 40 calls the
 objective, which only sees confident samples, chose a small min_cluster_size that split the TV into
-10 novel classes (IoU <= 0.09).
+10 novel classes (IoU <= 0.09). Session 3, with the discovery's ``select_tolerance`` (fewest clusters
+among near-best calls) and mesh rendering: the default model gives one novel class with IoU 0.22 at
+12 calls and passes at 40 calls (IoU 0.54; it failed before); the shipped test model still finds no
+novel class (AUROC 0.53: the small model does not find the TV uncertain), so the xfail guard stays.
 """
 
 from __future__ import annotations
