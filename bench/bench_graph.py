@@ -61,7 +61,6 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     from std_msgs.msg import String
 
     from scim_ros.ros import common
-
     from scim_ros.ros.launcher import LaunchConfig, graph_env
 
     # the environment `scim launch` gives its nodes (LOCALHOST discovery, the transport, passive OpenMP
