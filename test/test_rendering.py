@@ -211,14 +211,20 @@ def test_fast_path_equals_reference(boxmap, method):
         _assert_matches_reference(m, T, method)
 
 
-def test_fast_path_equals_reference_with_unobserved_voxels():
-    """A map from two frames: many hits land next to never-observed voxels (the fallback)."""
+def _few_frames_map(n: int, voxel_size: float) -> tuple[SemanticMap, BoxScene, list[np.ndarray]]:
+    """The box room from the first ``n`` orbit poses only (much of it unobserved)."""
     scene = BoxScene()
     poses = orbit_poses()
-    m = SemanticMap(voxel_size=0.04)
-    for T in poses[:2]:
+    m = SemanticMap(voxel_size=voxel_size)
+    for T in poses[:n]:
         d, lab = scene.frame(T, K_SMALL, W, H)
         m.integrate(d, K_SMALL, T, lab, lab.astype(np.float32) / 10.0)
+    return m, scene, poses
+
+
+def test_fast_path_equals_reference_with_unobserved_voxels():
+    """A map from two frames: many hits land next to never-observed voxels (the fallback)."""
+    m, _, poses = _few_frames_map(2, 0.04)
     import torch
 
     from scim_ros.core.rendering import _fast_values, _ViewBlocks
@@ -338,12 +344,7 @@ def test_mesh_method_is_accurate_and_covers_like_the_ray_caster(boxmap):
 
 
 def test_mesh_follows_the_map_and_its_copies(tmp_path):
-    scene = BoxScene()
-    poses = orbit_poses()
-    m = SemanticMap(voxel_size=0.05)
-    for T in poses[:3]:
-        d, lab = scene.frame(T, K_SMALL, W, H)
-        m.integrate(d, K_SMALL, T, lab, lab.astype(np.float32) / 10.0)
+    m, scene, poses = _few_frames_map(3, 0.05)
     T = poses[7]  # a view of mostly unmapped room
     before = m.render(K_SMALL, T, W, H)
     d, lab = scene.frame(T, K_SMALL, W, H)
