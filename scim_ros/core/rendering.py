@@ -6,9 +6,11 @@ ways (``method``, default the map's ``render_method``):
 * ``"mesh"`` (default): the map's zero-level surface is extracted once by marching cubes
   (``extract_triangle_mesh``, cached until the map changes) and every ray is intersected with
   it by Embree (``RaycastingScene``).  Measured on 300 real 7-Scenes frames at 3 cm, 640x480,
-  2 threads: 23 ms per pose for the cast vs ~60 ms for Open3D's ray caster, depth closer to the
-  measured depth (median 8-11 mm vs 11-13 mm), 1-2 % fewer pixels hit (marching cubes needs all
-  8 corners of a cell observed); extraction ~26 ms once per map state.
+  2 threads (``bench/bench_mapping.py``): 39.8 ms per rendering in all (~23 ms of it the cast) vs
+  63.1 ms with Open3D's ray caster, median depth error against the measured depth 0.92 vs 1.26 cm,
+  98.6 % vs 99.85 % of the pixels hit (marching cubes needs all 8 corners of a cell observed); the
+  first rendering of a map state, marching cubes included, 80-126 ms.  Rays start at the camera,
+  or at ``depth_min`` when a surface is that close, so the ray caster's near limit holds.
 * ``"raycast"``: Open3D's ``VoxelBlockGrid.ray_cast`` marching the TSDF directly.
 
 The voxel of a pixel is the one whose *cell* contains the hit point (the map stores
@@ -24,10 +26,10 @@ redone in float64, so the result is exactly the float64 one), a dense table over
 blocks instead of hashing, the distinct voxels read once through a flag array instead of
 ``torch.unique``, in-place ops and ``index_select`` (advanced indexing and fresh full-image
 tensors cost more than the arithmetic).  ``render(..., fast=False)`` runs every pixel through
-the float64 path (the reference; same result).  The ray cast itself is most of the time left.
+the float64 path (the reference; same result).  The cast itself is most of the time left.
 
 Invalid pixels (no surface hit): depth 0, label 0, uncertainty NaN, voxel id -1.
-``range_map_down_factor`` is always 8: this open3d build's kernel reads the range map at
+For the ``raycast`` method ``range_map_down_factor`` is always 8: this open3d build's kernel reads the range map at
 ``(x/8, y/8)`` whatever the factor, so other factors crash or hang; for the same reason we
 render sizes padded to multiples of 8.  The range-map fragment buffer is sized once by a
 large empty first cast and never overflowed (``_fragment_capacity``; an overflow makes this
