@@ -89,6 +89,46 @@ def test_sync_superseded_when_stream_moved_on():
     assert s.counters.get("missing_labels") == 3
 
 
+def test_sync_completes_older_groups_first():
+    """A lookup stored without a poll (another thread) makes an older group complete: the next add
+    hands on both, oldest first (it used to hand on the added stamp first)."""
+    poses: dict[int, str] = {}
+    s = StampSynchronizer(["depth"], lookups={"pose": poses.get}, clock=FakeClock())
+    assert s.add("depth", 1, "d1") == []
+    poses[1], poses[2] = "p1", "p2"
+    assert [g.stamp_ns for g in s.add("depth", 2, "d2")] == [1, 2]
+
+
+def test_sync_hands_groups_on_in_stamp_order_from_concurrent_streams():
+    """One thread per FIFO stream (as the mapping node's callback groups): every group reaches the
+    callback, in stamp order, although the callback is slow and the streams race."""
+    import random
+
+    got: list[int] = []
+
+    def slow_append(g) -> None:
+        time.sleep(random.random() * 5e-4)  # widens the window in which another thread could overtake
+        got.append(g.stamp_ns)
+
+    n = 300
+    # max_pending above n: the threads are not paced here, one may run far ahead of the others
+    s = StampSynchronizer(["depth", "labels", "uncertainty"], callback=slow_append, max_pending=n + 1)
+
+    def feed(topic: str, seed: int) -> None:
+        rng = random.Random(seed)
+        for i in range(n):
+            s.add(topic, i, i)
+            if rng.random() < 0.3:
+                time.sleep(rng.random() * 2e-4)
+
+    threads = [threading.Thread(target=feed, args=(t, k)) for k, t in enumerate(s.topics)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert got == list(range(n)) and s.drops() == {}
+
+
 def test_sync_duplicate_and_unknown_topic():
     s = StampSynchronizer(["a", "b"], clock=FakeClock())
     s.add("a", 1, "first")

@@ -254,7 +254,8 @@ class StampSynchronizer:
     first), when a stream already delivered a newer stamp (``superseded``, with ``assume_ordered``:
     reliable FIFO streams never deliver older stamps later, so the missing item was dropped
     upstream), for a repeated item (``duplicate``) or for an item of a stamp already emitted or
-    dropped (``late``).
+    dropped (``late``). The callback is called under the synchroniser's lock, so groups reach it in
+    completion order (stamp order for FIFO streams) whichever thread adds; it must not block.
     """
 
     def __init__(self, topics: Iterable[str], lookups: dict[str, Callable[[int], Any]] | None = None,
@@ -345,20 +346,20 @@ class StampSynchronizer:
                     self._newest[topic] = s
                     for old in [t for t in self._pending if t < s and topic not in self._pending[t].items]:
                         self._drop(old, "superseded")
-            g = self._try_complete(s)
-            if g is not None:
-                out.append(g)
+            # every completable group in stamp order (an older one may have become complete through a
+            # lookup stored by another thread since its last poll)
             out += self._expire()
             while len(self._pending) > self.max_pending:
                 self._drop(min(self._pending), "overflow")
-        return self._emit(out)
+            # the callback runs under the lock: two threads completing consecutive stamps would
+            # otherwise hand them on in either order (a burst integrated 3.2 s before 3.17 s once)
+            return self._emit(out)
 
     def poll(self) -> list[SyncGroup]:
         """Re-try lookups of complete-but-waiting groups and expire old ones (call from a timer or
         whenever a looked-up source changes)."""
         with self._lock:
-            out = self._expire()
-        return self._emit(out)
+            return self._emit(self._expire())
 
     def _expire(self) -> list[SyncGroup]:
         out: list[SyncGroup] = []

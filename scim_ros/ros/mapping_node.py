@@ -208,8 +208,11 @@ class MappingNode(Node):
         self.num_classes = int(v["num_classes"])
         self.cbg = ReentrantCallbackGroup()  # every shared structure below is locked
         qos = common.qos_from_params(v)
+        # poses and camera infos complete frames too: FIFO like the image streams (own groups), so
+        # frames reach the integration queue in stamp order
+        self.lookup_groups = {k: MutuallyExclusiveCallbackGroup() for k in ("pose", "camera_info")}
         self.pose_source = common.PoseSource(self, v, qos, self.counters, on_pose=self._poll,
-                                             callback_group=self.cbg)
+                                             callback_group=self.lookup_groups["pose"])
         self._infos: dict[int, tuple[np.ndarray, int, int]] = {}
         self._latest_info: tuple[np.ndarray, int, int] | None = None
         self._info_lock = threading.Lock()
@@ -236,7 +239,8 @@ class MappingNode(Node):
         if v["integrate_color"]:
             sub(Image, COLOR_TOPIC, g("color_in", lambda m: self._add("color", m)), qos,
                 callback_group=self.stream_groups["color"])
-        sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos, callback_group=self.cbg)
+        sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
+            callback_group=self.lookup_groups["camera_info"])
         self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, common.make_qos("reliable", 1))
         self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, common.make_qos("reliable", 100))
         self.status = common.StatusPublisher(self, counters=self.counters)
