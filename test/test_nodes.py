@@ -130,7 +130,9 @@ def test_segmentation_publishes_three_outputs_with_the_colour_header(h, tiny_che
     bad = color_msg(6)
     bad.data = bad.data[:-7]  # size mismatch
     pub.publish(bad)
-    assert h.spin_until(lambda: len(labels) == 4 and node.counters.get("drop_bad_image") == 2, 60)
+    # all three outputs: the uncertainty and features of the last frame are published after its labels
+    assert h.spin_until(lambda: (len(labels), len(unc), len(feats)) == (4, 4, 2)
+                        and node.counters.get("drop_bad_image") == 2, 60)
     assert [cv.stamp_to_ns(m.header.stamp) for m in labels] == stamps
     assert [cv.stamp_to_ns(m.header.stamp) for m in unc] == stamps
     assert [cv.stamp_to_ns(m.header.stamp) for m in feats] == stamps[::2]  # every 2nd frame
