@@ -56,7 +56,7 @@ def offline(scene_path: Path, model: Path, threads: int, voxel_size: float, n: i
 
 
 def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp: Path, transport: str = "shm",
-           voxels_period: float = 2.0) -> dict:
+           voxels_period: float = 2.0, subscribe_voxels: bool = False) -> dict:
     import rclpy
     from std_msgs.msg import String
 
@@ -102,6 +102,10 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
             done.append(d)
 
     node.create_subscription(String, "/scim/status", on_status, common.make_qos("reliable", 50, "transient_local"))
+    if subscribe_voxels:  # as RViz would: the mapping node only extracts the surface for a subscriber
+        from sensor_msgs.msg import PointCloud2
+
+        node.create_subscription(PointCloud2, "/scim/map/voxels", lambda m: None, common.make_qos("reliable", 1))
     try:
         start("mapping", ["--params-file", str(map_p)])
         start("segmentation", ["--params-file", str(seg_p)])
@@ -148,6 +152,7 @@ def main() -> int:
     ap.add_argument("--voxel-size", type=float, default=0.05)
     ap.add_argument("--transport", choices=("shm", "default"), default="shm", help="as scim launch's transport:=")
     ap.add_argument("--voxels-period", type=float, default=2.0, help="mapping publish_period_s of /scim/map/voxels (0 = never)")
+    ap.add_argument("--subscribe-voxels", action="store_true", help="subscribe to /scim/map/voxels (as RViz would)")
     a = ap.parse_args()
 
     from scim_ros.core import bag as bagmod
@@ -168,12 +173,16 @@ def main() -> int:
         off = offline(scene, model, a.threads, a.voxel_size, a.frames)
         print(f"offline (one process, segment + integrate): {off['fps']:.2f} frames/s "
               f"({off['segment_ms']:.0f} ms segment + {off['integrate_ms']:.0f} ms integrate per frame)")
-        on = online(bag, model, a.threads, a.voxel_size, a.frames, tmp, a.transport, a.voxels_period)
+        on = online(bag, model, a.threads, a.voxel_size, a.frames, tmp, a.transport, a.voxels_period,
+                    a.subscribe_voxels)
         print(f"online graph (player lossless + segmentation + mapping): {on['fps']:.2f} frames/s "
               f"({on['frames']} frames, {on['timeouts']} timeouts)")
         print(f"ratio online / offline: {on['fps'] / off['fps']:.2f}")
         for n, c in on["counters"].items():
             print(f"{n} counters: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items()) if not k.endswith("_ms")))
+            ms = {k: v for k, v in sorted(c.items()) if k.endswith("_ms")}
+            if ms:
+                print(f"{n} time totals: " + ", ".join(f"{k[:-3]} {v / 1000:.1f} s" for k, v in ms.items()))
     return 0
 
 

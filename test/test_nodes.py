@@ -262,6 +262,8 @@ def test_mapping_burst_of_frames_keeps_every_frame(h):
     assert [cv.stamp_to_ns(m.header.stamp) for m in keyframes] == stamps
     snap = mapping.counters.snapshot()
     assert not {k: v for k, v in snap.items() if k.startswith("drop_") and v}, snap
+    # nobody subscribes to /scim/map/voxels here: the timer (every 0.2 s) extracts no surface
+    assert mapping.counters.get("voxel_msgs") == 0
 
 
 def test_mapping_bad_messages_are_counted_drops(h):

@@ -359,16 +359,24 @@ class MappingNode(Node):
 
     # ------------------------------------------------------------------ outputs
     def publish_voxels(self, force: bool = False) -> int:
-        """Publish the map's surface voxels when the map changed; returns the number of points."""
+        """Publish the map's surface voxels when the map changed and someone subscribes (the surface
+        is extracted under the map lock: 0.55 s per message on a 300-frame map with the graph
+        running, which took a third of the online throughput); returns the number of points."""
+        if not force and self.pub_voxels.get_subscription_count() == 0:
+            return -1
+        t0 = time.perf_counter()
         with self.store.lock:
             if not force and self.store.version == self._published_version:
                 return -1
             version = self.store.version
             surface = self.store.map.surface(float(self.values["voxels_weight_threshold"]))
+        t1 = time.perf_counter()
         header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
         self.pub_voxels.publish(cv.arrays_to_pointcloud2(surface.pointcloud_fields(), header, "rclpy"))
         self._published_version = version
         self.counters.inc("voxel_msgs")
+        self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # map locked for this long
+        self.counters.inc("voxels_publish_ms", int(round(1000 * (time.perf_counter() - t1))))
         return len(surface)
 
     def publish_status(self) -> None:
