@@ -143,7 +143,7 @@ class BenchConfig:
     # beyond the paper: share of uncertain pixels from which a SCIM cluster never merges (0 = no such row)
     keep_uncertain_novel: float = DEFAULT_KEEP_UNCERTAIN
     # beyond the paper: SCIM keeps the fewest-clusters call within this of the best objective (0 = argmax)
-    select_tolerance: float = 0.08   # = core.discovery.SELECT_TOLERANCE (test_experiment checks)
+    select_tolerance: float = 0.08   # = core.discovery.SELECT_TOLERANCE (test_discovery checks)
     model: str = ""
     model_digest: str = ""
     extra: dict[str, Any] = field(default_factory=dict)

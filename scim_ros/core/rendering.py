@@ -428,7 +428,7 @@ def render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, heigh
 
 
 def _render(smap: SemanticMap, K: np.ndarray, pose: np.ndarray, width: int, height: int,
-            weight_threshold: float | None, normals: bool, fast: bool = True, method: str = "raycast") -> Rendering:
+            weight_threshold: float | None, normals: bool, fast: bool, method: str) -> Rendering:
     K = check_intrinsics(K)
     pose = check_pose(pose)
     if int(width) != width or int(height) != height or width < 1 or height < 1:

@@ -208,15 +208,17 @@ class MappingNode(Node):
         self.num_classes = int(v["num_classes"])
         self.cbg = ReentrantCallbackGroup()  # every shared structure below is locked
         qos = common.qos_from_params(v)
-        # poses and camera infos complete frames too: FIFO like the image streams (own groups), so
-        # frames reach the integration queue in stamp order
-        self.lookup_groups = {k: MutuallyExclusiveCallbackGroup() for k in ("pose", "camera_info")}
+        topics = ["depth", "labels", "uncertainty"] + (["color"] if v["integrate_color"] else [])
+        # one mutually exclusive group per synchronised stream and per lookup (pose, camera info): the
+        # synchroniser assumes each arrives in stamp order (FIFO); in the reentrant group two executor
+        # threads could hand it two messages of one topic out of order (the older dropped as superseded /
+        # late, or frames completed out of stamp order)
+        self.stream_groups = {t: MutuallyExclusiveCallbackGroup() for t in [*topics, "pose", "camera_info"]}
         self.pose_source = common.PoseSource(self, v, qos, self.counters, on_pose=self._poll,
-                                             callback_group=self.lookup_groups["pose"])
+                                             callback_group=self.stream_groups["pose"])
         self._infos: dict[int, tuple[np.ndarray, int, int]] = {}
         self._latest_info: tuple[np.ndarray, int, int] | None = None
         self._info_lock = threading.Lock()
-        topics = ["depth", "labels", "uncertainty"] + (["color"] if v["integrate_color"] else [])
         self.sync = common.StampSynchronizer(
             topics, lookups={"pose": self.pose_source.lookup, "camera_info": self._info_lookup},
             timeout_s=float(v["sync_timeout_s"]), max_pending=int(v["sync_max_pending"]),
@@ -226,10 +228,6 @@ class MappingNode(Node):
         self._unfinished = 0  # synchronised frames not integrated (or dropped) yet
         sub = self.create_subscription
         g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
-        # one mutually exclusive group per synchronised stream: the synchroniser assumes each stream
-        # arrives in stamp order (FIFO); in the reentrant group two executor threads could hand it two
-        # messages of one topic out of order, and the older would be dropped as superseded / late
-        self.stream_groups = {t: MutuallyExclusiveCallbackGroup() for t in topics}
         sub(Image, DEPTH_TOPIC, g("depth_in", lambda m: self._add("depth", m)), qos,
             callback_group=self.stream_groups["depth"])
         sub(Image, LABELS_TOPIC, g("labels_in", lambda m: self._add("labels", m)), qos,
@@ -240,7 +238,7 @@ class MappingNode(Node):
             sub(Image, COLOR_TOPIC, g("color_in", lambda m: self._add("color", m)), qos,
                 callback_group=self.stream_groups["color"])
         sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
-            callback_group=self.lookup_groups["camera_info"])
+            callback_group=self.stream_groups["camera_info"])
         self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, common.make_qos("reliable", 1))
         self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, common.make_qos("reliable", 100))
         self.status = common.StatusPublisher(self, counters=self.counters)
