@@ -266,6 +266,30 @@ def test_mapping_burst_of_frames_keeps_every_frame(h):
     assert mapping.counters.get("voxel_msgs") == 0
 
 
+def test_mapping_voxel_messages_keep_to_their_duty_share(h):
+    """The surface is extracted under the map lock: after a message that took t s the next waits
+    t * (1 / voxels_max_duty - 1) s, so a slow extraction cannot starve integration."""
+    from geometry_msgs.msg import PoseStamped
+
+    store, mapping, _rendering, pubs = start_mapping(h, publish_period_s=0.0, voxels_max_duty=0.001)
+    voxels = h.listen("/scim/map/voxels", PointCloud2)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    assert h.spin_until(lambda: mapping.pub_voxels.get_subscription_count() > 0, 10)
+    send(pubs, frame_msgs(4_000_000_000))
+    assert h.spin_until(lambda: len(keyframes) == 1, 30), mapping.counters.snapshot()
+    assert mapping.publish_voxels() > 0
+    send(pubs, frame_msgs(4_100_000_000, x=0.02))
+    assert h.spin_until(lambda: len(keyframes) == 2, 30), mapping.counters.snapshot()
+    # the map changed, but 999 x the last message's time has not passed: deferred, counted
+    assert mapping.publish_voxels() == -1 and mapping.counters.get("voxel_msgs_deferred") == 1
+    mapping.values["voxels_max_duty"] = 1.0  # no limit from the next message on
+    assert mapping.publish_voxels(force=True) > 0  # a forced message ignores the limit
+    assert h.spin_until(lambda: len(voxels) == 2, 10) and mapping.counters.get("voxel_msgs") == 2
+    send(pubs, frame_msgs(4_200_000_000, x=0.04))
+    assert h.spin_until(lambda: len(keyframes) == 3, 30), mapping.counters.snapshot()
+    assert mapping.publish_voxels() > 0 and mapping.counters.get("voxel_msgs_deferred") == 1
+
+
 def test_mapping_bad_messages_are_counted_drops(h):
     from geometry_msgs.msg import PoseStamped
 

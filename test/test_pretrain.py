@@ -91,6 +91,86 @@ def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
     assert not pretrain.last_state_path(tmp_path / "cut.pt").exists()
 
 
+def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
+    """EMA state, bfloat16 autocast, channels_last, the coarser loss and rare-class crops: resumable, in the meta."""
+    cfg = pretrain.get_config(TINY, ema=0.9, amp="bf16", channels_last=True, loss_stride=2, rare_crop=0.5)
+    full = pretrain.train(cfg, tmp_path / "full.pt", progress=False, log=None)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_2(msg: str) -> None:
+        if " it 2 " in msg:
+            raise Stop
+
+    with pytest.raises(Stop):
+        pretrain.train(cfg, tmp_path / "cut.pt", progress=False, log=stop_at_2)
+    cut = pretrain.train(cfg, tmp_path / "cut.pt", resume=True, progress=False, log=None)
+    a, b = seg.load_checkpoint(full), seg.load_checkpoint(cut)
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+        assert v.is_contiguous(), k  # saved in the plain layout whatever the training layout
+    assert a.meta["train"]["config"]["ema"] == 0.9 and a.meta["train"]["config"]["amp"] == "bf16"
+    plain = seg.load_checkpoint(pretrain.train(TINY, tmp_path / "plain.pt", progress=False, log=None))
+    assert any(not torch.equal(v, plain.model.state_dict()[k]) for k, v in a.model.state_dict().items())
+    with pytest.raises(ValueError, match="amp"):
+        pretrain.train(pretrain.get_config(TINY, amp="fp16"), tmp_path / "x.pt", progress=False, log=None)
+    with pytest.raises(ValueError, match="ema"):
+        pretrain.train(pretrain.get_config(TINY, ema=1.0), tmp_path / "x.pt", progress=False, log=None)
+    with pytest.raises(ValueError, match="loss_stride"):
+        pretrain.train(pretrain.get_config(TINY, loss_stride=0), tmp_path / "x.pt", progress=False, log=None)
+
+
+def test_rare_class_crops_hold_the_drawn_class() -> None:
+    rgb = np.zeros((6, 60, 80, 3), np.uint8)
+    tgt = np.zeros((6, 60, 80), np.uint8)
+    for i in range(6):
+        tgt[i, 5 + 8 * i, 70 - 9 * i] = 7  # one pixel of a rare class, at a different place each frame
+    draw = torch.zeros(256)
+    draw[0], draw[7] = 0.0, 1.0  # class 0 is never drawn
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        _, y = pretrain.augment_batch(rgb, tgt, (24, 20), (1.0, 1.0), gen, rare_crop=1.0, class_draw=draw)
+        assert all((y[i] == 7).any() for i in range(6))
+    _, y = pretrain.augment_batch(rgb, tgt, (24, 20), (1.0, 1.0), torch.Generator().manual_seed(0))
+    assert sum(bool((y[i] == 7).any()) for i in range(6)) < 6  # plain crops mostly miss it
+
+
+def test_weight_average_follows_the_model() -> None:
+    net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2))
+    ema = pretrain.EMA(net, decay=0.5)
+    w0 = net[0].weight.detach().clone()
+    with torch.no_grad():
+        net[0].weight.add_(1.0)
+    net[1].num_batches_tracked += 3
+    ema.update(net)  # first update: decay min(0.5, 2 / 11)
+    d = 2 / 11
+    assert torch.allclose(ema.shadow["0.weight"], d * w0 + (1 - d) * (w0 + 1))
+    assert int(ema.shadow["1.num_batches_tracked"]) == 3  # integer buffers are copied
+    avg = ema.averaged(net)
+    assert torch.allclose(avg[0].weight, ema.shadow["0.weight"]) and not avg.training
+    assert torch.equal(net[0].weight, w0 + 1)  # the training model is left alone
+
+
+def test_cached_model_from_another_recipe_is_stale(tmp_path: Path) -> None:
+    cfg = pretrain.get_config("test")
+
+    def fake(config: dict) -> Path:
+        path = tmp_path / f"m{len(list(tmp_path.iterdir()))}.pt"
+        torch.save({"meta": {"train": {"config": config}}}, path)
+        return path
+
+    meta = seg.plain(cfg.to_meta())
+    assert pretrain._trained_with(fake(meta), cfg)
+    assert pretrain._trained_with(fake({**meta, "num_threads": 7}), cfg)  # threads: speed, not result
+    older = {k: v for k, v in meta.items() if k not in ("ema", "amp", "channels_last")}
+    assert pretrain._trained_with(fake(older), cfg)  # knobs added later had the default then
+    assert not pretrain._trained_with(fake({**meta, "iterations": 1}), cfg)
+    assert not pretrain._trained_with(fake({**meta, "ema": 0.99}), cfg)
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    assert not pretrain._trained_with(tmp_path / "broken.pt", cfg)
+
+
 def test_cached_test_model_loads_and_predicts() -> None:
     path = pretrain.cached_base_model("test")
     assert path == pretrain.cached_base_model("test")

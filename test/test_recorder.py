@@ -42,11 +42,18 @@ def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return p
 
 
-def recorder(out: Path, *params: str) -> subprocess.Popen:
+def own_domain() -> dict[str, str]:
+    """The environment with a ROS domain of its own (200..229, outside conftest's 100..199): no
+    participant left over by an earlier test of this run can count as a matched subscriber."""
+    return dict(os.environ, ROS_DOMAIN_ID=str(200 + os.getpid() % 30))
+
+
+def recorder(out: Path, *params: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     args = [sys.executable, "-m", "scim_ros.ros.recorder_node", "--ros-args", "-p", f"bag:={out}"]
     for prm in params:
         args += ["-p", prm]
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env or dict(os.environ))
 
 
 def wait_line(p: subprocess.Popen, text: str, timeout: float = 30.0) -> list[str]:
@@ -61,12 +68,13 @@ def wait_line(p: subprocess.Popen, text: str, timeout: float = 30.0) -> list[str
     raise AssertionError(f"{text!r} not seen in:\n{''.join(lines)}")
 
 
-def player(bag_path: Path, *params: str) -> subprocess.Popen:
+def player(bag_path: Path, *params: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     args = [sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args", "-p", f"bag:={bag_path}",
             "-p", "done_linger_s:=0.5"]
     for prm in params:
         args += ["-p", prm]
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env or dict(os.environ))
 
 
 def images(path: Path, allow_incomplete: bool = False) -> list[tuple[int, np.ndarray]]:
@@ -76,21 +84,27 @@ def images(path: Path, allow_incomplete: bool = False) -> list[tuple[int, np.nda
 
 def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
+    env = own_domain()
     rec = recorder(out, f"topics:=['{IMG}', '/camera/pose:geometry_msgs/msg/PoseStamped', '/scim/status']",
-                   "stop_delay_s:=0.5")
+                   "stop_delay_s:=0.5", env=env)
     wait_line(rec, "recording /camera/color/image_raw")
     # the player waits until the recorder's image and pose subscriptions are both matched (the pose one
-    # can match seconds later under load: 0 of 60 poses recorded in 1 of ~10 full-suite runs before)
+    # can match seconds later under load: 0 of 60 poses recorded in 1 of ~10 full-suite runs before).
+    # It still happened once in a full-suite run (session 4: all 60 images, 0 poses): a subscriber
+    # left in the domain by an earlier test may have counted, hence the domain of its own
     pl = player(small_bag, "mode:=lossless", "topics:=['/camera/color/image_raw', '/camera/pose']", "wait_for_subscribers:=1",
-                "subscribers_on_all_topics:=true", "start_delay_s:=0.2", "startup_timeout_s:=30.0")
+                "subscribers_on_all_topics:=true", "start_delay_s:=0.2", "startup_timeout_s:=30.0", env=env)
     assert pl.wait(timeout=60) == 0, pl.stdout.read()
+    pl_log = pl.stdout.read()
     assert rec.wait(timeout=30) == 0, rec.stdout.read()
+    rec_log = rec.stdout.read()
     want = images(small_bag)
     got = images(out)
     assert [s for s, _ in got] == [s for s, _ in want], "header stamps are the bag timestamps"
     assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, want))
     info = bag.bag_info(out)
-    assert info.topics["/camera/pose"][1] == N and info.topics["/scim/status"][1] >= 1
+    assert info.topics["/camera/pose"][1] == N and info.topics["/scim/status"][1] >= 1, \
+        f"{info.topics}\nplayer:\n{pl_log}\nrecorder:\n{rec_log}"
     assert not bag.partial_path(out).exists()
 
 

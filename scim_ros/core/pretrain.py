@@ -85,6 +85,20 @@ class PretrainConfig:
     # per-class loss weights from the training label frequencies: "none" or "sqrt_inv"
     # (w_c ~ f_c^-1/2, normalised to mean 1 over labelled pixels, clipped to [0.1, 10])
     class_weighting: str = "none"
+    # exponential moving average of the weights (0: off); validation, the best state and the saved
+    # model use the average, which smooths the noisy high-learning-rate iterates of a short schedule
+    ema: float = 0.0
+    # "bf16": autocast forward / loss in bfloat16 (weights, optimiser and BatchNorm stay float32);
+    # with channels_last this is 1.37x faster per iteration on this machine's AVX512-BF16 cores
+    amp: str = "none"
+    channels_last: bool = False
+    # the loss on logits upsampled to 1 / loss_stride of the crop (targets subsampled to match):
+    # the full-resolution upsampling, softmax and their backward were 23 % of an iteration
+    loss_stride: int = 1
+    # share of the crops centred on a pixel of a class drawn with probability ~ f_c^-1/2 among the
+    # frame's known classes (f_c: pixel share in the training set): rare small objects (boxes,
+    # pillows, props) fall into more crops, without weighting the loss
+    rare_crop: float = 0.0
 
     def to_meta(self) -> dict[str, Any]:
         d = asdict(self)
@@ -96,9 +110,13 @@ class PretrainConfig:
 CONFIGS: dict[str, PretrainConfig] = {
     # the shipped base model (cache/models/base_resnet18_v3plus.pt); see the module docstring for the measurements
     "default": PretrainConfig(
-        train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
-        frames_per_scene=16, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
-        batch_size=8, iterations=2400, lr=3e-3, warmup=50, val_every=200,
+        # 96 scenes x 8 frames: the session-3 recipe (48 x 16) reached val mIoU 0.60 on its own training
+        # scenes and 0.45 on held-out ones, so scene diversity is worth more than frames per scene
+        train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
+        frames_per_scene=8, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
+        batch_size=8, iterations=3800, lr=3e-3, warmup=50, val_every=380,
+        # weight average + bf16 / channels_last + the loss at half resolution: 6.7 it/s vs 4.1 (session 4)
+        ema=0.998, amp="bf16", channels_last=True, loss_stride=2,
         # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
         # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
         num_threads=2,
@@ -226,11 +244,14 @@ def _hue_matrix(theta: torch.Tensor) -> torch.Tensor:
 
 
 def augment_batch(rgb: np.ndarray, targets: np.ndarray, crop: tuple[int, int], scale_range: tuple[float, float],
-                  gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+                  gen: torch.Generator, rare_crop: float = 0.0, class_draw: torch.Tensor | None = None,
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """uint8 frames + targets -> (float RGB in 0..255, B x 3 x h x w; long targets B x h x w).
 
     Random rescale, random crop (padding with ignore when the scaled frame is smaller), flip,
     brightness / contrast / hue jitter. Normalisation (meta input) is applied by the caller.
+    With probability ``rare_crop`` a crop is placed around a pixel of a class drawn among the
+    frame's classes with the weights ``class_draw`` (one per target channel).
     """
     cw, ch = crop
     xs, ys = [], []
@@ -249,6 +270,18 @@ def augment_batch(rgb: np.ndarray, targets: np.ndarray, crop: tuple[int, int], s
         h, w = x.shape[-2:]
         top = int(torch.randint(0, h - ch + 1, (1,), generator=gen))
         left = int(torch.randint(0, w - cw + 1, (1,), generator=gen))
+        if rare_crop > 0 and class_draw is not None and float(torch.rand(1, generator=gen)) < rare_crop:
+            yy = y[0, 0].long()
+            present = torch.unique(yy)
+            present = present[present != IGNORE_INDEX]
+            if len(present):
+                c = present[torch.multinomial(class_draw[present], 1, generator=gen)]
+                pix = (yy == c).nonzero()
+                py, px = (int(v) for v in pix[int(torch.randint(0, len(pix), (1,), generator=gen))])
+                t0, t1 = max(0, py - ch + 1), min(py, h - ch)  # crops that hold the pixel
+                l0, l1 = max(0, px - cw + 1), min(px, w - cw)
+                top = int(torch.randint(t0, t1 + 1, (1,), generator=gen))
+                left = int(torch.randint(l0, l1 + 1, (1,), generator=gen))
         x, y = x[..., top:top + ch, left:left + cw], y[..., top:top + ch, left:left + cw]
         if torch.rand(1, generator=gen) < 0.5:
             x, y = x.flip(-1), y.flip(-1)
@@ -357,6 +390,42 @@ def poly_lr(it: int, total: int, warmup: int, power: float) -> float:
 
 
 
+class EMA:
+    """Exponential moving average of a model's parameters; buffers (BatchNorm statistics) are
+    averaged too, so the averaged weights are evaluated with statistics of the same horizon."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = float(decay)
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))  # warm start: early iterates count less long
+        for k, v in model.state_dict().items():
+            s = self.shadow[k]
+            if v.dtype.is_floating_point:
+                s.mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                s.copy_(v)
+
+    def averaged(self, model: torch.nn.Module) -> torch.nn.Module:
+        """A copy of ``model`` holding the averaged state (the training model is left as it is)."""
+        import copy
+
+        net = copy.deepcopy(model)
+        net.load_state_dict(self.shadow)
+        return net.eval()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"decay": self.decay, "updates": self.updates, "shadow": self.shadow}
+
+    def load_state_dict(self, st: dict[str, Any]) -> None:
+        self.decay, self.updates = float(st["decay"]), int(st["updates"])
+        self.shadow = {k: v.clone() for k, v in st["shadow"].items()}
+
+
 def last_state_path(out: Path) -> Path:
     return out.with_name(out.name + ".last")
 
@@ -381,13 +450,27 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     t_data, c_data = time.perf_counter() - t_data, time.process_time() - c_data
     train_targets = labels_to_targets(train_set.labels)
     weights = class_weights(train_targets, classes.NUM_CLASSES, cfg.class_weighting)
+    # rare-class crops draw a class ~ f_c^-1/2 (sqrt_inv weights, as for the loss weighting)
+    class_draw = None
+    if cfg.rare_crop > 0:
+        class_draw = torch.zeros(256)
+        class_draw[:classes.NUM_CLASSES] = class_weights(train_targets, classes.NUM_CLASSES, "sqrt_inv")
     if weights is not None:
         weights = weights.to(device)
     say(f"pretrain[{cfg.name}]: {len(train_set)} train frames from {len(cfg.train_seeds)} scenes, "
         f"{len(val_set)} val frames, data {t_data:.0f}s")
 
+    if cfg.amp not in ("none", "bf16"):
+        raise ValueError(f"pretrain config amp={cfg.amp!r}: choose 'none' or 'bf16'")
+    if int(cfg.loss_stride) < 1 or not 0.0 <= cfg.rare_crop <= 1.0:
+        raise ValueError(f"pretrain config loss_stride={cfg.loss_stride} (>= 1), rare_crop={cfg.rare_crop} (0..1)")
+    if not 0.0 <= cfg.ema < 1.0:
+        raise ValueError(f"pretrain config ema={cfg.ema}: must be in [0, 1)")
     model = seg.build_model(num_classes=classes.NUM_CLASSES, **cfg.model).to(device)
+    if cfg.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     meta = seg.model_meta(model)
+    ema = EMA(model, cfg.ema) if cfg.ema > 0 else None
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda it: poly_lr(it, cfg.iterations, cfg.warmup, cfg.poly_power))
@@ -397,15 +480,14 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     last = last_state_path(out)
     if resume and last.is_file():
         st = torch.load(last, map_location="cpu", weights_only=True)
-        def same(d: dict[str, Any]) -> dict[str, Any]:  # threads do not change the result's meaning
-            return {k: v for k, v in d.items() if k != "num_threads"}
-
-        if same(st["config"]) != same(seg.plain(cfg.to_meta())):
+        if not _same_recipe(st["config"], seg.plain(cfg.to_meta())):
             raise ValueError(f"{last} was written by a different config; delete it or drop --resume")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
         gen.set_state(st["gen"])
+        if ema is not None:
+            ema.load_state_dict(st["ema"])
         torch.set_rng_state(st["torch_rng"])
         start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
         history, train_time = list(st["history"]), float(st["train_time"])
@@ -417,14 +499,15 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     def validate(it: int) -> float:
         nonlocal best, best_state
         model.eval()
-        r = evaluate(seg.Segmenter(model, meta, device=device), val_set)
+        net = model if ema is None else ema.averaged(model)
+        r = evaluate(seg.Segmenter(net, meta, device=device), val_set)
         score = r["miou"]
         history.append({"iteration": it, "miou": round(score, 4), "pixel_acc": round(r["pixel_acc"], 4),
                         "auroc_sml": round(r.get("auroc_sml", float("nan")), 4), "train_s": round(train_time, 1),
                         "cpu_s": round(train_cpu, 1), "loadavg": round(os.getloadavg()[0], 2)})
         if score > best:
             best = score
-            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            best_state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
         model.train()
         return score
 
@@ -433,7 +516,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
                             "scheduler": sched.state_dict(), "gen": gen.get_state(),
                             "torch_rng": torch.get_rng_state(), "iteration": it, "best": best,
                             "best_state": best_state, "history": history, "train_time": train_time, "train_cpu": train_cpu,
-                            "order": order, "pos": pos}, last)
+                            "order": order, "pos": pos, "ema": None if ema is None else ema.state_dict()}, last)
 
     bar = None
     if progress:
@@ -449,16 +532,26 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
                 order, pos = torch.randperm(n, generator=gen), 0
             idx = order[pos:pos + cfg.batch_size].numpy()
             pos += cfg.batch_size
-            x, y = augment_batch(train_set.rgb[idx], train_targets[idx], cfg.crop, cfg.scale_range, gen)
+            x, y = augment_batch(train_set.rgb[idx], train_targets[idx], cfg.crop, cfg.scale_range, gen,
+                                 cfg.rare_crop, class_draw)
             x, y = normalise_float(x, meta).to(device), y.to(device)
-            outd = model(x)
-            loss = F.cross_entropy(outd["out"], y, weight=weights, ignore_index=IGNORE_INDEX)
+            if cfg.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            out_size = None
+            if cfg.loss_stride > 1:
+                out_size = (-(-y.shape[1] // cfg.loss_stride), -(-y.shape[2] // cfg.loss_stride))
+                y = F.interpolate(y[:, None].float(), size=out_size, mode="nearest")[:, 0].long()
+            with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
+                outd = model(x, out_size=out_size)
+            loss = F.cross_entropy(outd["out"].float(), y, weight=weights, ignore_index=IGNORE_INDEX)
             if "aux" in outd:
-                loss = loss + 0.4 * F.cross_entropy(outd["aux"], y, weight=weights, ignore_index=IGNORE_INDEX)
+                loss = loss + 0.4 * F.cross_entropy(outd["aux"].float(), y, weight=weights, ignore_index=IGNORE_INDEX)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
+            if ema is not None:
+                ema.update(model)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(loss.detach()):.3f}", best=f"{max(best, 0):.3f}")
@@ -478,6 +571,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     iters_run = cfg.iterations - start
 
     model.load_state_dict(best_state)
+    model = model.to(memory_format=torch.contiguous_format)
     model.eval()
     segm = seg.Segmenter(model, meta, device=device)
     r = evaluate(segm, val_set)
@@ -528,11 +622,34 @@ def cached_base_model(config: str = "default", progress: bool = False) -> Path:
     """
     cfg = get_config(config)
     out = MODEL_DIR / cfg.file_name
-    if out.is_file():
+    if out.is_file() and _trained_with(out, cfg):
         return out
     with _file_lock(out.with_name(out.name + ".lock")):
-        if not out.is_file():
+        if not (out.is_file() and _trained_with(out, cfg)):
+            if out.is_file():
+                print(f"pretrain[{cfg.name}]: {out} was trained with another recipe; training the current one")
             train(cfg, out, resume=True, progress=progress, log=None)
     return out
+
+
+def _same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Two config metas describe the same training: the thread count changes speed, not the result,
+    and a knob missing from an older meta had its default (which kept the older behaviour)."""
+    defaults = seg.plain(PretrainConfig().to_meta())
+
+    def norm(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in {**defaults, **d}.items() if k != "num_threads"}
+
+    return norm(a) == norm(b)
+
+
+def _trained_with(path: Path, cfg: PretrainConfig) -> bool:
+    """Whether the cached checkpoint at ``path`` was trained by ``cfg`` (a file from an older recipe is stale)."""
+    try:
+        meta = torch.load(path, map_location="cpu", weights_only=True).get("meta", {})
+    except Exception:  # an unreadable file is as good as none: train anew (written atomically)
+        return False
+    done = meta.get("train", {}).get("config")
+    return isinstance(done, dict) and _same_recipe(done, seg.plain(cfg.to_meta()))
 
 

@@ -340,7 +340,9 @@ class SegmentationModel(nn.Module):
             setattr(parent, child, conv)
         self.config = ModelConfig(**{**self.config.__dict__, "num_classes": conv.out_channels})
 
-    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, out_size: tuple[int, int] | None = None) -> dict[str, torch.Tensor]:
+        """Logits ("out", "aux") at ``out_size`` (default: the input's size) and the 1/8 features.
+        Training may ask for a coarser ``out_size``: the loss at half resolution costs a quarter."""
         size = x.shape[-2:]
         feats = self.backbone(x)
         if self.config.arch == "deeplabv3":
@@ -348,10 +350,11 @@ class SegmentationModel(nn.Module):
         else:
             f, logits = self.classifier.forward_features(feats["out"], feats["low"])
             f = F.adaptive_avg_pool2d(f, (-(-size[0] // 8), -(-size[1] // 8)))  # 1/4 -> the 1/8 grid
-        result = {"out": F.interpolate(logits, size=size, mode="bilinear", align_corners=False), "features": f}
+        osize = tuple(size) if out_size is None else tuple(out_size)
+        result = {"out": F.interpolate(logits, size=osize, mode="bilinear", align_corners=False), "features": f}
         if self.aux_classifier is not None:
             aux = self.aux_classifier(feats["aux"])
-            result["aux"] = F.interpolate(aux, size=size, mode="bilinear", align_corners=False)
+            result["aux"] = F.interpolate(aux, size=osize, mode="bilinear", align_corners=False)
         return result
 
 

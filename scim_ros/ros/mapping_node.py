@@ -10,7 +10,8 @@ frames (encodings, sizes, NaN poses, ``MapInputError``) and ``MapFullError`` are
 fatal, and never touch the map (the core validates before it writes).
 
 Publishes ``/scim/map/voxels`` (PointCloud2 x, y, z, label, uncertainty, weight) every
-``publish_period_s`` when the map changed, and ``/scim/map/keyframes`` (PoseStamped, header of the
+``publish_period_s`` when the map changed and somebody subscribes (at most ``voxels_max_duty`` of the
+time), and ``/scim/map/keyframes`` (PoseStamped, header of the
 frame) once per integrated frame -- the list of keyframes the finalize step renders, and the
 per-frame acknowledgement a lossless player can wait for.
 
@@ -77,6 +78,9 @@ PARAMS: list[Param] = [
     # outputs
     Param("publish_period_s", 1.0, "seconds between /scim/map/voxels messages (0 = never)"),
     Param("voxels_weight_threshold", 1.0, "TSDF weight a voxel needs to be published"),
+    Param("voxels_max_duty", 0.1, "most share of the time spent on /scim/map/voxels (the surface is extracted "
+                                  "under the map lock): after a message that took t s the next waits at least "
+                                  "t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit"),
     Param("render_method", "mesh", "how renders find the surface: 'mesh' (marching cubes once per map state + "
                                    "Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)"),
     Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure"),
@@ -246,6 +250,7 @@ class MappingNode(Node):
         self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=self._svc_cbg)
         self.create_service(Trigger, LOAD_SERVICE, self._on_load, callback_group=self._svc_cbg)
         self._published_version = -1
+        self._voxels_not_before = 0.0  # perf_counter time before which no voxel message is built (duty limit)
         self._voxel_cbg = MutuallyExclusiveCallbackGroup()
         if float(v["publish_period_s"]) > 0:
             self.create_timer(float(v["publish_period_s"]), g("voxels", self.publish_voxels),
@@ -357,12 +362,16 @@ class MappingNode(Node):
 
     # ------------------------------------------------------------------ outputs
     def publish_voxels(self, force: bool = False) -> int:
-        """Publish the map's surface voxels when the map changed and someone subscribes (the surface
-        is extracted under the map lock: 0.55 s per message on a 300-frame map with the graph
-        running, which took a third of the online throughput); returns the number of points."""
+        """Publish the map's surface voxels when the map changed and someone subscribes; returns the
+        number of points (-1: nothing sent). The surface is extracted under the map lock (0.55-1.3 s
+        per message on a 300-frame map with the graph running, which took 60 % of the online
+        throughput at one message a second), so ``voxels_max_duty`` caps the share of time spent here."""
         if not force and self.pub_voxels.get_subscription_count() == 0:
             return -1
         t0 = time.perf_counter()
+        if not force and t0 < self._voxels_not_before:
+            self.counters.inc("voxel_msgs_deferred")
+            return -1
         with self.store.lock:
             if not force and self.store.version == self._published_version:
                 return -1
@@ -374,7 +383,10 @@ class MappingNode(Node):
         self._published_version = version
         self.counters.inc("voxel_msgs")
         self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # map locked for this long
-        self.counters.inc("voxels_publish_ms", int(round(1000 * (time.perf_counter() - t1))))
+        t2 = time.perf_counter()
+        self.counters.inc("voxels_publish_ms", int(round(1000 * (t2 - t1))))
+        duty = min(max(float(self.values["voxels_max_duty"]), 1e-3), 1.0)
+        self._voxels_not_before = t2 + (t2 - t0) * (1.0 / duty - 1.0)
         return len(surface)
 
     def publish_status(self) -> None:
