@@ -20,10 +20,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: the config's: 2 for default, 1 for test; on a busy machine 1 can be faster)")
     ap.add_argument("--seed", type=int, default=None, help="training seed")
+    ap.add_argument("--amp", choices=("none", "bf16"), default=None,
+                    help="bfloat16 autocast (default: the config's, bf16 for default); 'none' on a CPU without "
+                         "native bfloat16, with --out and $SCIM_MODEL (another recipe: the cached default is retrained)")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     args = ap.parse_args(argv)
 
-    cfg = pretrain.get_config(args.config, num_threads=args.threads, seed=args.seed)
+    cfg = pretrain.get_config(args.config, num_threads=args.threads, seed=args.seed, amp=args.amp)
     iterations = args.iterations
     if iterations is None and args.epochs is not None:
         if args.epochs <= 0:

@@ -16,18 +16,38 @@ exact. At the end the best state is calibrated (uncertainty ``delta``, see
 ``cached_base_model(config)`` trains once into ``<repo>/cache/models`` under a file lock.
 
 The "default" recipe: width-32 ResNet-18 DeepLabv3+ (OS16, 96 ch,
-:data:`segmentation.DEFAULT_LIGHT_CONFIG`), 48 training scenes x 16 frames at 320x240 rescaled by
+:data:`segmentation.DEFAULT_LIGHT_CONFIG`), 96 training scenes x 8 frames at 320x240 rescaled by
 0.5..1.2 and cropped to 160x120 (cheap iterations; the scale range still covers the 320x240
-inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 2400 iterations, 2 torch threads.
-Measured on the 2-core machine at load ~2 (session 2, inside ``./scim.sh demo`` on an empty cache):
-scenes 36 s, training 591 s wall (4.06 it/s, 1176 CPU-s), val mIoU 0.450 on known classes, AUROC
-novel vs known 0.831, base-model step 673 s in all. With 1 thread the same recipe took 1440 s
-under load 3-7 (val mIoU 0.457). Probes of 700 iterations (2 threads, load 2-4): lr 3e-3 0.247,
-lr 1e-3 0.239, lr 1e-3 + ``class_weighting="sqrt_inv"`` 0.248 (AUROC 0.665 vs 0.775), lr 3e-3 +
-sqrt_inv 0.200 (AUROC 0.565): class weighting lifts no mIoU and costs uncertainty quality, so it
-stays off. Validation mIoU is noisy at high LR and jumps when the LR decays (0.22 at 2000 ->
-0.45 at 2400), so the schedule must run to its end. Timing of every validation is in the meta
-(``train.history``: ``train_s``, ``cpu_s``, ``loadavg``), totals in ``train.train_cpu_s``.
+inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 3300 iterations, 2 torch threads,
+bfloat16 autocast with channels_last, and an exponential moving average of the weights (0.998)
+that is validated and saved.
+Measured on the 2-core machine at load 1.1-2 (session 4, ``/tmp`` runs of ``train`` with these knobs):
+training 625 s (5.28 it/s), val mIoU **0.534** on known classes, AUROC novel vs known 0.822; scenes 43 s
+when none is cached. The steps, each a full run of about 600 s; AUROC of the SML uncertainty on the
+validation scenes and on the benchmark scenes (TV, books, towel; both trajectories, 40 frames each):
+
+=====================================================================  ========  =====  =============================  =======
+recipe                                                                 val mIoU  AUROC  benchmark scenes                train s
+=====================================================================  ========  =====  =============================  =======
+session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450    0.831  .85 .73 / .91 .91 / .95 .92     591
++ 96 scenes x 8, EMA 0.998, bf16 + channels_last, 3300 it: **default**  0.534    0.822  .93 .88 / .88 .87 / .92 .86     625
++ loss at 1/2 resolution (``loss_stride`` 2), 3800 it (6.7 it/s)        0.553    0.839  .94 .92 / .91 .91 / .79 .77     568
++ rare-class crops (``rare_crop`` 0.5)                                  0.543    0.778  .90 .87 / .84 .84 / .88 .84     583
+=====================================================================  ========  =====  =============================  =======
+
+The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
+between the first two new rows: with the half-resolution loss the towel is confidently a known
+class and every method's towel out IoU is 0 (SCIM out IoU 32 / 30 on average vs 61 / 60 with the
+default).
+The models of the last three rows are still improving at their last validation (+0.02 over the
+last 10 % of the schedule): the 15-minute budget, not the recipe, bounds them. Rare-class crops
+(crops centred on a pixel of a class drawn ~ f_c^-1/2) did not lift mIoU beyond noise and cost
+uncertainty quality, so they stay off, as class weighting did (session 2 probes of 700 iterations:
+lr 3e-3 0.247, lr 1e-3 0.239, lr 1e-3 + ``class_weighting="sqrt_inv"`` 0.248 with AUROC 0.665 vs
+0.775). Timing of every validation is in the meta (``train.history``: ``train_s``, ``cpu_s``,
+``loadavg``), totals in ``train.train_cpu_s``. bf16 needs a CPU with native bfloat16 (AVX512-BF16 or
+AMX) to be fast; elsewhere use ``scim pretrain --amp none --out FILE`` and ``$SCIM_MODEL=FILE`` (another
+recipe: :func:`cached_base_model` would retrain the default one).
 """
 
 from __future__ import annotations
@@ -114,9 +134,11 @@ CONFIGS: dict[str, PretrainConfig] = {
         # scenes and 0.45 on held-out ones, so scene diversity is worth more than frames per scene
         train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
         frames_per_scene=8, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
-        batch_size=8, iterations=3800, lr=3e-3, warmup=50, val_every=380,
-        # weight average + bf16 / channels_last + the loss at half resolution: 6.7 it/s vs 4.1 (session 4)
-        ema=0.998, amp="bf16", channels_last=True, loss_stride=2,
+        batch_size=8, iterations=3300, lr=3e-3, warmup=50, val_every=300,
+        # weight average + bf16 / channels_last: 5.3 it/s vs 4.1 (session 4). The loss at half resolution
+        # (loss_stride=2, 6.7 it/s, 3800 it) gave val mIoU 0.553 vs 0.534 but lost the towel in the
+        # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60): not the default
+        ema=0.998, amp="bf16", channels_last=True,
         # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
         # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
         num_threads=2,
