@@ -61,8 +61,9 @@ def test_augment_keeps_image_and_labels_aligned() -> None:
     assert (yp == 255).any()  # padding beyond the frame is ignored
 
 
-def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
-    full = pretrain.train(TINY, tmp_path / "full.pt", progress=False, log=None)
+def train_whole_and_resumed(cfg: pretrain.PretrainConfig, tmp_path: Path) -> tuple[seg.Segmenter, seg.Segmenter]:
+    """The model of one uninterrupted run and of a run stopped after iteration 2 and resumed."""
+    full = pretrain.train(cfg, tmp_path / "full.pt", progress=False, log=None)
 
     class Stop(Exception):
         pass
@@ -72,10 +73,14 @@ def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
             raise Stop
 
     with pytest.raises(Stop):
-        pretrain.train(TINY, tmp_path / "cut.pt", progress=False, log=stop_at_2)
+        pretrain.train(cfg, tmp_path / "cut.pt", progress=False, log=stop_at_2)
     assert pretrain.last_state_path(tmp_path / "cut.pt").is_file() and not (tmp_path / "cut.pt").exists()
-    cut = pretrain.train(TINY, tmp_path / "cut.pt", resume=True, progress=False, log=None)
-    a, b = seg.load_checkpoint(full), seg.load_checkpoint(cut)
+    cut = pretrain.train(cfg, tmp_path / "cut.pt", resume=True, progress=False, log=None)
+    return seg.load_checkpoint(full), seg.load_checkpoint(cut)
+
+
+def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
+    a, b = train_whole_and_resumed(TINY, tmp_path)
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
     meta = a.meta
@@ -94,19 +99,7 @@ def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
 def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
     """EMA state, bfloat16 autocast, channels_last, the coarser loss and rare-class crops: resumable, in the meta."""
     cfg = pretrain.get_config(TINY, ema=0.9, amp="bf16", channels_last=True, loss_stride=2, rare_crop=0.5)
-    full = pretrain.train(cfg, tmp_path / "full.pt", progress=False, log=None)
-
-    class Stop(Exception):
-        pass
-
-    def stop_at_2(msg: str) -> None:
-        if " it 2 " in msg:
-            raise Stop
-
-    with pytest.raises(Stop):
-        pretrain.train(cfg, tmp_path / "cut.pt", progress=False, log=stop_at_2)
-    cut = pretrain.train(cfg, tmp_path / "cut.pt", resume=True, progress=False, log=None)
-    a, b = seg.load_checkpoint(full), seg.load_checkpoint(cut)
+    a, b = train_whole_and_resumed(cfg, tmp_path)
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
         assert v.is_contiguous(), k  # saved in the plain layout whatever the training layout
