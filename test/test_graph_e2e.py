@@ -4,17 +4,19 @@ bag, played losslessly, segmented, mapped, finalized and recorded.
 Checks: finalize before any frame is refused; every colour frame of the bag gets exactly one
 pseudo-label in the recorded bag (with its stamp); finalize while running answers "already
 running"; the novel object (a television) gets a novel id (41..) whose pseudo-label IoU with the
-ground-truth object is >= 0.5 (test model of ``core.pretrain``).
+ground-truth object is >= 0.5.
 
-Knobs for investigating the novel-IoU check: ``SCIM_E2E_MODEL`` (another checkpoint, e.g. the default
-model) and ``SCIM_E2E_CALLS`` (optimisation calls, default 12). Measured (session 2): the check passes
-with session 1's default model (IoU 0.56), not with session 2's (the TV split over 10
-novel clusters, IoU 0.01), and with 1 of 4 small test-model variants; with 40 calls the
-objective, which only sees confident samples, chose a small min_cluster_size that split the TV into
-10 novel classes (IoU <= 0.09). Session 3, with the discovery's ``select_tolerance`` (fewest clusters
-among near-best calls) and mesh rendering: the default model gives one novel class with IoU 0.22 at
-12 calls and passes at 40 calls (IoU 0.54; it failed before); the shipped test model still finds no
-novel class (AUROC 0.53: the small model does not find the TV uncertain), so the xfail guard stays.
+The graph runs twice, once per model, each at the resolution it was trained for: the shipped default
+model at 320x240 (skipped when it is not cached; ``.ci/run`` runs the demo, which trains it, before
+the tests) and the suite's small test model of ``core.pretrain`` at 160x120, for which the novel-IoU
+check is guarded by an xfail when the model cannot single out the TV (AUROC 0.53: it cannot).
+
+Knobs for investigating: ``SCIM_E2E_MODEL`` (another checkpoint for the small-model run) and
+``SCIM_E2E_CALLS`` (optimisation calls, default 12). Measured (session 4): the default model passes at
+320x240 with 12 / 24 / 40 calls (TV IoU 0.70 / 0.61 / 0.76, AUROC 0.93) and fails at 160x120, half its
+resolution, with 12 and 40 calls (IoU <= 0.001; there about half of the known pixels are uncertain
+too: delta is calibrated at 320x240). Earlier sessions: the check depended on the base model and
+on the optimiser's calls (session 2: 10 small novel clusters with session 2's model, IoU 0.01).
 """
 
 from __future__ import annotations
@@ -39,7 +41,10 @@ from scim_ros import conversions as cv  # noqa: E402
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[1]
 N_FRAMES = 20
-W, H = 160, 120
+# the two models the graph runs with, each at the resolution it was trained for: the suite's small test
+# model (trained by the suite) and the shipped default model (when cached: ./scim.sh demo trains it, and
+# .ci/run runs the demo before the tests)
+MODELS = {"test_model": (160, 120), "default_model": (320, 240)}
 NOVEL_ID_GT = 25  # television
 
 # per-node overrides for a small, fast run (on top of config/<node>.yaml)
@@ -155,17 +160,33 @@ class Probe:
         rclpy.shutdown(context=self.ctx)
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """Run the whole graph once; the tests below check what it produced."""
+def default_model_or_skip() -> Path:
+    """The shipped default base model, or a skip with the reason when it is not cached (training it
+    takes about 10 minutes: too long for the suite on a fresh machine)."""
+    from scim_ros.core import pretrain
+    from scim_ros.core import segmentation as seg
+
+    path = seg.default_checkpoint_path()
+    if not (path.is_file() and pretrain._trained_with(path, pretrain.get_config("default"))):
+        pytest.skip(f"the default base model is not cached at {path} (./scim.sh demo trains it; .ci/run runs "
+                    "the demo before the tests)")
+    return path
+
+
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def run(request, tmp_path_factory):
+    """Run the whole graph once per model; the tests below check what it produced."""
     from scim_ros.core import bag as bagmod
     from scim_ros.core.pretrain import cached_base_model
     from scim_ros.core.synth import cached_scene
 
     t_start = time.monotonic()
+    W, H = MODELS[request.param]
+    if request.param == "default_model":
+        model = default_model_or_skip()
+    else:  # SCIM_E2E_MODEL: run the small-model graph with another checkpoint
+        model = Path(os.environ["SCIM_E2E_MODEL"]) if os.environ.get("SCIM_E2E_MODEL") else cached_base_model("test")
     tmp = tmp_path_factory.mktemp("e2e")
-    # SCIM_E2E_MODEL: run the same graph with another checkpoint (e.g. the shipped default model)
-    model = Path(os.environ["SCIM_E2E_MODEL"]) if os.environ.get("SCIM_E2E_MODEL") else cached_base_model("test")
     scene = cached_scene(0, novel=("television",), n_frames=N_FRAMES, width=W, height=H)[0]
     src = bagmod.convert_scene(scene, tmp / "scene").path
     out_bag = tmp / "pseudolabels"
@@ -174,7 +195,7 @@ def run(tmp_path_factory):
     probe = Probe()
     from scim_ros.core import segmentation as seg
 
-    result: dict[str, Any] = {"src": src, "out": out_bag, "probe": probe, "graph": graph,
+    result: dict[str, Any] = {"src": src, "out": out_bag, "probe": probe, "graph": graph, "model": request.param,
                               "delta": seg.load_checkpoint(model).delta}
     try:
         graph.start("mapper", "scim_ros.ros.discovery_node",
@@ -279,7 +300,7 @@ def test_novel_object_gets_a_novel_id(run):
     frac = float(np.mean(u[g] >= run["delta"]))
     print(f"\nnovel ids {novel}; IoU with the television: {ious}; model: AUROC(TV vs known) {sep:.2f}, "
           f"{100 * frac:.0f} % of TV pixels >= delta {run['delta']:.3f}")
-    if best < 0.5 and (sep < 0.75 or frac < 0.5):
+    if run["model"] == "test_model" and best < 0.5 and (sep < 0.75 or frac < 0.5):
         pytest.xfail(f"test model too weak to single out the TV (AUROC {sep:.2f}, {100 * frac:.0f} % of its pixels "
                      f"uncertain): best novel IoU {best:.3f} < 0.5")
     assert novel and min(novel) >= 41, f"no novel class discovered (classes: {table})"
