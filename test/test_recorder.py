@@ -86,25 +86,28 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     env = own_domain()
     rec = recorder(out, f"topics:=['{IMG}', '/camera/pose:geometry_msgs/msg/PoseStamped', '/scim/status']",
-                   "stop_delay_s:=0.5", env=env)
+                   "stop_delay_s:=0.5", "status_period_s:=0.2", env=env)
     wait_line(rec, "recording /camera/color/image_raw")
     # the player waits until the recorder's image and pose subscriptions are both matched (the pose one
     # can match seconds later under load: 0 of 60 poses recorded in 1 of ~10 full-suite runs before).
     # It still happened once in a full-suite run (session 4: all 60 images, 0 poses): a subscriber
-    # left in the domain by an earlier test may have counted, hence the domain of its own
+    # left in the domain by an earlier test may have counted, hence the domain of its own. /scim/status is not
+    # a played topic (the player does not wait for it): the recorder's own reports every 0.2 s make sure some
+    # status is recorded even when the player's status publisher matches late
     pl = player(small_bag, "mode:=lossless", "topics:=['/camera/color/image_raw', '/camera/pose']", "wait_for_subscribers:=1",
                 "subscribers_on_all_topics:=true", "start_delay_s:=0.2", "startup_timeout_s:=30.0", env=env)
-    assert pl.wait(timeout=60) == 0, pl.stdout.read()
+    pl_rc = pl.wait(timeout=60)
     pl_log = pl.stdout.read()
-    assert rec.wait(timeout=30) == 0, rec.stdout.read()
+    rec_rc = rec.wait(timeout=30)
     rec_log = rec.stdout.read()
+    logs = f"player (rc {pl_rc}):\n{pl_log}\nrecorder (rc {rec_rc}):\n{rec_log}"
+    assert pl_rc == 0 and rec_rc == 0, logs
     want = images(small_bag)
     got = images(out)
-    assert [s for s, _ in got] == [s for s, _ in want], "header stamps are the bag timestamps"
+    assert [s for s, _ in got] == [s for s, _ in want], f"header stamps are the bag timestamps\n{logs}"
     assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, want))
     info = bag.bag_info(out)
-    assert info.topics["/camera/pose"][1] == N and info.topics["/scim/status"][1] >= 1, \
-        f"{info.topics}\nplayer:\n{pl_log}\nrecorder:\n{rec_log}"
+    assert info.topics["/camera/pose"][1] == N and info.topics["/scim/status"][1] >= 1, f"{info.topics}\n{logs}"
     assert not bag.partial_path(out).exists()
 
 
