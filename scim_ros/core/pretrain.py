@@ -120,6 +120,15 @@ class PretrainConfig:
     # pillows, props) fall into more crops, without weighting the loss
     rare_crop: float = 0.0
 
+    def validate(self) -> None:
+        """Reject knobs out of range before any data is generated or loaded."""
+        if self.amp not in ("none", "bf16"):
+            raise ValueError(f"pretrain config amp={self.amp!r}: choose 'none' or 'bf16'")
+        if int(self.loss_stride) < 1 or not 0.0 <= self.rare_crop <= 1.0:
+            raise ValueError(f"pretrain config loss_stride={self.loss_stride} (>= 1), rare_crop={self.rare_crop} (0..1)")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"pretrain config ema={self.ema}: must be in [0, 1)")
+
     def to_meta(self) -> dict[str, Any]:
         d = asdict(self)
         d["train_seeds"], d["val_seeds"] = list(self.train_seeds), list(self.val_seeds)
@@ -457,6 +466,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
           log: Callable[[str], None] | None = print, **overrides: Any) -> Path:
     """Train the base model; returns the checkpoint path (written atomically, with meta)."""
     cfg = get_config(config, **overrides)
+    cfg.validate()
     out = Path(out) if out is not None else MODEL_DIR / cfg.file_name
     say = log or (lambda s: None)
     seg.set_threads(cfg.num_threads)
@@ -482,12 +492,6 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     say(f"pretrain[{cfg.name}]: {len(train_set)} train frames from {len(cfg.train_seeds)} scenes, "
         f"{len(val_set)} val frames, data {t_data:.0f}s")
 
-    if cfg.amp not in ("none", "bf16"):
-        raise ValueError(f"pretrain config amp={cfg.amp!r}: choose 'none' or 'bf16'")
-    if int(cfg.loss_stride) < 1 or not 0.0 <= cfg.rare_crop <= 1.0:
-        raise ValueError(f"pretrain config loss_stride={cfg.loss_stride} (>= 1), rare_crop={cfg.rare_crop} (0..1)")
-    if not 0.0 <= cfg.ema < 1.0:
-        raise ValueError(f"pretrain config ema={cfg.ema}: must be in [0, 1)")
     model = seg.build_model(num_classes=classes.NUM_CLASSES, **cfg.model).to(device)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)

@@ -366,24 +366,23 @@ class MappingNode(Node):
         number of points (-1: nothing sent). The surface is extracted under the map lock (0.55-1.3 s
         per message on a 300-frame map with the graph running, which took 60 % of the online
         throughput at one message a second), so ``voxels_max_duty`` caps the share of time spent here."""
-        if not force and self.pub_voxels.get_subscription_count() == 0:
-            return -1
         t0 = time.perf_counter()
-        if not force and t0 < self._voxels_not_before:
-            self.counters.inc("voxel_msgs_deferred")
-            return -1
-        with self.store.lock:
-            if not force and self.store.version == self._published_version:
+        if not force:
+            if self.pub_voxels.get_subscription_count() == 0 or self.store.version == self._published_version:
                 return -1
+            if t0 < self._voxels_not_before:  # a change to send, but not yet: counted
+                self.counters.inc("voxel_msgs_deferred")
+                return -1
+        with self.store.lock:
             version = self.store.version
             surface = self.store.map.surface(float(self.values["voxels_weight_threshold"]))
         t1 = time.perf_counter()
         header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
         self.pub_voxels.publish(cv.arrays_to_pointcloud2(surface.pointcloud_fields(), header, "rclpy"))
+        t2 = time.perf_counter()
         self._published_version = version
         self.counters.inc("voxel_msgs")
         self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # map locked for this long
-        t2 = time.perf_counter()
         self.counters.inc("voxels_publish_ms", int(round(1000 * (t2 - t1))))
         duty = min(max(float(self.values["voxels_max_duty"]), 1e-3), 1.0)
         self._voxels_not_before = t2 + (t2 - t0) * (1.0 / duty - 1.0)
