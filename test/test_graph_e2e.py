@@ -7,16 +7,21 @@ running"; the novel object (a television) gets a novel id (41..) whose pseudo-la
 ground-truth object is >= 0.5.
 
 The graph runs twice, once per model, each at the resolution it was trained for: the shipped default
-model at 320x240 (skipped when it is not cached; ``.ci/run`` runs the demo, which trains it, before
-the tests) and the suite's small test model of ``core.pretrain`` at 160x120, for which the novel-IoU
-check is guarded by an xfail when the model cannot single out the TV (AUROC 0.53: it cannot).
+model at 320x240 and the suite's small test model of ``core.pretrain`` at 160x120. Every check runs on
+both, but the novel-IoU check only on the default model: the test model cannot single out the TV
+(AUROC 0.53 of its uncertainty, TV vs known pixels), which is a limit of that 2-minute model, not of
+discovery. The default model's run is skipped, with the reason, when that model is not cached, and
+fails instead when ``SCIM_REQUIRE_DEFAULT_MODEL=1`` (``.ci/run`` sets it and runs the demo, which
+trains the model, before the tests).
 
-Knobs for investigating: ``SCIM_E2E_MODEL`` (another checkpoint for the small-model run) and
-``SCIM_E2E_CALLS`` (optimisation calls, default 12). Measured (session 4): the default model passes at
-320x240 with 12 / 24 / 40 calls (TV IoU 0.70 / 0.61 / 0.76, AUROC 0.93) and fails at 160x120, half its
-resolution, with 12 and 40 calls (IoU <= 0.001; there about half of the known pixels are uncertain
-too: delta is calibrated at 320x240). Earlier sessions: the check depended on the base model and
-on the optimiser's calls (session 2: 10 small novel clusters with session 2's model, IoU 0.01).
+Knobs for investigating: ``SCIM_E2E_MODEL`` (another checkpoint for the small-model run),
+``SCIM_E2E_CALLS`` (optimisation calls, default 40) and ``SCIM_E2E_SEED`` (discovery seed, default 0).
+Measured (session 5, default model, seeds 0-5, ``SCIM_E2E_CALLS=c SCIM_E2E_SEED=s pytest
+test/test_graph_e2e.py -k "default_model and novel"``): TV IoU >= 0.5 in 6 of 6 seeds with 40 calls
+(0.74-0.83), 5 of 6 with 24 (seed 4: 0.43), 4 of 6 with 12 (seed 1: no novel class, the coarsest
+near-best call has 2 clusters; seed 4: 0.43). Earlier: the default model fails at 160x120, half its
+resolution (IoU <= 0.001; about half of the known pixels are uncertain there too: delta is
+calibrated at 320x240); session 2's base model split the TV into 10 small novel clusters (IoU 0.01).
 """
 
 from __future__ import annotations
@@ -52,8 +57,8 @@ OVERRIDES = {
     "segmentation": {"threads": 1, "feature_every": 2, "status_period_s": 0.5},
     "mapping": {"voxel_size": 0.05, "threads": 1, "publish_period_s": 0.5, "status_period_s": 0.5},
     "rendering": {},
-    "discovery": {"threads": 1, "frame_step": 2, "samples_per_frame": 60, "n_calls": int(os.environ.get("SCIM_E2E_CALLS", "12")),
-                  "min_novel_pixels": 200, "out_dir": ""},
+    "discovery": {"threads": 1, "frame_step": 2, "samples_per_frame": 60, "n_calls": int(os.environ.get("SCIM_E2E_CALLS", "40")),
+                  "seed": int(os.environ.get("SCIM_E2E_SEED", "0")), "min_novel_pixels": 200, "out_dir": ""},
 }
 
 
@@ -168,8 +173,10 @@ def default_model_or_skip() -> Path:
 
     path = seg.default_checkpoint_path()
     if not (path.is_file() and pretrain._trained_with(path, pretrain.get_config("default"))):
-        pytest.skip(f"the default base model is not cached at {path} (./scim.sh demo trains it; .ci/run runs "
-                    "the demo before the tests)")
+        why = f"the default base model is not cached at {path} (./scim.sh demo trains it)"
+        if os.environ.get("SCIM_REQUIRE_DEFAULT_MODEL") == "1":
+            pytest.fail(f"{why}; SCIM_REQUIRE_DEFAULT_MODEL=1 (.ci/run runs the demo before the tests)")
+        pytest.skip(why)
     return path
 
 
@@ -278,6 +285,8 @@ def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float((r[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
+# the default model only: the test model's uncertainty does not single out the TV (see the module docstring)
+@pytest.mark.parametrize("run", ["default_model"], indirect=True)
 def test_novel_object_gets_a_novel_id(run):
     from scim_ros.core import bag as bagmod
 
@@ -300,8 +309,5 @@ def test_novel_object_gets_a_novel_id(run):
     frac = float(np.mean(u[g] >= run["delta"]))
     print(f"\nnovel ids {novel}; IoU with the television: {ious}; model: AUROC(TV vs known) {sep:.2f}, "
           f"{100 * frac:.0f} % of TV pixels >= delta {run['delta']:.3f}")
-    if run["model"] == "test_model" and best < 0.5 and (sep < 0.75 or frac < 0.5):
-        pytest.xfail(f"test model too weak to single out the TV (AUROC {sep:.2f}, {100 * frac:.0f} % of its pixels "
-                     f"uncertain): best novel IoU {best:.3f} < 0.5")
     assert novel and min(novel) >= 41, f"no novel class discovered (classes: {table})"
     assert best >= 0.5, f"best novel IoU with the television {best:.3f} < 0.5: {ious}"
