@@ -13,6 +13,9 @@ method, the map's threads), ``raycast ms`` (open3d's TSDF ray caster, the previo
 baseline), ``ref ms`` (mesh with ``fast=False``: every pixel's voxel on the float64 path), and
 ``--render-threads`` overrides (``o3d/torch`` pairs, e.g. ``2/1``).  Every fast rendering is
 checked to equal the reference one; coverage and depth error are reported for both methods.
+Then the same poses are rendered once more back to back, as the rendering node renders keyframes
+(``seq ms``: the default method; ``seq rc ms``: the ray caster, the baseline of that pass), with
+no other rendering in between to evict the caches.
 
   python bench/bench_mapping.py                      # 300 frames, 2/3/5 cm, o3d 1 / torch 1 threads
   python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2 --torch-threads 1,2
@@ -116,6 +119,13 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
             ok = out.valid & (d > 0)
             e.append(np.abs(out.depth[ok] - d[ok]))
             c.append(out.valid[d > 0].mean())
+    # back to back, as the rendering node renders keyframes: one method at a time, same poses
+    t_seq, t_seq_rc = [], []
+    for method, acc in (("mesh", t_seq), ("raycast", t_seq_rc)):
+        for T, _d in poses[::render_every]:
+            t0 = time.perf_counter()
+            sem.render(K, T, w, h, method=method)
+            acc.append(time.perf_counter() - t0)
     load1 = os.getloadavg()[0]
     t0 = time.perf_counter()
     surf = sem.surface()
@@ -128,6 +138,7 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
         "voxel": voxel, "threads": o3d_threads, "torch_threads": torch_threads, "frames": len(t_sem), "size": f"{w}x{h}",
         "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
         "render_ms": ms(t_render), "ref_render_ms": ms(t_ref), "raycast_render_ms": ms(t_rc),
+        "seq_render_ms": ms(t_seq), "seq_raycast_render_ms": ms(t_seq_rc),
         "first_mesh_render_ms": 1e3 * t_first_mesh, "renders": len(t_render), "render_mismatches": mismatches,
         "coverage": float(np.mean(cover)) if cover else float("nan"),
         "coverage_raycast": float(np.mean(cover_rc)) if cover_rc else float("nan"),
@@ -187,12 +198,13 @@ def main(argv: list[str] | None = None) -> int:
           "valid-depth pixels hit; depth err = median |rendered - measured|):")
     extra = [k for k in rows[0]["render_threads_ms"]]
     print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'raycast ms':>10} {'render ms':>9} {'rc/new':>6} {'ref ms':>7} "
-          f"{'1st mesh':>8} " + "".join(f"{'thr ' + k + ' ms':>13}" for k in extra)
+          f"{'1st mesh':>8} {'seq ms':>6} {'seq rc ms':>9} " + "".join(f"{'thr ' + k + ' ms':>13}" for k in extra)
           + f" {'cover':>6} {'cover rc':>8} {'err':>6} {'err rc':>6} {'mismatch':>8} {'load avg':>13}")
     for r in rows:
         ratio = r["raycast_render_ms"] / r["render_ms"]
         print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['raycast_render_ms']:>10.1f} "
               f"{r['render_ms']:>9.1f} {ratio:>6.2f} {r['ref_render_ms']:>7.1f} {r['first_mesh_render_ms']:>8.1f} "
+              f"{r['seq_render_ms']:>6.1f} {r['seq_raycast_render_ms']:>9.1f} "
               + "".join(f"{r['render_threads_ms'][k]:>13.1f}" for k in extra)
               + f" {r['coverage']:>6.3f} {r['coverage_raycast']:>8.3f} {r['depth_err_median_m'] * 100:>4.2f}cm"
               f" {r['depth_err_median_raycast_m'] * 100:>4.2f}cm {r['render_mismatches']:>8d}"
