@@ -33,13 +33,22 @@ session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450   
 + 96 scenes x 8, EMA 0.998, bf16 + channels_last, 3300 it: **default**  0.534    0.822  .93 .88 / .88 .87 / .92 .86     625
 + loss at 1/2 resolution (``loss_stride`` 2), 3800 it (6.7 it/s)        0.553    0.839  .94 .92 / .91 .91 / .79 .77     568
 + rare-class crops (``rare_crop`` 0.5)                                  0.543    0.778  .90 .87 / .84 .84 / .88 .84     583
+default with 192 scenes x 4 frames (session 5)                         0.565    0.805  .92 .86 / .79 .77 / .85 .79     674
+default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
 between the first two new rows: with the half-resolution loss the towel is confidently a known
 class and every method's towel out IoU is 0 (SCIM out IoU 32 / 30 on average vs 61 / 60 with the
 default).
-The models of the last three rows are still improving at their last validation (+0.02 over the
+Session 5: more scenes with fewer frames each (the default probed at 0.61 on its own training frames,
+0.50 on 16 held-out scenes: both under-fitted and short of scenes) raised val mIoU to 0.565 with
+192 x 4, but the uncertainty singles out the books and the towel less well (AUROC column), and the
+benchmark lost them: SCIM out IoU 23 / 21 on average, 0 for the books and the towel, mIoU 48 / 40
+(base 46 / 41). Every recipe that lifted val mIoU so far cost novel-object AUROC on these scenes;
+the default stays the 96 x 8 recipe. Training times vary with the machine by about 15 % (the same
+3300 iterations took 575 to 716 s over sessions 4 and 5).
+The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
 last 10 % of the schedule): the 15-minute budget, not the recipe, bounds them. Rare-class crops
 (crops centred on a pixel of a class drawn ~ f_c^-1/2) did not lift mIoU beyond noise and cost
 uncertainty quality, so they stay off, as class weighting did (session 2 probes of 700 iterations:
