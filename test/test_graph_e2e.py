@@ -14,7 +14,8 @@ discovery. The default model's run is skipped, with the reason, when that model 
 fails instead when ``SCIM_REQUIRE_DEFAULT_MODEL=1`` (``.ci/run`` sets it and runs the demo, which
 trains the model, before the tests).
 
-Knobs for investigating: ``SCIM_E2E_MODEL`` (another checkpoint for the small-model run),
+Knobs for investigating: ``SCIM_E2E_MODEL`` / ``SCIM_E2E_DEFAULT_MODEL`` (another checkpoint for the
+small-model / the default-model run),
 ``SCIM_E2E_CALLS`` (optimisation calls, default 40) and ``SCIM_E2E_SEED`` (discovery seed, default 0).
 Measured (session 5, default model, seeds 0-5, ``SCIM_E2E_CALLS=c SCIM_E2E_SEED=s pytest
 test/test_graph_e2e.py -k "default_model and novel"``): TV IoU >= 0.5 in 6 of 6 seeds with 40 calls
@@ -189,8 +190,9 @@ def run(request, tmp_path_factory):
 
     t_start = time.monotonic()
     W, H = MODELS[request.param]
-    if request.param == "default_model":
-        model = default_model_or_skip()
+    if request.param == "default_model":  # SCIM_E2E_DEFAULT_MODEL: another checkpoint at 320x240
+        model = Path(os.environ["SCIM_E2E_DEFAULT_MODEL"]) if os.environ.get("SCIM_E2E_DEFAULT_MODEL") \
+            else default_model_or_skip()
     else:  # SCIM_E2E_MODEL: run the small-model graph with another checkpoint
         model = Path(os.environ["SCIM_E2E_MODEL"]) if os.environ.get("SCIM_E2E_MODEL") else cached_base_model("test")
     tmp = tmp_path_factory.mktemp("e2e")

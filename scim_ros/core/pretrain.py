@@ -35,6 +35,7 @@ session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450   
 + rare-class crops (``rare_crop`` 0.5)                                  0.543    0.778  .90 .87 / .84 .84 / .88 .84     583
 default with 192 scenes x 4 frames (session 5)                         0.565    0.805  .92 .86 / .79 .77 / .85 .79     674
 default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
+default, training seed 1 instead of 0 (session 5)                     0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -45,9 +46,14 @@ Session 5: more scenes with fewer frames each (the default probed at 0.61 on its
 0.50 on 16 held-out scenes: both under-fitted and short of scenes) raised val mIoU to 0.565 with
 192 x 4, but the uncertainty singles out the books and the towel less well (AUROC column), and the
 benchmark lost them: SCIM out IoU 23 / 21 on average, 0 for the books and the towel, mIoU 48 / 40
-(base 46 / 41). Every recipe that lifted val mIoU so far cost novel-object AUROC on these scenes;
-the default stays the 96 x 8 recipe. Training times vary with the machine by about 15 % (the same
-3300 iterations took 575 to 716 s over sessions 4 and 5).
+(base 46 / 41). Every other model, a second seed of the default recipe included, singles out the
+books and the towel less well than the shipped one: the novel-object AUROC moves with the training
+run as much as with the recipe. With the seed-1 model the benchmark gives SCIM out IoU 0 / 0 (the
+clustering isolates the TV, IoU 78, but the paper's merge rule folds its cluster into a known class;
+the books reach the pseudo-labels, IoU 38, among 10 novel classes, which the benchmark's 20
+fine-tuning iterations do not teach the model; the towel is not isolated), so the benchmark's
+figures hold for the shipped model, not for the recipe. The default stays the 96 x 8 recipe, seed 0. Training times vary with the machine by
+about 15 % (the same 3300 iterations took 575 to 716 s over sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
 last 10 % of the schedule): the 15-minute budget, not the recipe, bounds them. Rare-class crops
 (crops centred on a pixel of a class drawn ~ f_c^-1/2) did not lift mIoU beyond noise and cost
