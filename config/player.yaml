@@ -29,6 +29,8 @@ player:
     startup_timeout_s: 20.0
     # extra settling time before the first message
     start_delay_s: 0.2
+    # after the first frame (lossless mode) and at the end, wait up to this long until every reliable subscriber acknowledged every message (0 = no wait)
+    delivery_timeout_s: 10.0
     # stop after this many frames (0: whole bag)
     max_frames: 0
     # call the finalize service (std_srvs/Trigger) after the last frame
