@@ -15,8 +15,8 @@ fails instead when ``SCIM_REQUIRE_DEFAULT_MODEL=1`` (``.ci/run`` sets it and run
 trains the model, before the tests).
 
 Knobs for investigating: ``SCIM_E2E_MODEL`` / ``SCIM_E2E_DEFAULT_MODEL`` (another checkpoint for the
-small-model / the default-model run),
-``SCIM_E2E_CALLS`` (optimisation calls, default 40) and ``SCIM_E2E_SEED`` (discovery seed, default 0).
+small-model / the default-model run), ``SCIM_E2E_CALLS`` (optimisation calls, default 40) and
+``SCIM_E2E_SEED`` (discovery seed, default 0).
 Measured (session 5, default model, seeds 0-5, ``SCIM_E2E_CALLS=c SCIM_E2E_SEED=s pytest
 test/test_graph_e2e.py -k "default_model and novel"``): TV IoU >= 0.5 in 6 of 6 seeds with 40 calls
 (0.74-0.83), 5 of 6 with 24 (seed 4: 0.43), 4 of 6 with 12 (seed 1: no novel class, the coarsest
@@ -190,11 +190,10 @@ def run(request, tmp_path_factory):
 
     t_start = time.monotonic()
     W, H = MODELS[request.param]
-    if request.param == "default_model":  # SCIM_E2E_DEFAULT_MODEL: another checkpoint at 320x240
-        model = Path(os.environ["SCIM_E2E_DEFAULT_MODEL"]) if os.environ.get("SCIM_E2E_DEFAULT_MODEL") \
-            else default_model_or_skip()
-    else:  # SCIM_E2E_MODEL: run the small-model graph with another checkpoint
-        model = Path(os.environ["SCIM_E2E_MODEL"]) if os.environ.get("SCIM_E2E_MODEL") else cached_base_model("test")
+    # SCIM_E2E_DEFAULT_MODEL / SCIM_E2E_MODEL: run the graph with another checkpoint at that resolution
+    env, fallback = (("SCIM_E2E_DEFAULT_MODEL", default_model_or_skip) if request.param == "default_model"
+                     else ("SCIM_E2E_MODEL", lambda: cached_base_model("test")))
+    model = Path(os.environ[env]) if os.environ.get(env) else fallback()
     tmp = tmp_path_factory.mktemp("e2e")
     scene = cached_scene(0, novel=("television",), n_frames=N_FRAMES, width=W, height=H)[0]
     src = bagmod.convert_scene(scene, tmp / "scene").path
@@ -204,7 +203,7 @@ def run(request, tmp_path_factory):
     probe = Probe()
     from scim_ros.core import segmentation as seg
 
-    result: dict[str, Any] = {"src": src, "out": out_bag, "probe": probe, "graph": graph, "model": request.param,
+    result: dict[str, Any] = {"src": src, "out": out_bag, "probe": probe, "graph": graph,
                               "delta": seg.load_checkpoint(model).delta}
     try:
         graph.start("mapper", "scim_ros.ros.discovery_node",

@@ -88,13 +88,11 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     rec = recorder(out, f"topics:=['{IMG}', '/camera/pose:geometry_msgs/msg/PoseStamped', '/scim/status']",
                    "stop_delay_s:=0.5", "status_period_s:=0.2", env=env)
     wait_line(rec, "recording /camera/color/image_raw")
-    # the player waits until the recorder's image and pose subscriptions are both matched (the pose one
-    # can match seconds later under load: 0 of 60 poses recorded in 1 of ~10 full-suite runs before).
-    # It still happened in full-suite runs (session 4, session 5: all 60 images, 0 poses; 3 of 5 runs beside
-    # two busy loops): the recorder matched the pose writer after the player had exited. The player now waits
-    # until every reliable subscriber acknowledged everything (delivery_timeout_s; 6 of 6 passed beside the
-    # busy loops). The domain of its own keeps subscribers left by earlier tests out. /scim/status is not
-    # a played topic (the player does not wait for it): the recorder's own reports every 0.2 s make sure some
+    # the player waits until the recorder's image and pose subscriptions are both matched, and then until the
+    # recorder acknowledged every message (delivery_timeout_s): without the latter the recorder, matching the
+    # pose writer after the player had exited, got 0 of 60 poses (3 of 5 runs beside two busy loops; 6 of 6
+    # pass now). The domain of its own keeps subscribers left by earlier tests out. /scim/status is not a
+    # played topic (the player does not wait for it): the recorder's own reports every 0.2 s make sure some
     # status is recorded even when the player's status publisher matches late
     pl = player(small_bag, "mode:=lossless", "topics:=['/camera/color/image_raw', '/camera/pose']", "wait_for_subscribers:=1",
                 "subscribers_on_all_topics:=true", "start_delay_s:=0.2", "startup_timeout_s:=30.0", env=env)
@@ -103,7 +101,6 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     rec_rc = rec.wait(timeout=30)
     rec_log = rec.stdout.read()
     logs = f"player (rc {pl_rc}):\n{pl_log}\nrecorder (rc {rec_rc}):\n{rec_log}"
-    print(logs)
     assert pl_rc == 0 and rec_rc == 0, logs
     want = images(small_bag)
     got = images(out)

@@ -52,8 +52,9 @@ run as much as with the recipe. With the seed-1 model the benchmark gives SCIM o
 clustering isolates the TV, IoU 78, but the paper's merge rule folds its cluster into a known class;
 the books reach the pseudo-labels, IoU 38, among 10 novel classes, which the benchmark's 20
 fine-tuning iterations do not teach the model; the towel is not isolated), so the benchmark's
-figures hold for the shipped model, not for the recipe. The default stays the 96 x 8 recipe, seed 0. Training times vary with the machine by
-about 15 % (the same 3300 iterations took 575 to 716 s over sessions 4 and 5).
+figures hold for the shipped model, not for the recipe. The default stays the 96 x 8 recipe, seed 0.
+Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
+sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
 last 10 % of the schedule): the 15-minute budget, not the recipe, bounds them. Rare-class crops
 (crops centred on a pixel of a class drawn ~ f_c^-1/2) did not lift mIoU beyond noise and cost

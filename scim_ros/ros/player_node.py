@@ -121,7 +121,7 @@ class Player:
         self.cv = threading.Condition()
         self.pending: dict[int, tuple[set[str], float]] = {}
         self.frames = self.acked = self.timeouts = self.late = self.messages = 0
-        self.unacknowledged: list[str] = []  # topics a reliable subscriber had not acknowledged in time
+        self.unacknowledged: set[str] = set()  # topics a reliable subscriber had not acknowledged in time
         self.t_start = time.monotonic()
         self.wait_topics: list[str] = []
         self._wait_specs = [split_topic_spec(s) for s in cfg["wait_for_topics"]] if cfg["mode"] == "lossless" else []
@@ -211,30 +211,29 @@ class Player:
                                  "starting anyway")
         time.sleep(float(self.cfg["start_delay_s"]))
 
-    def _wait_delivered(self, when: str) -> float:
+    def _wait_delivered(self, when: str) -> None:
         """Block until every reliable subscriber acknowledged every message so far (bounded).
 
         Why: the player sees a subscriber before that subscriber has matched the player's writer; samples
         it gets meanwhile are resent from the history only while the writer lives. Waiting after the
-        first frame (lossless mode) makes every later sample go to matched readers, waiting at the end keeps the writers
-        alive until the last samples are delivered (a recorder once got 0 of 60 poses: it matched the
-        pose writer after the player had exited)."""
+        first frame (lossless mode) makes every later sample go to matched readers; waiting at the end
+        keeps the writers alive until the last samples are delivered (a recorder once got 0 of 60 poses:
+        it matched the pose writer after the player had exited)."""
         from rclpy.duration import Duration
 
         timeout = float(self.cfg["delivery_timeout_s"])
         if timeout <= 0:
-            return 0.0
+            return
         t0 = time.monotonic()
         deadline = t0 + timeout
         for topic, pub in self.pubs.items():
             if not pub.wait_for_all_acked(Duration(nanoseconds=int(1e9 * max(0.0, deadline - time.monotonic())))):
-                self.unacknowledged.append(topic)
+                self.unacknowledged.add(topic)
                 self.log.warning(f"{when}: a subscriber of {topic} had not acknowledged every message after "
                                  f"delivery_timeout_s={timeout}")
         waited = time.monotonic() - t0
         if waited > 0.5:
             self.log.info(f"{when}: waited {waited:.1f} s until the subscribers acknowledged every message")
-        return waited
 
     # -- reporting
     def status(self, state: str) -> dict[str, Any]:
@@ -242,7 +241,7 @@ class Player:
         return {"node": self.node.get_name(), "state": state, "mode": self.cfg["mode"], "bag": str(self.cfg["bag"]),
                 "frames": self.frames, "total_frames": self.total_frames, "acknowledged": self.acked,
                 "in_flight": len(self.pending), "timeouts": self.timeouts, "messages": self.messages,
-                "unacknowledged": sorted(set(self.unacknowledged)),
+                "unacknowledged": sorted(self.unacknowledged),
                 "fps": round(self.frames / dt, 3), "seconds": round(dt, 3)}
 
     def _publish_status(self, state: str) -> None:
