@@ -347,6 +347,19 @@ def test_keep_uncertain_novel_option_and_cache_key() -> None:
             bm.config_from_args(ap.parse_args(["--quick", "--keep-uncertain-novel", bad]))
 
 
+def test_distill_option_defaults_to_the_trainer_and_changes_the_cache_key() -> None:
+    from scim_ros.core.training import TrainConfig
+
+    ap = bm.build_parser()
+    cfg, _ = bm.config_from_args(ap.parse_args([]))
+    assert cfg.distill == TrainConfig().distill == 1.0 and cfg.epochs == TrainConfig().epochs
+    off, _ = bm.config_from_args(ap.parse_args(["--distill", "0"]))
+    assert off.distill == 0 and off.key() != cfg.key()
+    for bad in ("-1", "nan"):
+        with pytest.raises(bm.BenchmarkError, match="--distill"):
+            bm.config_from_args(ap.parse_args(["--distill", bad]))
+
+
 @pytest.mark.slow
 def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
     """One tiny scene end to end (test model): both tables, goals and every picture exist."""

@@ -238,10 +238,11 @@ def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.Capture
     base = seg.save_checkpoint(tmp_path / "base.pt", m, meta)
     out = tmp_path / "adapted.pt"
     rc = scim(["train", str(bag), "--model", str(base), "-o", str(out), "--epochs", "1", "--crop", "16",
-               "--batch-size", "4", "--heads-only", "--no-progress", "--threads", "2"])
+               "--batch-size", "4", "--heads-only", "--no-progress", "--threads", "2", "--distill", "0.5"])
     assert rc == 0, capsys.readouterr().err
     assert "novel classes ['41=c1']" in capsys.readouterr().out
-    assert seg.load_checkpoint(out).class_names[-1] == "c1"
+    adapted = seg.load_checkpoint(out)
+    assert adapted.class_names[-1] == "c1" and adapted.meta["train"]["config"]["distill"] == 0.5
     assert scim(["train", str(tmp_path / "nothing"), "--model", str(base), "-o", str(out)]) == 1
     assert "does not exist" in capsys.readouterr().err
     # evaluate the base and the adapted model on a tiny synthetic scene
@@ -253,3 +254,35 @@ def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.Capture
     res = json.loads(js.read_text())["results"]
     assert set(res) == {"base", "adapted"} and res["base"]["frames"] == 2
     assert 0.0 <= res["adapted"]["miou"] <= 1.0
+
+
+def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tmp_path: Path) -> None:
+    """Class 2 never labelled in the pseudo-labels: with ``distill`` the model still predicts it there."""
+    frames = _frames(8)
+    full = PseudoLabelDataset([(r, np.where(t == 41, 0, t).astype(np.uint16)) for r, t in frames])
+    cfg = dict(lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2)
+    base_run = Trainer(_tiny_base(), full, tmp_path / "base.pt",
+                       TrainConfig(epochs=8, distill=0.0, **{**cfg, "lr": 1e-2}), progress=False, log=None)
+    base_run.fit()
+    base = (base_run.model.eval(), base_run.meta)
+    silent_data = PseudoLabelDataset([(r, np.where(t == 2, 0, t).astype(np.uint16)) for r, t in frames],
+                                     parse_classes({"41": {"name": "c1", "kind": "novel"}}))
+    x = seg.preprocess(np.stack([r for r, _ in frames]), base[1], torch.device("cpu"))
+    silent = torch.from_numpy(np.stack([t == 2 for _, t in frames]))
+    with torch.no_grad():
+        before = base[0](x)["out"].argmax(1)
+    assert float((before == 1)[silent].float().mean()) > 0.9       # class 2 (output index 1) learnt
+
+    def agreement(distill: float) -> float:
+        t = Trainer(base, silent_data, tmp_path / f"d{distill}.pt",
+                    TrainConfig(epochs=16, distill=distill, **{**cfg, "lr": 5e-3}), progress=False, log=None)
+        assert (t.teacher is None) == (distill == 0)
+        t.fit()
+        with torch.no_grad():
+            after = t.model.eval()(x)["out"].argmax(1)
+        return float((after == before)[silent].float().mean())
+
+    plain, kept = agreement(0.0), agreement(1.0)     # measured: 0.11 and 0.84
+    assert kept > 0.7 and kept > plain + 0.3, (plain, kept)
+    with pytest.raises(TrainingError, match="distill"):
+        TrainConfig(distill=-1.0)

@@ -131,6 +131,8 @@ class BenchConfig:
     voxel_size: float = 0.03
     lr: float = 1e-4
     batch_size: int = 8
+    # beyond the paper: the trainer's distillation weight on unlabelled pixels (0 = the paper's fine-tuning)
+    distill: float = 1.0
     threads: int = 2
     ablation: tuple[tuple[str, ...], ...] = (("segmentation",), ("segmentation", "geometric"),
                                              ("segmentation", "visual"), BASE_DESCRIPTORS)
@@ -454,7 +456,7 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         n_novel = sum(1 for v in table.values() if v.get("kind") == "novel")
         log(f"fine-tuning: {method} ({n_novel} novel class(es), {cfg.epochs} epoch(s))")
         tcfg = training.TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, seed=cfg.seed,
-                                    threads=cfg.threads)
+                                    threads=cfg.threads, distill=cfg.distill)
         tr = training.train([(r.color, p) for r, p in zip(records, pseudolabels)], base=(base_model, base_meta),
                             out=ckpt,
                             config=tcfg, progress=False, classes=table, log=log.info)
@@ -735,6 +737,11 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
         lines.append("**No foundation-model weights were given** (`--dino` / `--imagenet`): the rows "
                      f"'{M_SCIM}' and '{M_SCIM_NOFM}' use the same descriptors (segmentation + geometric + "
                      "visual), the same pseudo-labels and the same adapted model.")
+    if cfg.distill > 0:
+        lines += ["", f"**Fine-tuning (beyond the paper), every method alike:** besides the cross-entropy on the "
+                      f"pseudo-labels, a distillation loss (weight {cfg.distill:g}) keeps the base model's class "
+                      "distribution on the pixels the pseudo-labels leave unlabelled (`core.training`, "
+                      "`TrainConfig.distill`; the paper fine-tunes on the pseudo-labels alone: `--distill 0`)."]
     if cfg.select_tolerance > 0:
         lines += ["", f"**SCIM's parameter choice (beyond the paper):** of the search calls whose objective is within "
                       f"{cfg.select_tolerance:g} of the best, the one with the fewest clusters is kept (the paper keeps "
@@ -824,7 +831,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--size", default=None, help="frame size WxH (default 320x240; quick 160x120)")
     ap.add_argument("--n-calls", type=int, default=None, help="SCIM optimisation calls (default 100, paper 200; quick 8)")
     ap.add_argument("--nakajima-calls", type=int, default=None, help="Nakajima optimisation calls (default 50; quick 6)")
-    ap.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 3; quick 1)")
+    ap.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 8, the trainer's; quick 1)")
+    ap.add_argument("--distill", type=float, default=None,
+                    help="beyond the paper: weight of the fine-tuning loss that keeps the base model's answer on "
+                         "pixels without a pseudo-label, for every method (default: the trainer's, 1; 0 = the paper)")
     ap.add_argument("--lr", type=float, default=1e-3, help="fine-tuning learning rate (default: the trainer's 1e-3; 1e-4 did not learn the novel class on the small model)")
     ap.add_argument("--model", default=None,
                     help="base checkpoint path, or a pretraining config name ('default', 'test'); default: 'default'")
@@ -854,6 +864,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneSpec]]:
     from scim_ros.core import descriptors as ds
+    from scim_ros.core.training import TrainConfig
+
+    tdefault = TrainConfig()
 
     q = args.quick
     size = args.size or ("160x120" if q else "320x240")
@@ -881,7 +894,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         frames=frames, width=width, height=height,
         n_calls=args.n_calls if args.n_calls is not None else (8 if q else 100),
         nakajima_calls=args.nakajima_calls if args.nakajima_calls is not None else (6 if q else 50),
-        epochs=args.epochs if args.epochs is not None else (1 if q else 3),
+        epochs=args.epochs if args.epochs is not None else (1 if q else tdefault.epochs),
+        distill=args.distill if args.distill is not None else tdefault.distill,
         seed=args.seed, lr=args.lr, threads=args.threads, foundation=foundation,
         dino_weights=args.dino, imagenet_weights=args.imagenet, resnet_arch=args.resnet_arch,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250,
@@ -891,6 +905,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         raise BenchmarkError(f"--select-tolerance {args.select_tolerance:g} must be >= 0")
     if not 0.0 <= cfg.keep_uncertain_novel <= 1.0:
         raise BenchmarkError(f"--keep-uncertain-novel {args.keep_uncertain_novel:g}: a share in 0..1 (0 = off)")
+    if not cfg.distill >= 0:
+        raise BenchmarkError(f"--distill {args.distill:g} must be >= 0 (0 = off)")
     if cfg.n_calls < 1 or cfg.nakajima_calls < 1 or cfg.epochs < 1:
         raise BenchmarkError("--n-calls, --nakajima-calls and --epochs must be >= 1")
     return cfg, parse_scenes(args.scenes or DEFAULT_SCENES)

@@ -27,9 +27,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--lr", type=float, default=None, help=f"Adam learning rate, default {d.lr} (paper: 1e-5)")
     ap.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size} (paper: 10)")
     ap.add_argument("--crop", type=int, default=None, help=f"random square crop, default {d.crop} (paper: 256)")
-    ap.add_argument("--paper-defaults", action="store_true", help="Adam lr 1e-5, batch 10, 30 epochs, 256 crops")
+    ap.add_argument("--paper-defaults", action="store_true", help="Adam lr 1e-5, batch 10, 30 epochs, 256 crops, no distillation")
     ap.add_argument("--heads-only", action="store_true", help="freeze the backbone (cheaper on a CPU)")
     ap.add_argument("--freeze-bn", action="store_true", help="keep the base model's BatchNorm statistics")
+    ap.add_argument("--distill", type=float, default=None,
+                    help=f"beyond the paper: weight of the loss that keeps the base model's answer on unlabelled "
+                         f"pixels, default {d.distill} (0 = off, as the paper; --paper-defaults sets 0)")
     ap.add_argument("--val-block", type=int, default=d.val_block, help="held-out split: block length (frames)")
     ap.add_argument("--val-every", type=int, default=d.val_every, help="held-out split: every N-th block")
     ap.add_argument("--max-iters-per-epoch", type=int, default=None)
@@ -48,7 +51,7 @@ def main(argv: list[str]) -> int:
     from scim_ros.core.training import Trainer, TrainingError, load_pseudolabel_bag
 
     base = dict(PAPER_CONFIG) if args.paper_defaults else {}
-    for key in ("epochs", "lr", "batch_size", "crop"):
+    for key in ("epochs", "lr", "batch_size", "crop", "distill"):
         v = getattr(args, key)
         if v is not None:
             base[key] = v

@@ -24,6 +24,36 @@ trajectory of synth_0): lr 1e-4 -> out IoU 0.0 / mIoU 20.8 (base 0.0 / 21.3); lr
 lr 3e-3 -> 92.4 / 39.0; lr 3e-3 with 6 epochs (24 iterations) -> 90.9 / 36.0. Hence
 :class:`TrainConfig` defaults to lr 1e-3 (safe for the wider default model too), 8 epochs,
 batch 8, 192 px crops (capped to the image size); :data:`CPU_SMALL_CONFIG` is that setting.
+
+Beyond the paper: distillation where the pseudo-labels are silent (``TrainConfig.distill``,
+default 1; 0 = the paper's fine-tuning). Pixels with pseudo-label 0 (no map hit, noise, dropped
+clusters) get no cross-entropy; with lr 1e-3 the model forgets there what the base model knew,
+e.g. the floor of the books benchmark scene, whose floor pixels are uncertain and land in
+clusters that are dropped or novel. The added loss is the KL divergence of the frozen base
+model's softmax to the adapted model's softmax over the old classes (as in Learning without
+Forgetting), averaged over the unlabelled pixels of the batch; the novel outputs stay free. It
+costs one forward pass of the base model per batch (about 1.4x per iteration). Measured on SCIM's
+pseudo-labels of the three benchmark scenes (shipped base model, 40 frames per trajectory at
+320x240, 60 optimisation calls; ``/tmp`` runs of :func:`train` with these knobs, each scene's
+adapted model evaluated on its training / new trajectory; mIoU, base model in brackets):
+
+==========================  ====================  ====================  ====================
+fine-tuning                 TV (55.1 / 44.1)      books (30.2 / 37.9)   towel (45.1 / 35.0)
+==========================  ====================  ====================  ====================
+4 epochs, no distillation   63.1 / 45.6           32.2 / **26.0**       49.4 / 42.1
+8 epochs, no distillation   73.1 / 50.6           33.1 / **28.0**       50.2 / 42.3
+8 epochs, distill 0.5       70.8 / 52.9           42.2 / 38.5           51.3 / 41.4
+8 epochs, distill 1         70.3 / 52.9           43.2 / 40.4           50.3 / 39.0
+12 epochs, distill 1        71.2 / 52.8           45.9 / 41.2           50.6 / 38.9
+==========================  ====================  ====================  ====================
+
+Out IoU of the novel object (training / new) with 8 epochs and distill 1: 86 / 82, 60 / 60,
+74 / 68 (4 epochs without: 63 / 65, 45 / 37, 75 / 76). Without distillation the books model loses
+the floor and the window on the new trajectory; with it every scene improves over the base model
+on both trajectories. With a second base model (training seed 1, whose discovery finds no TV and
+no towel) distill 1 and 8 epochs still raise mIoU over the base model on 5 of 6 trajectories
+(61.2 / 46.3 vs 56.6 / 44.9, 36.9 / 37.6 vs 34.9 / 37.8, 51.4 / 36.4 vs 45.5 / 35.5), where 4
+epochs without it lost 3 of 6.
 """
 
 from __future__ import annotations
@@ -90,6 +120,10 @@ class TrainConfig:
     freeze_bn: bool = False         # keep BatchNorm statistics of the base model
     train_backbone: bool = True     # False: fine-tune the heads only (much cheaper on a CPU)
     max_iters_per_epoch: int | None = None   # cap (e.g. for smoke tests); None = one pass over the data
+    # beyond the paper: weight of a distillation loss (KL of the base model's class distribution to the
+    # adapted model's over the old classes) on the pixels the pseudo-labels leave unlabelled, so that
+    # where the pseudo-labels are silent the adapted model keeps the base model's answer (0 = off)
+    distill: float = 1.0
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -100,12 +134,14 @@ class TrainConfig:
             raise TrainingError(f"lr must be > 0, got {self.lr}")
         if self.crop < 16:
             raise TrainingError(f"crop must be >= 16 pixels, got {self.crop}")
+        if not self.distill >= 0:
+            raise TrainingError(f"distill must be >= 0, got {self.distill}")
         if self.val_block < 1 or self.val_every < 2:
             raise TrainingError(f"val_block must be >= 1 and val_every >= 2 (got {self.val_block}, {self.val_every})")
 
 
-PAPER_CONFIG = dict(epochs=30, lr=1e-5, batch_size=10, crop=256)
-CPU_SMALL_CONFIG = dict(epochs=8, lr=1e-3, batch_size=8, crop=192)
+PAPER_CONFIG = dict(epochs=30, lr=1e-5, batch_size=10, crop=256, distill=0.0)
+CPU_SMALL_CONFIG = dict(epochs=8, lr=1e-3, batch_size=8, crop=192, distill=1.0)
 
 
 # =============================================================================================
@@ -426,6 +462,11 @@ class Trainer:
             raise TrainingError(f"base model is a {type(model).__name__}, expected a SegmentationModel")
         self.base_meta = dict(meta)
         self.novel_ids = dataset.novel_ids()
+        self.teacher: seg.SegmentationModel | None = None
+        if c.distill > 0:   # a frozen copy of the base model, before its last layer is extended
+            self.teacher = copy.deepcopy(model).to(self.device).eval()
+            for p in self.teacher.parameters():
+                p.requires_grad_(False)
         self.model, self.meta = extend_model(model, meta, self.novel_ids, seed=c.seed)
         self.model.to(self.device)
         ids = [int(i) for i in self.meta["class_ids"]]
@@ -514,6 +555,16 @@ class Trainer:
         lab = np.asarray(lab, np.int64)
         return self.lut[np.minimum(lab, self.lut.size - 1)]
 
+    def _distill_loss(self, x: torch.Tensor, logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Mean KL(base || adapted over the old classes) on the unlabelled pixels (0 when there are none)."""
+        assert self.teacher is not None
+        with torch.no_grad():
+            target = F.softmax(self.teacher(x)["out"].float(), 1)
+        n_old = target.shape[1]
+        mask = (y == IGNORE_INDEX).unsqueeze(1).to(logits.dtype)
+        kl = F.kl_div(F.log_softmax(logits[:, :n_old].float(), 1), target, reduction="none").sum(1, keepdim=True)
+        return (kl * mask).sum() / mask.sum().clamp_min(1.0)
+
     def _train_bn_mode(self) -> None:
         self.model.train()
         if not self.config.train_backbone:
@@ -547,6 +598,9 @@ class Trainer:
             loss = F.cross_entropy(out["out"], y, ignore_index=IGNORE_INDEX)
             if "aux" in out and c.aux_weight > 0:
                 loss = loss + c.aux_weight * F.cross_entropy(out["aux"], y, ignore_index=IGNORE_INDEX)
+            if self.teacher is not None:
+                kd = c.distill * self._distill_loss(x, out["out"], y)
+                loss = kd if (y == IGNORE_INDEX).all() else loss + kd   # all ignored: the CE is NaN
             if not torch.isfinite(loss):
                 if (y == IGNORE_INDEX).all():
                     continue   # a batch of crops with only ignored pixels
