@@ -36,6 +36,7 @@ session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450   
 default with 192 scenes x 4 frames (session 5)                         0.565    0.805  .92 .86 / .79 .77 / .85 .79     674
 default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
 default, training seed 1 instead of 0 (session 5)                     0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
+default with 6600 iterations instead of 3300 (session 6)             0.627    0.876  .97 .94 / .80 .81 / .86 .80    1243
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -53,6 +54,9 @@ clustering isolates the TV, IoU 78, but the paper's merge rule folds its cluster
 the books reach the pseudo-labels, IoU 38, among 10 novel classes, which the benchmark's 20
 fine-tuning iterations do not teach the model; the towel is not isolated), so the benchmark's
 figures hold for the shipped model, not for the recipe. The default stays the 96 x 8 recipe, seed 0.
+Session 6: twice the iterations reach val mIoU 0.627 (0.60 is a matter of compute), but in 20.7 min, over the
+15-minute goal and far over what the demo's 15 minutes on an empty cache leave; in the benchmark that model
+finds no towel (SCIM out IoU 34 / 31).
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
