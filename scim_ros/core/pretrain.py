@@ -35,8 +35,8 @@ session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450   
 + rare-class crops (``rare_crop`` 0.5)                                  0.543    0.778  .90 .87 / .84 .84 / .88 .84     583
 default with 192 scenes x 4 frames (session 5)                         0.565    0.805  .92 .86 / .79 .77 / .85 .79     674
 default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
-default, training seed 1 instead of 0 (session 5)                     0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
-default with 6600 iterations instead of 3300 (session 6)             0.627    0.876  .97 .94 / .80 .81 / .86 .80    1243
+default, training seed 1 instead of 0 (session 5)                      0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
+default with 6600 iterations instead of 3300 (session 6)               0.627    0.876  .97 .94 / .80 .81 / .86 .80     1243
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
