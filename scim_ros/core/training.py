@@ -558,10 +558,12 @@ class Trainer:
     def _distill_loss(self, x: torch.Tensor, logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Mean KL(base || adapted over the old classes) on the unlabelled pixels (0 when there are none)."""
         assert self.teacher is not None
+        mask = (y == IGNORE_INDEX).unsqueeze(1).to(logits.dtype)
+        if not mask.any():   # every pixel labelled: no base-model pass needed
+            return logits.new_zeros(())
         with torch.no_grad():
             target = F.softmax(self.teacher(x)["out"].float(), 1)
         n_old = target.shape[1]
-        mask = (y == IGNORE_INDEX).unsqueeze(1).to(logits.dtype)
         kl = F.kl_div(F.log_softmax(logits[:, :n_old].float(), 1), target, reduction="none").sum(1, keepdim=True)
         return (kl * mask).sum() / mask.sum().clamp_min(1.0)
 
