@@ -36,7 +36,7 @@ mapping:
     publish_period_s: 1.0
     # TSDF weight a voxel needs to be published
     voxels_weight_threshold: 1.0
-    # most share of the time spent on /scim/map/voxels (the surface is extracted under the map lock): after a message that took t s the next waits at least t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit
+    # most share of the time spent on /scim/map/voxels (the extraction takes CPU from integration): after a message that took t s the next waits at least t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit
     voxels_max_duty: 0.1
     # how renders find the surface: 'mesh' (marching cubes once per map state + Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)
     render_method: "mesh"

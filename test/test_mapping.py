@@ -240,6 +240,23 @@ def test_surface_fields(boxmap):
     assert s.index_of(np.array([-1, s.voxel_ids[5]])).tolist() == [-1, 5]
 
 
+def test_surface_snapshot_is_a_copy_the_map_can_move_on_from():
+    """The mapping node holds the map lock only for ``surface_snapshot``: the snapshot must not see
+    frames integrated after it, and must give what ``surface`` gave at that moment."""
+    scene, poses = BoxScene(), orbit_poses()
+    m = SemanticMap(voxel_size=0.05)
+    for i, T in enumerate(poses):
+        if i == len(poses) // 2:
+            before, snap = m.surface(), m.surface_snapshot()
+        d, lab = scene.frame(T, K_SMALL, W, H)  # later views: new blocks, more votes, moved crossings
+        m.integrate(d, K_SMALL, T, lab, lab.astype(np.float32) / 10.0)
+    got, after = snap.surface(), m.surface()
+    for f in ("voxel_ids", "points", "normals", "labels", "votes", "uncertainty", "weight", "colors"):
+        assert np.array_equal(getattr(got, f), getattr(before, f), equal_nan=f == "uncertainty"), f
+    assert len(after) > len(before)
+    assert not np.array_equal(after.votes[after.index_of(before.voxel_ids)], before.votes)
+
+
 # ----------------------------------------------------------------------------------------------
 # persistence and export
 # ----------------------------------------------------------------------------------------------

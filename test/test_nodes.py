@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -288,6 +289,42 @@ def test_mapping_voxel_messages_keep_to_their_duty_share(h):
     send(pubs, frame_msgs(4_200_000_000, x=0.04))
     assert h.spin_until(lambda: len(keyframes) == 3, 30), mapping.counters.snapshot()
     assert mapping.publish_voxels() > 0 and mapping.counters.get("voxel_msgs_deferred") == 1
+
+
+def test_mapping_integrates_while_the_voxel_surface_is_extracted(h, monkeypatch):
+    """Only the copy of the grid's arrays holds the map lock: a frame integrates while a (here
+    stalled) surface extraction for /scim/map/voxels runs on the copy."""
+    from geometry_msgs.msg import PoseStamped
+
+    from scim_ros.core import mapping as core_mapping
+
+    store, mapping, _rendering, pubs = start_mapping(h, publish_period_s=0.0)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    h.listen("/scim/map/voxels", PointCloud2)
+    assert h.spin_until(lambda: mapping.pub_voxels.get_subscription_count() > 0, 10)
+    send(pubs, frame_msgs(4_000_000_000))
+    assert h.spin_until(lambda: len(keyframes) == 1, 30), mapping.counters.snapshot()
+    started, release = threading.Event(), threading.Event()
+    extract = core_mapping.SurfaceSnapshot.surface
+
+    def stalled(self):
+        started.set()
+        assert release.wait(60)
+        return extract(self)
+
+    monkeypatch.setattr(core_mapping.SurfaceSnapshot, "surface", stalled)
+    sent: list[int] = []
+    th = threading.Thread(target=lambda: sent.append(mapping.publish_voxels(force=True)))
+    th.start()
+    try:
+        assert started.wait(10)
+        send(pubs, frame_msgs(4_100_000_000, x=0.02))
+        assert h.spin_until(lambda: len(keyframes) == 2, 30), mapping.counters.snapshot()
+    finally:
+        release.set()
+        th.join(30)
+    assert sent and sent[0] > 0
+    assert 0 <= mapping.counters.get("voxels_lock_ms") <= mapping.counters.get("voxels_surface_ms")
 
 
 def test_mapping_bad_messages_are_counted_drops(h):

@@ -49,7 +49,7 @@ import torch
 import torch.utils.dlpack as tdl
 
 __all__ = [
-    "MAX_VOXEL_ID", "MapError", "MapFullError", "MapInputError", "SemanticMap", "Surface",
+    "MAX_VOXEL_ID", "MapError", "MapFullError", "MapInputError", "SemanticMap", "Surface", "SurfaceSnapshot",
 ]
 
 MAX_VOXEL_ID = 2**31 - 1  # ids must fit the 32SC1 render topic
@@ -109,6 +109,22 @@ def _u16_inc(x: torch.Tensor) -> torch.Tensor:
     v = x.to(torch.int32) & 0xFFFF
     v = torch.clamp(v + 1, max=_U16_MAX)
     return torch.where(v > 32767, v - 65536, v).to(torch.int16)
+
+
+def _counts_int32(raw: torch.Tensor) -> torch.Tensor:
+    """Stored class counts (int16 view of uint16, or float32) as int32."""
+    return raw.to(torch.int32) & 0xFFFF if raw.dtype == torch.int16 else raw.to(torch.int32)
+
+
+def _local_coords(r: int, device: torch.device) -> torch.Tensor:
+    """(r^3, 3) local x, y, z of a block's voxels; row = linear index ``(z * r + y) * r + x``."""
+    zz, yy, xx = torch.meshgrid(torch.arange(r), torch.arange(r), torch.arange(r), indexing="ij")
+    return torch.stack([xx, yy, zz], -1).reshape(-1, 3).to(device)
+
+
+def _block_code(blk: torch.Tensor) -> torch.Tensor:
+    """One int64 per block coordinate triple (|coordinate| < 2^20), for sorting and look-ups."""
+    return ((blk[:, 0] + 2**20) << 42) | ((blk[:, 1] + 2**20) << 21) | (blk[:, 2] + 2**20)
 
 
 @contextlib.contextmanager
@@ -207,6 +223,121 @@ class Surface:
             "z": self.points[:, 2].astype(np.float32), "label": self.labels.astype(np.uint16),
             "uncertainty": self.uncertainty.astype(np.float32), "weight": self.weight.astype(np.float32),
         }
+
+
+@dataclass
+class SurfaceSnapshot:
+    """What :meth:`SemanticMap.surface` reads of the grid, copied (``SemanticMap.surface_snapshot``).
+
+    Why: the extraction (neighbour look-ups, normals, labels) takes 0.2-1.3 s on a 300-frame map
+    and, done on the grid, held the map lock that long; on a copy it runs while the map integrates.
+    Rows are compact: voxel ``v`` of the ``i``-th copied block is row ``i * res^3 + v``.
+    """
+
+    voxel_size: float
+    trunc: float
+    block_resolution: int
+    torch_threads: int | None
+    keys: torch.Tensor        # (n, 3) int64 block coordinates
+    uid: torch.Tensor         # (n,) int64 block uids (global voxel ids)
+    tsdf: torch.Tensor        # (n * res^3,) float32, normalised by the truncation
+    weight: torch.Tensor      # (n * res^3,) float32
+    candidates: torch.Tensor  # (m,) int64 rows that may be surface voxels (weight, band)
+    counts: torch.Tensor      # (m, classes) counts of the candidates as stored
+    unc_mean: torch.Tensor    # (m,) float32
+    unc_weight: torch.Tensor  # (m,) float32
+    color: torch.Tensor       # (m, 3) float32
+
+    def _rows_of_blocks(self, blk: torch.Tensor) -> torch.Tensor:
+        """Copied-block row of block coordinates (N, 3), -1 where the block was not copied."""
+        if "_sorted" not in self.__dict__:  # built once per snapshot, outside any lock
+            self.__dict__["_sorted"] = torch.sort(_block_code(self.keys))
+        codes, order = self.__dict__["_sorted"]
+        q = _block_code(blk)
+        pos = torch.searchsorted(codes, q).clamp(max=max(codes.shape[0] - 1, 0))
+        if codes.shape[0] == 0:
+            return torch.full_like(q, -1)
+        return torch.where(codes[pos] == q, order[pos], torch.full_like(q, -1))
+
+    def _neighbour(self, rows: torch.Tensor, bi: torch.Tensor, local: torch.Tensor, ax: int, sgn: int) -> torch.Tensor:
+        """Row of the 6-neighbour ``sgn`` along axis ``ax`` of the voxels at ``rows`` (block row ``bi``,
+        local coords ``local``); -1 where its block was not copied."""
+        r = self.block_resolution
+        stride = r**ax  # linear index = (z * r + y) * r + x
+        out = local[:, ax] == (r - 1 if sgn > 0 else 0)  # the neighbour lies in the next block
+        nb = rows + sgn * stride
+        if bool(out.any()):
+            oi = out.nonzero().squeeze(1)
+            key = self.keys[bi[oi]].clone()
+            key[:, ax] += sgn
+            blk = self._rows_of_blocks(key)
+            wrapped = nb[oi] - bi[oi] * r**3 - sgn * r * stride  # local index in the next block
+            nb = nb.clone()
+            nb[oi] = torch.where(blk >= 0, blk * r**3 + wrapped, torch.full_like(blk, -1))
+        return nb
+
+    def surface(self) -> Surface:
+        """Zero-crossing voxels: a candidate with ``|sdf| <= half a voxel`` or a sign change to an
+        observed 6-neighbour.  These are the cells a ray-cast hit can land in, so rendered voxel
+        ids are (nearly always) found here."""
+        with thread_limits(self.torch_threads, None):
+            return self._surface()
+
+    def _surface(self) -> Surface:
+        r, vs = self.block_resolution, self.voxel_size
+        res3 = r**3
+        dev = self.tsdf.device
+        k = self.candidates
+        tsdf, wgt = self.tsdf, self.weight
+        t0 = tsdf[k]
+        sdf_m = t0 * self.trunc
+        bi = torch.div(k, res3, rounding_mode="floor")
+        local = _local_coords(r, dev)[k % res3]
+        coords = self.keys[bi] * r + local
+        # normals: central differences of the TSDF (one-sided at unobserved neighbours)
+        grad = torch.zeros((k.shape[0], 3), dtype=torch.float32, device=dev)
+        crossing = sdf_m.abs() <= 0.5 * vs
+        for ax in range(3):
+            vals = []
+            for sgn in (1, -1):
+                ln = self._neighbour(k, bi, local, ax, sgn)
+                ok = ln >= 0
+                lc = ln.clamp(min=0)
+                ok &= wgt[lc] > 0
+                tn = torch.where(ok, tsdf[lc], t0)
+                crossing |= ok & (tn * t0 <= 0)
+                vals.append((tn, ok))
+            (tp, okp), (tm, okm) = vals
+            span = okp.to(torch.float32) + okm.to(torch.float32)
+            grad[:, ax] = torch.where(span > 0, (tp - tm) / span.clamp(min=1), torch.zeros_like(tp))
+        sel = crossing.nonzero().squeeze(1)
+        rows, sdf_m, coords, grad = k[sel], sdf_m[sel], coords[sel], grad[sel]
+        norm = torch.linalg.norm(grad, dim=1, keepdim=True)
+        normals = torch.where(norm > 1e-9, grad / norm.clamp(min=1e-9), torch.zeros_like(grad))
+        # projective TSDF overestimates distances by 1/cos(view angle); the gradient magnitude
+        # (1 for a true SDF) measures that factor, so divide it out before projecting
+        gmag = (norm.squeeze(1) * (self.trunc / vs)).clamp(min=1.0, max=4.0)
+        centre = (coords.to(torch.float32) + 0.5) * vs
+        points = centre - (sdf_m / gmag)[:, None] * normals
+        cnt = _counts_int32(self.counts[sel])
+        best, arg = cnt.max(dim=1)  # ties -> lowest id (torch returns the first maximum)
+        labels = torch.where(best > 0, arg + 1, torch.zeros_like(arg))
+        votes = cnt.sum(dim=1, dtype=torch.int64)
+        um, uw = self.unc_mean[sel], self.unc_weight[sel]
+        unc = torch.where(uw > 0, um, torch.full_like(um, float("nan")))
+        ids = self.uid[torch.div(rows, res3, rounding_mode="floor")] * res3 + rows % res3
+        order = torch.argsort(ids)
+        return Surface(
+            points=points[order].cpu().numpy().astype(np.float32),
+            normals=normals[order].cpu().numpy().astype(np.float32),
+            voxel_ids=ids[order].cpu().numpy(),
+            voxel_coords=coords[order].cpu().numpy(),
+            labels=labels[order].cpu().numpy().astype(np.uint16),
+            votes=votes[order].cpu().numpy().astype(np.int32),
+            uncertainty=unc[order].cpu().numpy().astype(np.float32),
+            weight=wgt[rows][order].cpu().numpy().astype(np.float32),
+            colors=np.clip(self.color[sel][order].cpu().numpy() + 0.5, 0, 255).astype(np.uint8),
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -311,9 +442,7 @@ class SemanticMap:
         self._uid = torch.full((cap,), -1, dtype=torch.int64, device=self._tdev)  # buf index -> block uid
         self._uid_keys = torch.zeros((max(cap, 16), 3), dtype=torch.int32, device=self._tdev)  # uid -> key
         self._next_uid = 0
-        r = self.block_resolution
-        zz, yy, xx = torch.meshgrid(torch.arange(r), torch.arange(r), torch.arange(r), indexing="ij")
-        self._local = torch.stack([xx, yy, zz], -1).reshape(-1, 3).to(self._tdev)  # (res3, 3) x,y,z; row = linear idx
+        self._local = _local_coords(self.block_resolution, self._tdev)  # (res3, 3) x,y,z; row = linear idx
         self._c = _Counters()
         self._frag_capacity: int | None = None  # open3d range-map buffer, sized by rendering on first use
         self._revision = 0  # bumped by every change of the grid: keys rendering's cached surface mesh
@@ -713,11 +842,13 @@ class SemanticMap:
         out[ok] = sub
         return out
 
-    def _gather_counts(self, lin: torch.Tensor) -> torch.Tensor:
+    def _raw_counts(self) -> torch.Tensor:
+        """(voxels, num_classes) class counts as stored (uint16 seen as int16: torch indexes no uint16)."""
         counts = _to_torch(self._vbg.attribute("counts")).reshape(-1, self.num_classes)
-        if self.counts_dtype == "uint16":
-            return counts.view(torch.int16)[lin].to(torch.int32) & 0xFFFF
-        return counts[lin].to(torch.int32)
+        return counts.view(torch.int16) if self.counts_dtype == "uint16" else counts
+
+    def _gather_counts(self, lin: torch.Tensor) -> torch.Tensor:
+        return _counts_int32(self._raw_counts()[lin])
 
     def lookup(self, lin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(labels int64, votes int64, uncertainty float32 NaN=none) of flat voxel indices (all >= 0).
@@ -741,8 +872,7 @@ class SemanticMap:
         if cells.shape[0] == 0:
             return torch.zeros((0,), dtype=torch.int64, device=self._tdev)
         blk, loc = self._split_cells(cells)
-        code = ((blk[:, 0] + 2**20) << 42) | ((blk[:, 1] + 2**20) << 21) | (blk[:, 2] + 2**20)
-        ucode, inv = torch.unique(code, return_inverse=True)
+        ucode, inv = torch.unique(_block_code(blk), return_inverse=True)
         ublk = torch.stack([(ucode >> 42) - 2**20, ((ucode >> 21) & (2**21 - 1)) - 2**20,
                             (ucode & (2**21 - 1)) - 2**20], 1)
         return self._flat_index(self._find_blocks(ublk)[inv], loc)
@@ -754,89 +884,33 @@ class SemanticMap:
 
         return render(self, K, pose, width, height, **kwargs)
 
-    def _neighbour_linear(self, buf: torch.Tensor, local: torch.Tensor, coords: torch.Tensor,
-                          off: torch.Tensor) -> torch.Tensor:
-        """Flat index of the voxel at ``coords + off`` (-1 if unallocated); hash look-ups only
-        for neighbours in another block."""
-        r = self.block_resolution
-        nl = local + off
-        inside = ((nl >= 0) & (nl < r)).all(1)
-        lin = buf * self._res3 + (nl[:, 2].clamp(0, r - 1) * r + nl[:, 1].clamp(0, r - 1)) * r + nl[:, 0].clamp(0, r - 1)
-        out = ~inside
-        if bool(out.any()):
-            lin = lin.clone()
-            lin[out] = self._linear_of_coords(coords[out] + off)
-        return lin
-
     def surface(self, weight_threshold: float = 1.0, band_voxels: float | None = None) -> Surface:
-        """See ``_surface``."""
-        with thread_limits(self.torch_threads, self.o3d_threads):
-            return self._surface(weight_threshold, band_voxels)
+        """Zero-crossing voxels (see :class:`SurfaceSnapshot`)."""
+        return self.surface_snapshot(weight_threshold, band_voxels).surface()
 
-    def _surface(self, weight_threshold: float, band_voxels: float | None) -> Surface:
-        """Zero-crossing voxels: weight >= threshold and either |sdf| <= half a voxel or a sign
-        change to an observed 6-neighbour (candidates within ``band_voxels``).  These are the
-        cells a ray-cast hit can land in, so rendered voxel ids are (nearly always) found here.
-        ``band_voxels`` defaults to the truncation (every observed voxel is a candidate)."""
+    def surface_snapshot(self, weight_threshold: float = 1.0, band_voxels: float | None = None) -> SurfaceSnapshot:
+        """Copy what the surface needs out of the grid: the TSDF and weight of the allocated blocks
+        and the semantics of the candidate voxels (weight >= threshold, ``|sdf|`` within
+        ``band_voxels``, default the truncation).  This is the only part that reads the grid, so a
+        caller sharing the map between threads holds its lock for the copy alone and runs
+        :meth:`SurfaceSnapshot.surface` (the expensive part) while the map integrates on."""
         band_voxels = self.trunc_voxels if band_voxels is None else float(band_voxels)
-        tdev = self._tdev
-        buf, keys = self._active()
-        r, res3, vs = self.block_resolution, self._res3, self.voxel_size
-        tsdf = _to_torch(self._vbg.attribute("tsdf")).reshape(-1)
-        wgt = _to_torch(self._vbg.attribute("weight")).reshape(-1)
-        lin = (buf[:, None] * res3 + torch.arange(res3, device=tdev)[None]).reshape(-1)
-        sdf_m = tsdf[lin] * self.trunc
-        w_all = wgt[lin]
-        keep = (w_all >= weight_threshold) & (w_all > 0) & (sdf_m.abs() <= band_voxels * vs)
-        k = keep.nonzero().squeeze(1)
-        lin, sdf_m = lin[k], sdf_m[k]
-        bi = torch.div(k, res3, rounding_mode="floor")
-        local = self._local[k % res3]
-        coords = keys[bi] * r + local
-        vbuf = buf[bi]
-        t0 = tsdf[lin]
-        # normals: central differences of the TSDF (one-sided at unobserved neighbours)
-        grad = torch.zeros((lin.shape[0], 3), dtype=torch.float32, device=tdev)
-        crossing = sdf_m.abs() <= 0.5 * vs
-        for ax in range(3):
-            vals = []
-            for sgn in (1, -1):
-                off = torch.zeros(3, dtype=torch.int64, device=tdev)
-                off[ax] = sgn
-                ln = self._neighbour_linear(vbuf, local, coords, off)
-                ok = ln >= 0
-                lc = ln.clamp(min=0)
-                ok &= wgt[lc] > 0
-                tn = torch.where(ok, tsdf[lc], t0)
-                crossing |= ok & (tn * t0 <= 0)
-                vals.append((tn, ok))
-            (tp, okp), (tm, okm) = vals
-            span = okp.to(torch.float32) + okm.to(torch.float32)
-            grad[:, ax] = torch.where(span > 0, (tp - tm) / span.clamp(min=1), torch.zeros_like(tp))
-        sel = crossing.nonzero().squeeze(1)
-        lin, sdf_m, coords, grad = lin[sel], sdf_m[sel], coords[sel], grad[sel]
-        norm = torch.linalg.norm(grad, dim=1, keepdim=True)
-        normals = torch.where(norm > 1e-9, grad / norm.clamp(min=1e-9), torch.zeros_like(grad))
-        # projective TSDF overestimates distances by 1/cos(view angle); the gradient magnitude
-        # (1 for a true SDF) measures that factor, so divide it out before projecting
-        gmag = (norm.squeeze(1) * (self.trunc / vs)).clamp(min=1.0, max=4.0)
-        centre = (coords.to(torch.float32) + 0.5) * vs
-        points = centre - (sdf_m / gmag)[:, None] * normals
-        labels, votes, unc = self.lookup(lin)
-        ids = self.linear_to_ids(lin)
-        order = torch.argsort(ids)
-        col = _to_torch(self._vbg.attribute("color")).reshape(-1, 3)[lin]
-        return Surface(
-            points=points[order].cpu().numpy().astype(np.float32),
-            normals=normals[order].cpu().numpy().astype(np.float32),
-            voxel_ids=ids[order].cpu().numpy(),
-            voxel_coords=coords[order].cpu().numpy(),
-            labels=labels[order].cpu().numpy().astype(np.uint16),
-            votes=votes[order].cpu().numpy().astype(np.int32),
-            uncertainty=unc[order].cpu().numpy().astype(np.float32),
-            weight=wgt[lin][order].cpu().numpy().astype(np.float32),
-            colors=np.clip(col[order].cpu().numpy() + 0.5, 0, 255).astype(np.uint8),
-        )
+        with thread_limits(self.torch_threads, self.o3d_threads):
+            buf, keys = self._active()
+            res3 = self._res3
+            lin = (buf[:, None] * res3 + torch.arange(res3, device=self._tdev)[None]).reshape(-1)
+            tsdf = _to_torch(self._vbg.attribute("tsdf")).reshape(-1)[lin]  # indexing copies
+            wgt = _to_torch(self._vbg.attribute("weight")).reshape(-1)[lin]
+            keep = (wgt >= weight_threshold) & (wgt > 0) & ((tsdf * self.trunc).abs() <= band_voxels * self.voxel_size)
+            cand = keep.nonzero().squeeze(1)
+            lc = lin[cand]
+            return SurfaceSnapshot(
+                voxel_size=self.voxel_size, trunc=self.trunc, block_resolution=self.block_resolution,
+                torch_threads=self.torch_threads, keys=keys, uid=self._uid[buf], tsdf=tsdf, weight=wgt,
+                candidates=cand, counts=self._raw_counts()[lc],
+                unc_mean=_to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[lc],
+                unc_weight=_to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[lc],
+                color=_to_torch(self._vbg.attribute("color")).reshape(-1, 3)[lc])
 
     def export_ply(self, path: str | os.PathLike, weight_threshold: float = 1.0) -> Path:
         """Surface points coloured by class (``classes.palette``) with label/uncertainty/id fields."""

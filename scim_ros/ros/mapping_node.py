@@ -11,9 +11,9 @@ fatal, and never touch the map (the core validates before it writes).
 
 Publishes ``/scim/map/voxels`` (PointCloud2 x, y, z, label, uncertainty, weight) every
 ``publish_period_s`` when the map changed and somebody subscribes (at most ``voxels_max_duty`` of the
-time), and ``/scim/map/keyframes`` (PoseStamped, header of the
-frame) once per integrated frame -- the list of keyframes the finalize step renders, and the
-per-frame acknowledgement a lossless player can wait for.
+time; the map lock is held only to copy the grid's arrays, the surface is extracted from the copy),
+and ``/scim/map/keyframes`` (PoseStamped, header of the frame) once per integrated frame -- the list
+of keyframes the finalize step renders, and the per-frame acknowledgement a lossless player can wait for.
 
 Services (std_srvs/Trigger): ``/scim/map/save`` and ``/scim/map/load`` write / read the map at the
 ``map_path`` parameter (``ros2 param set /mapping map_path /tmp/x.npz`` first to change it); the
@@ -78,8 +78,8 @@ PARAMS: list[Param] = [
     # outputs
     Param("publish_period_s", 1.0, "seconds between /scim/map/voxels messages (0 = never)"),
     Param("voxels_weight_threshold", 1.0, "TSDF weight a voxel needs to be published"),
-    Param("voxels_max_duty", 0.1, "most share of the time spent on /scim/map/voxels (the surface is extracted "
-                                  "under the map lock): after a message that took t s the next waits at least "
+    Param("voxels_max_duty", 0.1, "most share of the time spent on /scim/map/voxels (the extraction takes CPU "
+                                  "from integration): after a message that took t s the next waits at least "
                                   "t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit"),
     Param("render_method", "mesh", "how renders find the surface: 'mesh' (marching cubes once per map state + "
                                    "Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)"),
@@ -363,9 +363,10 @@ class MappingNode(Node):
     # ------------------------------------------------------------------ outputs
     def publish_voxels(self, force: bool = False) -> int:
         """Publish the map's surface voxels when the map changed and someone subscribes; returns the
-        number of points (-1: nothing sent). The surface is extracted under the map lock (0.55-1.3 s
-        per message on a 300-frame map with the graph running, which took 60 % of the online
-        throughput at one message a second), so ``voxels_max_duty`` caps the share of time spent here."""
+        number of points (-1: nothing sent). Only the copy of the grid's arrays holds the map lock
+        (``SemanticMap.surface_snapshot``); the extraction (0.2-1.3 s on a 300-frame map while the graph
+        runs) works on the copy while frames integrate. It still takes CPU from them, so
+        ``voxels_max_duty`` caps the share of time spent here."""
         t0 = time.perf_counter()
         if not force:
             if self.pub_voxels.get_subscription_count() == 0 or self.store.version == self._published_version:
@@ -375,14 +376,18 @@ class MappingNode(Node):
                 return -1
         with self.store.lock:
             version = self.store.version
-            surface = self.store.map.surface(float(self.values["voxels_weight_threshold"]))
+            snapshot = self.store.map.surface_snapshot(float(self.values["voxels_weight_threshold"]))
+        t_lock = time.perf_counter()
+        surface = snapshot.surface()
+        del snapshot
         t1 = time.perf_counter()
         header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
         self.pub_voxels.publish(cv.arrays_to_pointcloud2(surface.pointcloud_fields(), header, "rclpy"))
         t2 = time.perf_counter()
         self._published_version = version
         self.counters.inc("voxel_msgs")
-        self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # map locked for this long
+        self.counters.inc("voxels_lock_ms", int(round(1000 * (t_lock - t0))))  # map locked for this long
+        self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # copy + extraction
         self.counters.inc("voxels_publish_ms", int(round(1000 * (t2 - t1))))
         duty = min(max(float(self.values["voxels_max_duty"]), 1e-3), 1.0)
         self._voxels_not_before = t2 + (t2 - t0) * (1.0 / duty - 1.0)
