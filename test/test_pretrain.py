@@ -182,6 +182,22 @@ def test_default_config_is_the_default_architecture() -> None:
     assert cfg.width == 320 and cfg.height == 240  # validated at the inference resolution
 
 
+def test_os32_config_changes_only_its_documented_knobs() -> None:
+    """``--config os32`` (the session-7 recipe that reaches val mIoU 0.611) is the default recipe but for
+    the knobs its comment names, and it writes its own file, never the shipped model's."""
+    d, o = pretrain.CONFIGS["default"].to_meta(), pretrain.CONFIGS["os32"].to_meta()
+    changed = {k for k in d if d[k] != o[k]}
+    assert changed == {"name", "train_seeds", "frames_per_scene", "iterations", "val_every", "model",
+                       "loss_stride", "file_name"}
+    assert o["model"] == {**d["model"], "output_stride": 32} and o["file_name"] != d["file_name"]
+    assert len(o["train_seeds"]) * o["frames_per_scene"] == len(d["train_seeds"]) * d["frames_per_scene"]
+    pretrain.CONFIGS["os32"].validate()
+    model = seg.build_model(num_classes=40, **o["model"]).eval()
+    with torch.inference_mode():
+        out = model(torch.zeros(1, 3, 240, 320))
+    assert out["out"].shape[2:] == (240, 320) and out["features"].shape[1:] == (96, 30, 40)
+
+
 def test_class_weights_sqrt_inverse_frequency() -> None:
     t = np.full((4, 10, 10), pretrain.IGNORE_INDEX, np.uint8)
     t[:, :8] = 0          # 320 px of class 0

@@ -172,6 +172,17 @@ CONFIGS: dict[str, PretrainConfig] = {
         # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
         num_threads=2,
     ),
+    # known classes first (session 7): no dilation (output stride 32), the loss at half resolution and 192
+    # scenes x 4 frames make an iteration 1.5x cheaper, so 5200 fit in 665 s: val mIoU 0.611 (the issue's
+    # 0.60), but the uncertainty singles out the benchmark's towel and TV less well (AUROC .68 .70 and
+    # .86 .77 vs .92 .86 and .93 .88) and no benchmark goal is met (SCIM out IoU 22 / 20): not the default
+    "os32": PretrainConfig(
+        name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)),
+        val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)), frames_per_scene=4, val_frames_per_scene=8,
+        width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2), batch_size=8, iterations=5200, lr=3e-3,
+        warmup=50, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
+        file_name="base_resnet18os32_v3plus.pt", ema=0.998, amp="bf16", channels_last=True, num_threads=2,
+    ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
         # many scenes with few frames each: scene diversity matters more than frames (val mIoU .35 vs .21)
@@ -660,7 +671,7 @@ def _file_lock(path: Path) -> Iterator[None]:
 
 
 def cached_base_model(config: str = "default", progress: bool = False) -> Path:
-    """Path of the cached base model of ``config`` ("default" | "test"), training it once if absent.
+    """Path of the cached base model of ``config`` (a :data:`CONFIGS` name), training it once if absent.
 
     A file lock makes parallel callers (pytest workers, nodes) wait for one training run. For
     ``"default"`` the path is :func:`segmentation.default_checkpoint_path` when ``$SCIM_MODEL``
