@@ -37,6 +37,7 @@ default with 192 scenes x 4 frames (session 5)                         0.565    
 default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
 default, training seed 1 instead of 0 (session 5)                      0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
 default with 6600 iterations instead of 3300 (session 6)               0.627    0.876  .97 .94 / .80 .81 / .86 .80     1243
+``os32`` (session 7): output stride 32, ``loss_stride`` 2, 192 x 4, 5200 0.611    0.837  .86 .77 / .86 .84 / .68 .70      665
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -57,6 +58,15 @@ figures hold for the shipped model, not for the recipe. The default stays the 96
 Session 6: twice the iterations reach val mIoU 0.627 (0.60 is a matter of compute), but in 20.7 min, over the
 15-minute goal and far over what the demo's 15 minutes on an empty cache leave; in the benchmark that model
 finds no towel (SCIM out IoU 34 / 31).
+Session 7: without dilation (output stride 32) and with the loss at half resolution an iteration costs
+106 instead of 203 ms in a speed probe (batch 8 at 160x120, 2 threads), 7.8 it/s in training, so 5200
+iterations fit in 665 s and reach val mIoU **0.611** (curve: 0.535 at 3200, 0.591 at 4400, 0.607 at 4800),
+the issue's 0.60 within its 15 minutes. It is ``--config os32``, not the default: its uncertainty singles out
+the benchmark's towel far less well (AUROC above), and in the benchmark (``scim benchmark --model os32
+--frames 40 --n-calls 60 --nakajima-calls 30 --epochs 8``; run on the same weights, trained by a ``/tmp``
+script with these knobs: the config gives identical weights) SCIM finds neither the books nor the towel
+(out IoU TV 67 / 60, books 0 / 0, towel 0 / 0: 22 / 20 on average) and no goal is met. So far every model with a higher val mIoU than the shipped one has lost a
+novel object in the benchmark.
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
