@@ -166,32 +166,32 @@ class PretrainConfig:
         return d
 
 
+# the shipped base model (cache/models/base_resnet18_v3plus.pt); see the module docstring for the measurements
+_DEFAULT = PretrainConfig(
+    # 96 scenes x 8 frames: the session-3 recipe (48 x 16) reached val mIoU 0.60 on its own training
+    # scenes and 0.45 on held-out ones, so scene diversity is worth more than frames per scene
+    train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
+    frames_per_scene=8, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
+    batch_size=8, iterations=3300, lr=3e-3, warmup=50, val_every=300,
+    # weight average + bf16 / channels_last: 5.3 it/s vs 4.1 (session 4). The loss at half resolution
+    # (loss_stride=2, 6.7 it/s, 3800 it) gave val mIoU 0.553 vs 0.534 but lost the towel in the
+    # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60): not the default
+    ema=0.998, amp="bf16", channels_last=True,
+    # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
+    # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
+    num_threads=2,
+)
+
 CONFIGS: dict[str, PretrainConfig] = {
-    # the shipped base model (cache/models/base_resnet18_v3plus.pt); see the module docstring for the measurements
-    "default": PretrainConfig(
-        # 96 scenes x 8 frames: the session-3 recipe (48 x 16) reached val mIoU 0.60 on its own training
-        # scenes and 0.45 on held-out ones, so scene diversity is worth more than frames per scene
-        train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
-        frames_per_scene=8, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
-        batch_size=8, iterations=3300, lr=3e-3, warmup=50, val_every=300,
-        # weight average + bf16 / channels_last: 5.3 it/s vs 4.1 (session 4). The loss at half resolution
-        # (loss_stride=2, 6.7 it/s, 3800 it) gave val mIoU 0.553 vs 0.534 but lost the towel in the
-        # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60): not the default
-        ema=0.998, amp="bf16", channels_last=True,
-        # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
-        # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
-        num_threads=2,
-    ),
+    "default": _DEFAULT,
     # known classes first (session 7): no dilation (output stride 32), the loss at half resolution and 192
     # scenes x 4 frames make an iteration 1.5x cheaper, so 5200 fit in 665 s: val mIoU 0.611 (the issue's
     # 0.60), but the uncertainty singles out the benchmark's towel and TV less well (AUROC .68 .70 and
     # .86 .77 vs .92 .86 and .93 .88) and no benchmark goal is met (SCIM out IoU 22 / 20): not the default
-    "os32": PretrainConfig(
-        name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)),
-        val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)), frames_per_scene=4, val_frames_per_scene=8,
-        width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2), batch_size=8, iterations=5200, lr=3e-3,
-        warmup=50, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
-        file_name="base_resnet18os32_v3plus.pt", ema=0.998, amp="bf16", channels_last=True, num_threads=2,
+    "os32": replace(
+        _DEFAULT, name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
+        iterations=5200, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
+        file_name="base_resnet18os32_v3plus.pt",
     ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
