@@ -229,8 +229,9 @@ class Surface:
 class SurfaceSnapshot:
     """What :meth:`SemanticMap.surface` reads of the grid, copied (``SemanticMap.surface_snapshot``).
 
-    Why: the extraction (neighbour look-ups, normals, labels) takes 0.2-1.3 s on a 300-frame map
-    and, done on the grid, held the map lock that long; on a copy it runs while the map integrates.
+    Why: done on the grid, the extraction (neighbour look-ups, normals, labels) held the map lock
+    for all of it (0.2-1.3 s per message on a 300-frame map while the graph ran); on a copy it runs
+    while the map integrates, and the lock covers the copy alone (15 of 75 ms on the 7-Scenes map).
     Rows are compact: voxel ``v`` of the ``i``-th copied block is row ``i * res^3 + v``.
     """
 
@@ -247,12 +248,13 @@ class SurfaceSnapshot:
     unc_mean: torch.Tensor    # (m,) float32
     unc_weight: torch.Tensor  # (m,) float32
     color: torch.Tensor       # (m, 3) float32
+    _sorted: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, init=False, repr=False)
 
     def _rows_of_blocks(self, blk: torch.Tensor) -> torch.Tensor:
         """Copied-block row of block coordinates (N, 3), -1 where the block was not copied."""
-        if "_sorted" not in self.__dict__:  # built once per snapshot, outside any lock
-            self.__dict__["_sorted"] = torch.sort(_block_code(self.keys))
-        codes, order = self.__dict__["_sorted"]
+        if self._sorted is None:  # the block-code table, built once per snapshot, outside any lock
+            self._sorted = torch.sort(_block_code(self.keys))
+        codes, order = self._sorted
         q = _block_code(blk)
         pos = torch.searchsorted(codes, q).clamp(max=max(codes.shape[0] - 1, 0))
         if codes.shape[0] == 0:

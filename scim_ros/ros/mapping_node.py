@@ -364,8 +364,8 @@ class MappingNode(Node):
     def publish_voxels(self, force: bool = False) -> int:
         """Publish the map's surface voxels when the map changed and someone subscribes; returns the
         number of points (-1: nothing sent). Only the copy of the grid's arrays holds the map lock
-        (``SemanticMap.surface_snapshot``); the extraction (0.2-1.3 s on a 300-frame map while the graph
-        runs) works on the copy while frames integrate. It still takes CPU from them, so
+        (``SemanticMap.surface_snapshot``: 22 of 83 ms per message in ``bench/bench_graph.py``); the
+        extraction works on the copy while frames integrate. It still takes CPU from them, so
         ``voxels_max_duty`` caps the share of time spent here."""
         t0 = time.perf_counter()
         if not force:
