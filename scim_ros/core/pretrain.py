@@ -66,8 +66,8 @@ the benchmark's towel far less well (AUROC above), and in the benchmark (``scim 
 --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 8``; run on the same weights, trained by a ``/tmp``
 script with these knobs: the config gives identical weights) SCIM finds neither the books nor the towel
 (out IoU TV 67 / 60, books 0 / 0, towel 0 / 0: 22 / 20 on average) and no goal is met. Every model labels
-the towel a door; the shipped one is uncertain on 64 % of its pixels, this one on 9 %. So far every model
-with a higher val mIoU than the shipped one has lost a novel object in the benchmark.
+the towel a door; the shipped one is uncertain on 64 % of its pixels, this one on 9 %. Each of the four
+models with a higher val mIoU that went through the benchmark (sessions 4 to 7) lost a novel object there.
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
