@@ -206,6 +206,10 @@ def test_save_load_roundtrip_and_predict(tmp_path: Path) -> None:
     np.testing.assert_array_equal(r1.labels[0], r.labels[0])
     ids = np.array([1, 5, 41])[r.logits.argmax(1)]
     np.testing.assert_array_equal(ids, r.labels)
+    # labels without uncertainty (the validations during pretraining): the same ids
+    np.testing.assert_array_equal(s.predict_labels(rgb, batch_size=2), r.labels)
+    with pytest.raises(ValueError, match="uint8"):
+        s.predict_labels(rgb.astype(np.float32))
 
 
 def test_default_checkpoint_path(monkeypatch: pytest.MonkeyPatch) -> None:

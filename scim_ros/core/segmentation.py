@@ -675,6 +675,19 @@ class Segmenter:
             return {"logits": logits, "features": out["features"].float().contiguous(), "labels": self._ids[pred],
                     "uncertainty": u, "entropy": ent}
 
+    def predict_labels(self, rgb: np.ndarray, batch_size: int = 4) -> np.ndarray:
+        """uint8 RGB ``N x H x W x 3`` -> label ids ``N x H x W`` uint16: the network and the argmax
+        only, without uncertainty and entropy (less than half the time of :meth:`predict`)."""
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8 or len(rgb) == 0:
+            raise ValueError(f"rgb must be uint8 N x H x W x 3 with N >= 1, got {rgb.dtype} {rgb.shape}")
+        out = []
+        with torch.inference_mode():
+            for s in range(0, len(rgb), max(1, int(batch_size))):
+                x = preprocess(rgb[s:s + batch_size], self.meta, self.device, self.channels_last)
+                out.append(self._ids[self.model(x)["out"].argmax(1)].cpu().numpy().astype(np.uint16))
+        return np.concatenate(out)
+
     def predict(self, rgb: np.ndarray, batch_size: int = 4, return_logits: bool = True,
                 progress: Callable[[int], None] | None = None) -> SegmentationResult:
         """uint8 RGB ``N x H x W x 3`` (or ``H x W x 3``) -> :class:`SegmentationResult` (numpy, on CPU)."""
