@@ -238,7 +238,6 @@ class SurfaceSnapshot:
     voxel_size: float
     trunc: float
     block_resolution: int
-    torch_threads: int | None
     keys: torch.Tensor        # (n, 3) int64 block coordinates
     uid: torch.Tensor         # (n,) int64 block uids (global voxel ids)
     tsdf: torch.Tensor        # (n * res^3,) float32, normalised by the truncation
@@ -281,11 +280,8 @@ class SurfaceSnapshot:
     def surface(self) -> Surface:
         """Zero-crossing voxels: a candidate with ``|sdf| <= half a voxel`` or a sign change to an
         observed 6-neighbour.  These are the cells a ray-cast hit can land in, so rendered voxel
-        ids are (nearly always) found here."""
-        with thread_limits(self.torch_threads, None):
-            return self._surface()
-
-    def _surface(self) -> Surface:
+        ids are (nearly always) found here.  Runs with the process's torch threads as they are: it
+        may run beside the map's own calls, and thread counts are process-wide."""
         r, vs = self.block_resolution, self.voxel_size
         res3 = r**3
         dev = self.tsdf.device
@@ -887,8 +883,9 @@ class SemanticMap:
         return render(self, K, pose, width, height, **kwargs)
 
     def surface(self, weight_threshold: float = 1.0, band_voxels: float | None = None) -> Surface:
-        """Zero-crossing voxels (see :class:`SurfaceSnapshot`)."""
-        return self.surface_snapshot(weight_threshold, band_voxels).surface()
+        """Zero-crossing voxels (see :class:`SurfaceSnapshot`), with the map's thread counts."""
+        with thread_limits(self.torch_threads, self.o3d_threads):
+            return self.surface_snapshot(weight_threshold, band_voxels).surface()
 
     def surface_snapshot(self, weight_threshold: float = 1.0, band_voxels: float | None = None) -> SurfaceSnapshot:
         """Copy what the surface needs out of the grid: the TSDF and weight of the allocated blocks
@@ -908,7 +905,7 @@ class SemanticMap:
             lc = lin[cand]
             return SurfaceSnapshot(
                 voxel_size=self.voxel_size, trunc=self.trunc, block_resolution=self.block_resolution,
-                torch_threads=self.torch_threads, keys=keys, uid=self._uid[buf], tsdf=tsdf, weight=wgt,
+                keys=keys, uid=self._uid[buf], tsdf=tsdf, weight=wgt,
                 candidates=cand, counts=self._raw_counts()[lc],
                 unc_mean=_to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[lc],
                 unc_weight=_to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[lc],
