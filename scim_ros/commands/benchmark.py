@@ -114,6 +114,13 @@ def parse_scenes(text: str) -> list[SceneSpec]:
     return out
 
 
+def _trainer_default(name: str) -> Any:
+    """A default of the trainer's :class:`TrainConfig` (one place for the fine-tuning defaults)."""
+    from scim_ros.core.training import TrainConfig
+
+    return getattr(TrainConfig(), name)
+
+
 @dataclass
 class BenchConfig:
     """Everything that changes the numbers (stored in results.json and in each scene's cache key)."""
@@ -132,7 +139,7 @@ class BenchConfig:
     lr: float = 1e-4
     batch_size: int = 8
     # beyond the paper: the trainer's distillation weight on unlabelled pixels (0 = the paper's fine-tuning)
-    distill: float = 1.0
+    distill: float = field(default_factory=lambda: _trainer_default("distill"))
     threads: int = 2
     ablation: tuple[tuple[str, ...], ...] = (("segmentation",), ("segmentation", "geometric"),
                                              ("segmentation", "visual"), BASE_DESCRIPTORS)
@@ -864,9 +871,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneSpec]]:
     from scim_ros.core import descriptors as ds
-    from scim_ros.core.training import TrainConfig
-
-    tdefault = TrainConfig()
 
     q = args.quick
     size = args.size or ("160x120" if q else "320x240")
@@ -894,8 +898,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         frames=frames, width=width, height=height,
         n_calls=args.n_calls if args.n_calls is not None else (8 if q else 100),
         nakajima_calls=args.nakajima_calls if args.nakajima_calls is not None else (6 if q else 50),
-        epochs=args.epochs if args.epochs is not None else (1 if q else tdefault.epochs),
-        distill=args.distill if args.distill is not None else tdefault.distill,
+        epochs=args.epochs if args.epochs is not None else (1 if q else _trainer_default("epochs")),
+        distill=args.distill if args.distill is not None else _trainer_default("distill"),
         seed=args.seed, lr=args.lr, threads=args.threads, foundation=foundation,
         dino_weights=args.dino, imagenet_weights=args.imagenet, resnet_arch=args.resnet_arch,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250,

@@ -116,6 +116,17 @@ def _counts_int32(raw: torch.Tensor) -> torch.Tensor:
     return raw.to(torch.int32) & 0xFFFF if raw.dtype == torch.int16 else raw.to(torch.int32)
 
 
+def _voxel_semantics(cnt: torch.Tensor, unc_mean: torch.Tensor, unc_weight: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(labels int64, votes int64, uncertainty float32) of voxels from their int32 class counts and
+    uncertainty mean / weight: the label is the argmax (ties -> lowest id; torch returns the first
+    maximum), 0 without votes; the uncertainty NaN without any."""
+    best, arg = cnt.max(dim=1)
+    labels = torch.where(best > 0, arg + 1, torch.zeros_like(arg))
+    votes = cnt.sum(dim=1, dtype=torch.int64)
+    return labels, votes, torch.where(unc_weight > 0, unc_mean, torch.full_like(unc_mean, float("nan")))
+
+
 def _local_coords(r: int, device: torch.device) -> torch.Tensor:
     """(r^3, 3) local x, y, z of a block's voxels; row = linear index ``(z * r + y) * r + x``."""
     zz, yy, xx = torch.meshgrid(torch.arange(r), torch.arange(r), torch.arange(r), indexing="ij")
@@ -255,9 +266,9 @@ class SurfaceSnapshot:
             self._sorted = torch.sort(_block_code(self.keys))
         codes, order = self._sorted
         q = _block_code(blk)
-        pos = torch.searchsorted(codes, q).clamp(max=max(codes.shape[0] - 1, 0))
         if codes.shape[0] == 0:
             return torch.full_like(q, -1)
+        pos = torch.searchsorted(codes, q).clamp(max=codes.shape[0] - 1)
         return torch.where(codes[pos] == q, order[pos], torch.full_like(q, -1))
 
     def _neighbour(self, rows: torch.Tensor, bi: torch.Tensor, local: torch.Tensor, ax: int, sgn: int) -> torch.Tensor:
@@ -317,12 +328,7 @@ class SurfaceSnapshot:
         gmag = (norm.squeeze(1) * (self.trunc / vs)).clamp(min=1.0, max=4.0)
         centre = (coords.to(torch.float32) + 0.5) * vs
         points = centre - (sdf_m / gmag)[:, None] * normals
-        cnt = _counts_int32(self.counts[sel])
-        best, arg = cnt.max(dim=1)  # ties -> lowest id (torch returns the first maximum)
-        labels = torch.where(best > 0, arg + 1, torch.zeros_like(arg))
-        votes = cnt.sum(dim=1, dtype=torch.int64)
-        um, uw = self.unc_mean[sel], self.unc_weight[sel]
-        unc = torch.where(uw > 0, um, torch.full_like(um, float("nan")))
+        labels, votes, unc = _voxel_semantics(_counts_int32(self.counts[sel]), self.unc_mean[sel], self.unc_weight[sel])
         ids = self.uid[torch.div(rows, res3, rounding_mode="floor")] * res3 + rows % res3
         order = torch.argsort(ids)
         return Surface(
@@ -856,13 +862,9 @@ class SemanticMap:
             e = torch.zeros((0,), dtype=torch.int64, device=self._tdev)
             return e, e, torch.zeros((0,), dtype=torch.float32, device=self._tdev)
         uniq, inv = torch.unique(lin, return_inverse=True)
-        cnt = self._gather_counts(uniq)
-        best, arg = cnt.max(dim=1)  # ties -> lowest id (torch returns the first maximum)
-        votes = cnt.sum(dim=1, dtype=torch.int64)
-        labels = torch.where(best > 0, arg + 1, torch.zeros_like(arg))
-        um = _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[uniq]
-        uw = _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[uniq]
-        unc = torch.where(uw > 0, um, torch.full_like(um, float("nan")))
+        labels, votes, unc = _voxel_semantics(self._gather_counts(uniq),
+                                              _to_torch(self._vbg.attribute("unc_mean")).reshape(-1)[uniq],
+                                              _to_torch(self._vbg.attribute("unc_weight")).reshape(-1)[uniq])
         return labels[inv], votes[inv], unc[inv]
 
     def _linear_of_cells(self, cells: torch.Tensor) -> torch.Tensor:
