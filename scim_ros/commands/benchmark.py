@@ -844,7 +844,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "pixels without a pseudo-label, for every method (default: the trainer's, 1; 0 = the paper)")
     ap.add_argument("--lr", type=float, default=1e-3, help="fine-tuning learning rate (default: the trainer's 1e-3; 1e-4 did not learn the novel class on the small model)")
     ap.add_argument("--model", default=None,
-                    help="base checkpoint path, or a pretraining config name ('default', 'test'); default: 'default'")
+                    help="base checkpoint path, or a pretraining config name ('default', 'os32', 'test'); default: 'default'")
     ap.add_argument("--dino", default=None, help="DINO ViT-S/16 weights: adds the dino descriptor to SCIM")
     ap.add_argument("--imagenet", default=None, help="ImageNet ResNet weights: adds the imagenet descriptor to SCIM")
     ap.add_argument("--resnet-arch", default="resnet101", choices=("resnet50", "resnet101"))
