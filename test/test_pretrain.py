@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,20 @@ def test_novel_share_of_training_scenes() -> None:
     with_novel = [s for s in sets if s]
     assert 0.25 < len(with_novel) / len(sets) < 0.75
     assert all(set(s) <= set(classes.NOVEL_CLASS_IDS) for s in with_novel)
+    seeds = range(1000, 1192)
+    assert not any(pretrain.novel_for_seed(s, 0.0) for s in seeds) and all(pretrain.novel_for_seed(s, 1.0) for s in seeds)
+
+
+def test_training_scenes_follow_novel_share(tmp_path: Path) -> None:
+    """``novel_share=0`` trains on scenes without novel objects (seed 1001 has all three at the default 0.5);
+    the meta records what each scene was asked for, and a share out of range is refused before any data."""
+    cut = pretrain.train(replace(TINY, iterations=2, novel_share=0.0), tmp_path / "none.pt", progress=False, log=None)
+    scenes = torch.load(cut, map_location="cpu", weights_only=True)["meta"]["train"]["data"]["train"]
+    assert [s["novel_requested"] for s in scenes] == [[], []]
+    assert pretrain.novel_for_seed(1001) == (23, 25, 27)
+    with pytest.raises(ValueError, match="novel_share"):
+        pretrain.train(replace(TINY, novel_share=1.5), tmp_path / "bad.pt", progress=False, log=None)
+    assert not (tmp_path / "bad.pt").exists()
 
 
 def test_seeds_disjoint_from_evaluation() -> None:
@@ -212,3 +227,10 @@ def test_class_weights_sqrt_inverse_frequency() -> None:
         pretrain.class_weights(t, 40, "inverse")
     with pytest.raises(ValueError, match="every target is ignore"):
         pretrain.class_weights(np.full((2, 2), pretrain.IGNORE_INDEX, np.uint8), 40, "sqrt_inv")
+
+
+def test_pretrain_command_refuses_a_share_out_of_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from scim_ros.commands import pretrain as cmd
+
+    assert cmd.main(["--config", "test", "--novel-share", "2", "--out", str(tmp_path / "m.pt"), "--no-progress"]) == 1
+    assert "novel_share=2.0" in capsys.readouterr().err and not list(tmp_path.iterdir())

@@ -23,10 +23,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--amp", choices=("none", "bf16"), default=None,
                     help="bfloat16 autocast (default: the config's, bf16 for default); 'none' on a CPU without "
                          "native bfloat16, with --out and $SCIM_MODEL (another recipe: the cached default is retrained)")
+    ap.add_argument("--novel-share", type=float, default=None,
+                    help="share of training scenes with novel objects, their pixels ignored (default: the config's, "
+                         "0.5); 0 trains on scenes without any, as the paper's data (another recipe: use --out)")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     args = ap.parse_args(argv)
 
-    cfg = pretrain.get_config(args.config, num_threads=args.threads, seed=args.seed, amp=args.amp)
+    cfg = pretrain.get_config(args.config, num_threads=args.threads, seed=args.seed, amp=args.amp,
+                             novel_share=args.novel_share)
     iterations = args.iterations
     if iterations is None and args.epochs is not None:
         if args.epochs <= 0:

@@ -38,6 +38,8 @@ default with 384 scenes x 2 frames (session 5)                         0.542    
 default, training seed 1 instead of 0 (session 5)                      0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
 default with 6600 iterations instead of 3300 (session 6)               0.627    0.876  .97 .94 / .80 .81 / .86 .80     1243
 ``os32`` (session 7): output stride 32, ``loss_stride`` 2, 192 x 4, 5200 0.611    0.837  .86 .77 / .86 .84 / .68 .70      665
+``os32`` with ``novel_share`` 0: no novel object in training (s. 8)      0.506    0.793  .71 .60 / .85 .88 / .88 .85      601
+``os32`` + LogitNorm, tau 0.04 (session 8, not kept)                    0.594    0.823  .41 .38 / .81 .80 / .54 .62      617
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -68,6 +70,17 @@ script with these knobs: the config gives identical weights) SCIM finds neither 
 (out IoU TV 67 / 60, books 0 / 0, towel 0 / 0: 22 / 20 on average) and no goal is met. Every model labels
 the towel a door; the shipped one is uncertain on 64 % of its pixels, this one on 9 %. Each of the four
 models with a higher val mIoU that went through the benchmark (sessions 4 to 7) lost a novel object there.
+Session 8, three ways to keep the novel objects uncertain with the ``os32`` recipe, none kept (the same
+``/tmp`` AUROC probe on the benchmark scenes, 40 frames per trajectory, 2 threads): (1) training scenes without
+any novel object (``novel_share=0``, the paper's data drops the images of its outlier classes): the towel is
+singled out again (.88 / .85) but the TV is called a picture (.71 / .60) and val mIoU falls to 0.506, most in
+the classes that hold the novel objects in the validation scenes (IoU against the ``os32`` model: bookshelf 83 ->
+30, cabinet 58 -> 39; curtain 77 -> 20), which such training never shows filled;
+(2) LogitNorm (Wei et al. 2022, the loss on logits divided by 0.04 times their norm): val mIoU 0.594, but the
+raw max logit no longer ranks the novel objects (TV .41 / .38); (3) SML's per-class standardisation of the max
+logit (mean / std per predicted class on 48 training scenes x 4 frames, then the same post-processing), applied
+to the ``os32`` and the shipped models: lower on every scene (os32 TV .86 -> .72, towel .68 -> .61; shipped TV
+.93 -> .90, towel .92 -> .86), as the paper found in dropping it.
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
@@ -150,6 +163,9 @@ class PretrainConfig:
     # frame's known classes (f_c: pixel share in the training set): rare small objects (boxes,
     # pillows, props) fall into more crops, without weighting the loss
     rare_crop: float = 0.0
+    # share of the training scenes that contain novel objects (their pixels ignored): 0 trains on
+    # scenes without any, as the paper's data, which drops the images of its outlier classes
+    novel_share: float = 0.5
 
     def validate(self) -> None:
         """Reject knobs out of range before any data is generated or loaded."""
@@ -157,6 +173,8 @@ class PretrainConfig:
             raise ValueError(f"pretrain config amp={self.amp!r}: choose 'none' or 'bf16'")
         if int(self.loss_stride) < 1 or not 0.0 <= self.rare_crop <= 1.0:
             raise ValueError(f"pretrain config loss_stride={self.loss_stride} (>= 1), rare_crop={self.rare_crop} (0..1)")
+        if not 0.0 <= self.novel_share <= 1.0:
+            raise ValueError(f"pretrain config novel_share={self.novel_share}: must be in [0, 1]")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"pretrain config ema={self.ema}: must be in [0, 1)")
 
@@ -523,7 +541,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
 
     load_start = os.getloadavg()
     t_data, c_data = time.perf_counter(), time.process_time()
-    train_set = load_frames(cfg.train_seeds, cfg.frames_per_scene, cfg.width, cfg.height, progress=progress)
+    train_set = load_frames(cfg.train_seeds, cfg.frames_per_scene, cfg.width, cfg.height,
+                            novel=lambda s: novel_for_seed(s, cfg.novel_share), progress=progress)
     # validation scenes all contain the novel classes: calibration of delta and AUROC need them
     val_set = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
                           novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress)
