@@ -37,9 +37,12 @@ default with 192 scenes x 4 frames (session 5)                         0.565    
 default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
 default, training seed 1 instead of 0 (session 5)                      0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
 default with 6600 iterations instead of 3300 (session 6)               0.627    0.876  .97 .94 / .80 .81 / .86 .80     1243
-``os32`` (session 7): output stride 32, ``loss_stride`` 2, 192 x 4, 5200 0.611    0.837  .86 .77 / .86 .84 / .68 .70      665
-``os32`` with ``novel_share`` 0: no novel object in training (s. 8)      0.506    0.793  .71 .60 / .85 .88 / .88 .85      601
-``os32`` + LogitNorm, tau 0.04 (session 8, not kept)                    0.594    0.823  .41 .38 / .81 .80 / .54 .62      617
+``os32`` (s. 7): output stride 32, ``loss_stride`` 2, 192 x 4, 5200 it  0.611    0.837  .86 .77 / .86 .84 / .68 .70     665
+``os32`` 5200 it, training seed 1 instead of 0 (session 8)              0.574    0.830  .85 .75 / .87 .87 / .80 .76     614
+``os32`` 6000 it (session 8: the config now), seed 0                    0.631    0.856  .90 .82 / .87 .86 / .65 .72     674
+``os32`` 6000 it, training seed 1                                       0.621    0.802  .92 .85 / .81 .82 / .62 .66     699
+``os32`` 5200 it, ``novel_share`` 0: no novel object in training        0.506    0.793  .71 .60 / .85 .88 / .88 .85     601
+``os32`` 5200 it + LogitNorm, tau 0.04 (not kept)                       0.594    0.823  .41 .38 / .81 .80 / .54 .62     617
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -70,7 +73,13 @@ script with these knobs: the config gives identical weights) SCIM finds neither 
 (out IoU TV 67 / 60, books 0 / 0, towel 0 / 0: 22 / 20 on average) and no goal is met. Every model labels
 the towel a door; the shipped one is uncertain on 64 % of its pixels, this one on 9 %. Each of the four
 models with a higher val mIoU that went through the benchmark (sessions 4 to 7) lost a novel object there.
-Session 8, three ways to keep the novel objects uncertain with the ``os32`` recipe, none kept (the same
+Session 8: a second training seed of the 5200-iteration ``os32`` recipe reached only 0.574, so the config now
+runs 6000 iterations: val mIoU **0.631 / 0.621** with seeds 0 / 1 in 674 / 699 s of training (8.9 / 8.6 it/s),
+the issue's goals over two seeds; the towel stays confidently a door (AUROC rows above). Benchmark of the
+seed-0 model (the command above with ``--model`` its file, 10.5 min): base mIoU 49 / 46 (shipped 43 / 39),
+SCIM out IoU TV 56 / 44, books 51 / 45, towel 0 / 0 (36 / 30 on average, goal 40), SCIM's mIoU under the base
+model's on the towel scene, Nakajima ahead on out IoU: no goal met.
+Three ways to keep the novel objects uncertain with the ``os32`` recipe, none kept (the same
 ``/tmp`` AUROC probe on the benchmark scenes, 40 frames per trajectory, 2 threads): (1) training scenes without
 any novel object (``novel_share=0``, the paper's data drops the images of its outlier classes): the towel is
 singled out again (.88 / .85) but the TV is called a picture (.71 / .60) and val mIoU falls to 0.506, most in
@@ -204,12 +213,13 @@ _DEFAULT = PretrainConfig(
 CONFIGS: dict[str, PretrainConfig] = {
     "default": _DEFAULT,
     # known classes first (session 7): no dilation (output stride 32), the loss at half resolution and 192
-    # scenes x 4 frames make an iteration 1.5x cheaper, so 5200 fit in 665 s: val mIoU 0.611 (the issue's
-    # 0.60), but the uncertainty singles out the benchmark's towel and TV less well (AUROC .68 .70 and
-    # .86 .77 vs .92 .86 and .93 .88) and no benchmark goal is met (SCIM out IoU 22 / 20): not the default
+    # scenes x 4 frames make an iteration 1.5x cheaper; 6000 iterations (session 8) fit in 674 / 699 s and
+    # reach val mIoU 0.631 / 0.621 with training seeds 0 / 1 (5200: 0.611 / 0.574), the 0.60, but
+    # the uncertainty singles out the benchmark's towel less well (AUROC .65 .72 / .62 .66 vs .92 .86) and
+    # SCIM loses the books and the towel in the benchmark (see the module docstring): not the default
     "os32": replace(
         _DEFAULT, name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
-        iterations=5200, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
+        iterations=6000, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
         file_name="base_resnet18os32_v3plus.pt",
     ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
