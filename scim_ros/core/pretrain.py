@@ -216,7 +216,7 @@ CONFIGS: dict[str, PretrainConfig] = {
     # scenes x 4 frames make an iteration 1.5x cheaper; 6000 iterations (session 8) fit in 674 / 699 s and
     # reach val mIoU 0.631 / 0.621 with training seeds 0 / 1 (5200: 0.611 / 0.574), the 0.60, but
     # the uncertainty singles out the benchmark's towel less well (AUROC .65 .72 / .62 .66 vs .92 .86) and
-    # SCIM loses the books and the towel in the benchmark (see the module docstring): not the default
+    # SCIM loses the towel in the benchmark, no goal met (see the module docstring): not the default
     "os32": replace(
         _DEFAULT, name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
         iterations=6000, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
