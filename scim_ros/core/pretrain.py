@@ -89,7 +89,7 @@ the classes that hold the novel objects in the validation scenes (IoU against th
 raw max logit no longer ranks the novel objects (TV .41 / .38); (3) SML's per-class standardisation of the max
 logit (mean / std per predicted class on 48 training scenes x 4 frames, then the same post-processing), applied
 to the ``os32`` and the shipped models: lower on every scene (os32 TV .86 -> .72, towel .68 -> .61; shipped TV
-.93 -> .90, towel .92 -> .86), as the paper found in dropping it.
+.93 -> .90, towel .92 -> .86), which supports the paper's leaving it out.
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
