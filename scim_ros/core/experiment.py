@@ -65,32 +65,23 @@ def predict_scene(segmenter: Any, scene: str | os.PathLike, every: int = 1, batc
 
 
 def predict_labels(segmenter: Any, rgb: np.ndarray, batch_size: int = 4) -> np.ndarray:
-    """Label ids ``N x H x W`` (uint16) of a ``core.segmentation.Segmenter`` on uint8 RGB ``N x H x W x 3``.
+    """Label ids ``N x H x W`` (uint16) of a segmenter on uint8 RGB ``N x H x W x 3`` (or one ``H x W x 3``).
 
-    Why not ``Segmenter.predict``: evaluation needs the argmax only; the uncertainty (SML boundary
-    suppression) costs more than the network itself on a CPU. Objects without ``.model``/``.meta``
-    (duck-typed segmenters) fall back to ``predict``.
+    Why not ``predict``: evaluation needs the argmax only; the uncertainty (SML boundary suppression)
+    costs more than the network itself on a CPU, so a :class:`~scim_ros.core.segmentation.Segmenter`
+    runs :meth:`~scim_ros.core.segmentation.Segmenter.predict_labels`. Duck-typed segmenters without
+    it fall back to ``predict``.
     """
     rgb = np.asarray(rgb)
     if rgb.ndim == 3:
         rgb = rgb[None]
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be uint8 N x H x W x 3, got {rgb.dtype} {rgb.shape}")
-    model, meta = getattr(segmenter, "model", None), getattr(segmenter, "meta", None)
-    if model is None or meta is None:
+    if len(rgb) == 0:
+        return np.zeros((0,) + rgb.shape[1:3], np.uint16)
+    if not hasattr(segmenter, "predict_labels"):
         return np.asarray(segmenter.predict(rgb, batch_size=batch_size, return_logits=False).labels, np.uint16)
-    import torch
-
-    from scim_ros.core.segmentation import preprocess
-
-    device = getattr(segmenter, "device", torch.device("cpu"))
-    ids = torch.tensor([int(i) for i in meta["class_ids"]], dtype=torch.int32, device=device)
-    out = []
-    with torch.inference_mode():
-        for s in range(0, len(rgb), batch_size):
-            x = preprocess(rgb[s:s + batch_size], meta, device, getattr(segmenter, "channels_last", False))
-            out.append(ids[model(x)["out"].argmax(1)].cpu().numpy().astype(np.uint16))
-    return np.concatenate(out) if out else np.zeros((0,) + rgb.shape[1:3], np.uint16)
+    return segmenter.predict_labels(rgb, batch_size=batch_size)
 
 
 def evaluate_arrays(segmenter: Any, colors: Sequence[np.ndarray], gts: Sequence[np.ndarray],

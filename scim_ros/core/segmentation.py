@@ -681,10 +681,10 @@ class Segmenter:
         rgb = np.asarray(rgb)
         if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8 or len(rgb) == 0:
             raise ValueError(f"rgb must be uint8 N x H x W x 3 with N >= 1, got {rgb.dtype} {rgb.shape}")
-        out = []
+        out, bs = [], max(1, int(batch_size))
         with torch.inference_mode():
-            for s in range(0, len(rgb), max(1, int(batch_size))):
-                x = preprocess(rgb[s:s + batch_size], self.meta, self.device, self.channels_last)
+            for s in range(0, len(rgb), bs):
+                x = preprocess(rgb[s:s + bs], self.meta, self.device, self.channels_last)
                 out.append(self._ids[self.model(x)["out"].argmax(1)].cpu().numpy().astype(np.uint16))
         return np.concatenate(out)
 
