@@ -112,8 +112,10 @@ def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
 
 
 def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
-    """EMA state, bfloat16 autocast, channels_last, the coarser loss and rare-class crops: resumable, in the meta."""
-    cfg = pretrain.get_config(TINY, ema=0.9, amp="bf16", channels_last=True, loss_stride=2, rare_crop=0.5)
+    """EMA state, bfloat16 autocast, channels_last, the coarser loss, rare-class crops and pasted outliers:
+    resumable, in the meta."""
+    cfg = pretrain.get_config(TINY, ema=0.9, amp="bf16", channels_last=True, loss_stride=2, rare_crop=0.5,
+                              outlier_paste=0.5)
     a, b = train_whole_and_resumed(cfg, tmp_path)
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
@@ -127,6 +129,41 @@ def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
         pretrain.train(pretrain.get_config(TINY, ema=1.0), tmp_path / "x.pt", progress=False, log=None)
     with pytest.raises(ValueError, match="loss_stride"):
         pretrain.train(pretrain.get_config(TINY, loss_stride=0), tmp_path / "x.pt", progress=False, log=None)
+    with pytest.raises(ValueError, match="outlier_paste"):
+        pretrain.train(pretrain.get_config(TINY, outlier_paste=1.5), tmp_path / "x.pt", progress=False, log=None)
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_pasted_outliers_are_ignored_patterned_and_reproducible() -> None:
+    """Each crop (share 1) gets one patch: its targets become ignore, the mask marks exactly them, the rest of
+    the crop is untouched, the patch is a pattern (not a flat colour), and the same generator seed pastes the same."""
+    x = torch.full((6, 3, 48, 64), 100.0)
+    y = torch.zeros((6, 48, 64), dtype=torch.long)
+    x1, y1, m1 = pretrain.paste_outliers(x, y, torch.Generator().manual_seed(3), 1.0)
+    x2, y2, m2 = pretrain.paste_outliers(x, y, torch.Generator().manual_seed(3), 1.0)
+    assert torch.equal(x1, x2) and torch.equal(y1, y2) and torch.equal(m1, m2)
+    assert torch.equal(y1 == pretrain.IGNORE_INDEX, m1) and torch.equal(y, torch.zeros_like(y))  # inputs kept
+    assert torch.equal(x1.permute(1, 0, 2, 3)[:, ~m1], x.permute(1, 0, 2, 3)[:, ~m1])
+    for i in range(6):
+        assert 0 < int(m1[i].sum()) < 0.5 * 48 * 64
+        assert float(x1[i][:, m1[i]].std(dim=1).max()) > 2  # a pattern (faint or strong), never one flat colour
+    x0, y0, m0 = pretrain.paste_outliers(x, y, torch.Generator().manual_seed(3), 0.0)
+    assert torch.equal(x0, x) and torch.equal(y0, y) and not m0.any()
+
+
+def test_outlier_loss_pushes_the_logsumexp_under_the_margin() -> None:
+    logits = torch.zeros(1, 4, 2, 2)
+    logits[0, 0] = 10.0
+    mask = torch.zeros(1, 2, 2, dtype=torch.bool)
+    assert float(pretrain.outlier_loss(logits, mask, 4.0)) == 0.0  # no outlier pixel
+    mask[0, 0, 0] = True
+    z = logits.clone().requires_grad_(True)
+    loss = pretrain.outlier_loss(z, mask, 4.0)
+    lse = float(torch.logsumexp(logits[0, :, 0, 0], 0))
+    assert float(loss) == pytest.approx((lse - 4.0) ** 2, rel=1e-5)
+    loss.backward()
+    assert float(z.grad[0, 0, 0, 0]) > 0 and float(z.grad[0, :, 1, 1].abs().sum()) == 0  # only masked pixels
+    assert float(pretrain.outlier_loss(logits - 20.0, mask, 4.0)) == 0.0  # already under the margin
 
 
 def test_rare_class_crops_hold_the_drawn_class() -> None:
@@ -198,12 +235,12 @@ def test_default_config_is_the_default_architecture() -> None:
 
 
 def test_os32_config_changes_only_its_documented_knobs() -> None:
-    """``--config os32`` (the session-7 recipe that reaches val mIoU 0.611) is the default recipe but for
+    """``--config os32`` (val mIoU 0.624 / 0.634 over two seeds with pasted outliers) is the default recipe but for
     the knobs its comment names, and it writes its own file, never the shipped model's."""
     d, o = pretrain.CONFIGS["default"].to_meta(), pretrain.CONFIGS["os32"].to_meta()
     changed = {k for k in d if d[k] != o[k]}
     assert changed == {"name", "train_seeds", "frames_per_scene", "iterations", "val_every", "model",
-                       "loss_stride", "file_name"}
+                       "loss_stride", "outlier_paste", "file_name"}
     assert o["model"] == {**d["model"], "output_stride": 32} and o["file_name"] != d["file_name"]
     assert len(o["train_seeds"]) * o["frames_per_scene"] == len(d["train_seeds"]) * d["frames_per_scene"]
     pretrain.CONFIGS["os32"].validate()
@@ -234,3 +271,5 @@ def test_pretrain_command_refuses_a_share_out_of_range(tmp_path: Path, capsys: p
 
     assert cmd.main(["--config", "test", "--novel-share", "2", "--out", str(tmp_path / "m.pt"), "--no-progress"]) == 1
     assert "novel_share=2.0" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    assert cmd.main(["--config", "test", "--outlier-paste", "-0.5", "--out", str(tmp_path / "m.pt"), "--no-progress"]) == 1
+    assert "outlier_paste=-0.5" in capsys.readouterr().err and not list(tmp_path.iterdir())

@@ -26,11 +26,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--novel-share", type=float, default=None,
                     help="share of training scenes with novel objects, their pixels ignored (default: the config's, "
                          "0.5); 0 trains on scenes without any, as the paper's data (another recipe: use --out)")
+    ap.add_argument("--outlier-paste", type=float, default=None,
+                    help="share of the training crops given a pasted procedural object whose max logit is pushed "
+                         "down (outlier exposure without the novel classes; default: the config's)")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     args = ap.parse_args(argv)
 
     cfg = pretrain.get_config(args.config, num_threads=args.threads, seed=args.seed, amp=args.amp,
-                             novel_share=args.novel_share)
+                             novel_share=args.novel_share, outlier_paste=args.outlier_paste)
     iterations = args.iterations
     if iterations is None and args.epochs is not None:
         if args.epochs <= 0:

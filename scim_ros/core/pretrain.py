@@ -43,6 +43,9 @@ default with 6600 iterations instead of 3300 (session 6)               0.627    
 ``os32`` 6000 it, training seed 1                                       0.621    0.802  .92 .85 / .81 .82 / .62 .66     699
 ``os32`` 5200 it, ``novel_share`` 0: no novel object in training        0.506    0.793  .71 .60 / .85 .88 / .88 .85     601
 ``os32`` 5200 it + LogitNorm, tau 0.04 (not kept)                       0.594    0.823  .41 .38 / .81 .80 / .54 .62     617
+``os32`` 6000 it + pasted outliers, strong contrast only (s. 9), seed 0  0.587    0.940  .99 .98 / .86 .86 / .77 .74     734
++ faint to strong contrast (``outlier_paste`` 0.5: the config now), s. 0  0.624    0.948  .99 .97 / .91 .92 / .89 .86     746
+the same, training seed 1                                              0.634    0.946  .99 .98 / .84 .85 / .94 .91     772
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -90,6 +93,20 @@ raw max logit no longer ranks the novel objects (TV .41 / .38); (3) SML's per-cl
 logit (mean / std per predicted class on 48 training scenes x 4 frames, then the same post-processing), applied
 to the ``os32`` and the shipped models: lower on every scene (os32 TV .86 -> .72, towel .68 -> .61; shipped TV
 .93 -> .90, towel .92 -> .86), which supports the paper's leaving it out.
+Session 9: outlier exposure without the novel classes (``outlier_paste``, :func:`paste_outliers`): half of the
+training crops get one procedural patch (random shape, two random colours, smooth noise / stripes / checks), its
+pixels ignored by the cross-entropy and their logsumexp pushed under 4 by a squared hinge (weight 0.1; the energy
+loss of Liu et al. 2020, whose logsumexp bounds the max logit the uncertainty reads). With the ``os32`` recipe it
+lifts the validation AUROC from 0.86 / 0.80 to **0.948 / 0.946** (seeds 0 / 1) at val mIoU **0.624 / 0.634** in
+746 / 772 s of training, and the benchmark-scene AUROC of every novel object to the shipped model's level or above
+(rows above); the first try, patches of strongly contrasting colours only, cost val mIoU (0.587) and left the towel
+at .77 / .74. The benchmark (the command above with ``--model`` each file, about 10 min each) now meets two of its
+three goals with either seed: SCIM out IoU 51 / 47 (seed 0) and 51 / 50 (seed 1) on average (goal 40), above
+every baseline; but SCIM's mIoU falls under the stronger base model's in the books scene's new trajectory
+(45.9 vs 50.3; 46.2 vs 49.7) and in the towel scene (43.0 vs 53.1 and 34.5 vs 37.8; 47.0 vs 49.5 and 36.2 vs 42.5),
+and the towel is still lost: seed 0 keeps it confident (12 % of its pixels uncertain), with seed 1 76 % of them are
+uncertain and the seg + visual clustering turns it into a novel class (pseudo-label out IoU 57), but the clustering
+kept for SCIM (seg + geom + visual, 5 clusters) merges it. So ``os32`` gets the outliers, the default stays.
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
@@ -175,6 +192,14 @@ class PretrainConfig:
     # share of the training scenes that contain novel objects (their pixels ignored): 0 trains on
     # scenes without any, as the paper's data, which drops the images of its outlier classes
     novel_share: float = 0.5
+    # outlier exposure with procedural objects (never the novel classes): the share of the training crops
+    # that get one pasted patch of random shape, colours and pattern (:func:`paste_outliers`), its pixels
+    # ignored by the cross-entropy and their logsumexp pushed under ``outlier_margin`` by a squared hinge
+    # weighted ``outlier_weight`` (the energy loss of Liu et al. 2020; the logsumexp bounds the max logit
+    # that the uncertainty reads): a confident model learns that an unfamiliar surface is no known class
+    outlier_paste: float = 0.0
+    outlier_weight: float = 0.1
+    outlier_margin: float = 4.0
 
     def validate(self) -> None:
         """Reject knobs out of range before any data is generated or loaded."""
@@ -184,6 +209,9 @@ class PretrainConfig:
             raise ValueError(f"pretrain config loss_stride={self.loss_stride} (>= 1), rare_crop={self.rare_crop} (0..1)")
         if not 0.0 <= self.novel_share <= 1.0:
             raise ValueError(f"pretrain config novel_share={self.novel_share}: must be in [0, 1]")
+        if not 0.0 <= self.outlier_paste <= 1.0 or self.outlier_weight < 0:
+            raise ValueError(f"pretrain config outlier_paste={self.outlier_paste} (0..1), "
+                             f"outlier_weight={self.outlier_weight} (>= 0)")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"pretrain config ema={self.ema}: must be in [0, 1)")
 
@@ -213,14 +241,15 @@ _DEFAULT = PretrainConfig(
 CONFIGS: dict[str, PretrainConfig] = {
     "default": _DEFAULT,
     # known classes first (session 7): no dilation (output stride 32), the loss at half resolution and 192
-    # scenes x 4 frames make an iteration 1.5x cheaper; 6000 iterations (session 8) fit in 674 / 699 s and
-    # reach val mIoU 0.631 / 0.621 with training seeds 0 / 1 (5200: 0.611 / 0.574), the issue's 0.60, but
-    # the uncertainty singles out the benchmark's towel less well (AUROC .65 .72 / .62 .66 vs .92 .86) and
-    # SCIM loses the towel in the benchmark, no goal met (see the module docstring): not the default
+    # scenes x 4 frames make an iteration 1.5x cheaper; 6000 iterations (session 8) reach the issue's 0.60.
+    # Pasted outliers (session 9) keep the novel objects uncertain: val mIoU 0.624 / 0.634 and AUROC 0.948 /
+    # 0.946 with training seeds 0 / 1 in 746 / 772 s; in the benchmark SCIM's out IoU is 51 / 47 and 51 / 50
+    # (goal 40), but its mIoU falls under this stronger base model's in two scenes and the towel is lost (see
+    # the module docstring): not the default
     "os32": replace(
         _DEFAULT, name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
         iterations=6000, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
-        file_name="base_resnet18os32_v3plus.pt",
+        outlier_paste=0.5, file_name="base_resnet18os32_v3plus.pt",
     ),
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
@@ -398,6 +427,70 @@ def augment_batch(rgb: np.ndarray, targets: np.ndarray, crop: tuple[int, int], s
     x = (x - mean) * contrast.view(b, 1, 1, 1) + mean
     x = torch.einsum("bij,bjhw->bihw", _hue_matrix(hue), x) * bright.view(b, 1, 1, 1)
     return x.clamp(0, 255), y
+
+
+def paste_outliers(x: torch.Tensor, y: torch.Tensor, gen: torch.Generator, share: float
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Paste one procedural object into about ``share`` of the crops: (RGB, targets, outlier mask).
+
+    Why: a model trained only on known classes is as sure of its label on an unfamiliar surface as on a
+    familiar one (the more accurate, the surer). The patches are generic, drawn from no class: a rectangle,
+    an ellipse or a noise blob covering 10 to 45 % of each side, two random colours (faint to strong contrast)
+    mixed by smooth noise, stripes or checks at a random scale and angle, with fine grain and a shading ramp.
+    Their targets become ignore; the mask marks them for the outlier loss. ``x``: float RGB 0..255, B x 3 x h x w.
+    """
+    b, _, h, w = x.shape
+    mask = torch.zeros(b, h, w, dtype=torch.bool)
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+
+    def u(lo: float = 0.0, hi: float = 1.0, n: int = 1) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(n, generator=gen)
+
+    def noise(cells: int) -> torch.Tensor:
+        g = torch.rand(1, 1, cells + 1, cells + 1, generator=gen)
+        return F.interpolate(g, size=(h, w), mode="bicubic", align_corners=True)[0, 0].clamp(0, 1)
+
+    x, y = x.clone(), y.clone()
+    for i in range(b):
+        if float(u()) >= share:
+            continue
+        ph, pw = float(u(0.1, 0.45)) * h, float(u(0.1, 0.45)) * w
+        cy, cx = float(u(0, h)), float(u(0, w))
+        dy, dx = (yy - cy) / (ph / 2), (xx - cx) / (pw / 2)
+        shape = int(torch.randint(0, 3, (1,), generator=gen))
+        m = (dy.abs() <= 1) & (dx.abs() <= 1) if shape == 0 else dy ** 2 + dx ** 2 <= 1
+        if shape == 2:  # a blob inside the ellipse (the ellipse itself if the noise leaves nothing)
+            blob = m & (noise(int(torch.randint(3, 7, (1,), generator=gen))) > 0.45)
+            m = blob if blob.any() else m
+        pattern = int(torch.randint(0, 3, (1,), generator=gen))
+        if pattern == 0:
+            t = noise(int(torch.randint(2, 9, (1,), generator=gen)))
+        else:
+            ang, period = float(u(0, math.pi)), float(u(3, 20))
+            a = (xx * math.cos(ang) + yy * math.sin(ang)) / period
+            if pattern == 1:
+                t = (torch.sin(2 * math.pi * a) > 0).float()
+            else:
+                bb = (-xx * math.sin(ang) + yy * math.cos(ang)) / period
+                t = ((torch.floor(a) + torch.floor(bb)) % 2).float()
+        c1 = u(0, 255, 3)
+        c2 = (c1 + float(u(0.1, 1.0)) * u(80, 176, 3)) % 256  # contrast from faint to strong
+        c1, c2 = c1.view(3, 1, 1), c2.view(3, 1, 1)
+        tex = c1 * (1 - t) + c2 * t
+        tex = tex * (1 + float(u(0, 0.3)) * (torch.rand(1, h, w, generator=gen) - 0.5))
+        tex = tex * (1 + float(u(-0.3, 0.3)) * dy.clamp(-1, 1))
+        x[i] = torch.where(m, tex.clamp(0, 255), x[i])
+        y[i][m] = IGNORE_INDEX
+        mask[i] = m
+    return x, y, mask
+
+
+def outlier_loss(logits: torch.Tensor, mask: torch.Tensor, margin: float) -> torch.Tensor:
+    """Squared hinge on the logsumexp of the outlier pixels over ``margin`` (0 without any)."""
+    if not mask.any():
+        return logits.new_zeros(())
+    lse = torch.logsumexp(logits.float(), dim=1)[mask]
+    return F.relu(lse - margin).pow(2).mean()
 
 
 def normalise_float(x255: torch.Tensor, meta: dict[str, Any]) -> torch.Tensor:
@@ -638,6 +731,9 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             pos += cfg.batch_size
             x, y = augment_batch(train_set.rgb[idx], train_targets[idx], cfg.crop, cfg.scale_range, gen,
                                  cfg.rare_crop, class_draw)
+            omask = None
+            if cfg.outlier_paste > 0:
+                x, y, omask = paste_outliers(x, y, gen, cfg.outlier_paste)
             x, y = normalise_float(x, meta).to(device), y.to(device)
             if cfg.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
@@ -645,11 +741,15 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             if cfg.loss_stride > 1:
                 out_size = (-(-y.shape[1] // cfg.loss_stride), -(-y.shape[2] // cfg.loss_stride))
                 y = F.interpolate(y[:, None].float(), size=out_size, mode="nearest")[:, 0].long()
+                if omask is not None:
+                    omask = F.interpolate(omask[:, None].float(), size=out_size, mode="nearest")[:, 0] > 0.5
             with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
                 outd = model(x, out_size=out_size)
             loss = F.cross_entropy(outd["out"].float(), y, weight=weights, ignore_index=IGNORE_INDEX)
             if "aux" in outd:
                 loss = loss + 0.4 * F.cross_entropy(outd["aux"].float(), y, weight=weights, ignore_index=IGNORE_INDEX)
+            if omask is not None and cfg.outlier_weight > 0:
+                loss = loss + cfg.outlier_weight * outlier_loss(outd["out"], omask.to(device), cfg.outlier_margin)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
