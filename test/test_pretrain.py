@@ -106,7 +106,8 @@ def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
     assert [s["seed"] for s in tr["data"]["train"]] == [1000, 1001] and tr["data"]["train_frames"] == 6
     assert [s["seed"] for s in tr["data"]["val"]] == [900] and tr["iterations"] == 4
     assert [h["iteration"] for h in tr["history"]] == [2, 4]
-    assert tr["train_cpu_s"] > 0 and tr["threads"] == 1 and len(tr["loadavg_start"]) == 3  # honest timing
+    # honest timing (the CPU seconds are kept to the millisecond: 4 tiny iterations can take under 0.05 s)
+    assert tr["train_cpu_s"] > 0 and tr["threads"] == 1 and len(tr["loadavg_start"]) == 3
     assert tr["val"]["miou"] == pytest.approx(max(h["miou"] for h in tr["history"]), abs=1e-3)  # best kept
     assert not pretrain.last_state_path(tmp_path / "cut.pt").exists()
 

@@ -792,7 +792,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
                                           "train_frames": len(train_set), "val_frames": len(val_set)},
         "iterations": cfg.iterations, "iterations_this_run": iters_run, "train_time_s": round(train_time, 1),
         "it_per_s": round(iters_run / max(train_time, 1e-9), 3) if iters_run else None,
-        "data_time_s": round(t_data, 1), "data_cpu_s": round(c_data, 1), "train_cpu_s": round(train_cpu, 1),
+        "data_time_s": round(t_data, 1), "data_cpu_s": round(c_data, 1), "train_cpu_s": round(train_cpu, 3),
         "threads": torch.get_num_threads(), "loadavg_start": [round(v, 2) for v in load_start],
         "loadavg_end": [round(v, 2) for v in os.getloadavg()], "history": history,
         "val": {k: v for k, v in r.items() if not k.startswith("_")},
