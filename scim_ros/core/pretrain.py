@@ -39,13 +39,13 @@ default, training seed 1 instead of 0 (session 5)                      0.522    
 default with 6600 iterations instead of 3300 (session 6)               0.627    0.876  .97 .94 / .80 .81 / .86 .80     1243
 ``os32`` (s. 7): output stride 32, ``loss_stride`` 2, 192 x 4, 5200 it  0.611    0.837  .86 .77 / .86 .84 / .68 .70     665
 ``os32`` 5200 it, training seed 1 instead of 0 (session 8)              0.574    0.830  .85 .75 / .87 .87 / .80 .76     614
-``os32`` 6000 it (session 8: the config now), seed 0                    0.631    0.856  .90 .82 / .87 .86 / .65 .72     674
+``os32`` 6000 it (session 8), seed 0                                    0.631    0.856  .90 .82 / .87 .86 / .65 .72     674
 ``os32`` 6000 it, training seed 1                                       0.621    0.802  .92 .85 / .81 .82 / .62 .66     699
 ``os32`` 5200 it, ``novel_share`` 0: no novel object in training        0.506    0.793  .71 .60 / .85 .88 / .88 .85     601
 ``os32`` 5200 it + LogitNorm, tau 0.04 (not kept)                       0.594    0.823  .41 .38 / .81 .80 / .54 .62     617
-``os32`` 6000 it + pasted outliers, strong contrast only (s. 9), seed 0  0.587    0.940  .99 .98 / .86 .86 / .77 .74     734
-+ faint to strong contrast (``outlier_paste`` 0.5: the config now), s. 0  0.624    0.948  .99 .97 / .91 .92 / .89 .86     746
-the same, training seed 1                                              0.634    0.946  .99 .98 / .84 .85 / .94 .91     772
+``os32`` + pasted outliers, strong contrast only (s. 9), seed 0         0.587    0.940  .99 .98 / .86 .86 / .77 .74     734
++ faint to strong contrast (``outlier_paste`` 0.5, the config), s. 0    0.624    0.948  .99 .97 / .91 .92 / .89 .86     746
+the same, training seed 1                                               0.634    0.946  .99 .98 / .84 .85 / .94 .91     772
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
