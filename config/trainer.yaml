@@ -25,6 +25,8 @@ trainer:
     max_iters_per_epoch: 0
     # keep the BatchNorm statistics of the base model
     freeze_bn: false
+    # fine-tune the backbone too, as the paper (beyond the paper: false, the heads only, forgot less)
+    train_backbone: false
     # beyond the paper: weight of the loss that keeps the base model's answer where the pseudo-labels are silent (0 = off, the paper)
     distill: 1.0
     # torch device

@@ -230,25 +230,36 @@ def test_cached_test_model_loads_and_predicts() -> None:
 def test_default_config_is_the_default_architecture() -> None:
     """The shipped base model must be what ``build_default_model`` builds (others load or extend it)."""
     cfg = pretrain.CONFIGS["default"]
-    assert cfg.model == seg.DEFAULT_LIGHT_CONFIG and cfg.file_name == seg.DEFAULT_MODEL_FILE
+    assert cfg.model == seg.DEFAULT_MODEL_CONFIG and cfg.file_name == seg.DEFAULT_MODEL_FILE
     assert pretrain.MODEL_DIR / cfg.file_name == seg.default_checkpoint_path() or "SCIM_MODEL" in os.environ
     assert cfg.width == 320 and cfg.height == 240  # validated at the inference resolution
+    assert pretrain.CONFIGS["os32"] is cfg        # the default's name in sessions 7-9
 
 
-def test_os32_config_changes_only_its_documented_knobs() -> None:
-    """``--config os32`` (val mIoU 0.624 / 0.634 over two seeds with pasted outliers) is the default recipe but for
-    the knobs its comment names, and it writes its own file, never the shipped model's."""
-    d, o = pretrain.CONFIGS["default"].to_meta(), pretrain.CONFIGS["os32"].to_meta()
+def test_default_config_changes_only_its_documented_knobs_from_os16() -> None:
+    """The default (val mIoU 0.606, with pasted outliers; 0.615-0.634 with 6000 iterations) is the former default
+    ``os16`` but for the knobs its comment names, with as many training frames, and ``os16`` writes its own
+    file, never the shipped model's."""
+    o, d = pretrain.CONFIGS["os16"].to_meta(), pretrain.CONFIGS["default"].to_meta()
     changed = {k for k in d if d[k] != o[k]}
     assert changed == {"name", "train_seeds", "frames_per_scene", "iterations", "val_every", "model",
                        "loss_stride", "outlier_paste", "file_name"}
-    assert o["model"] == {**d["model"], "output_stride": 32} and o["file_name"] != d["file_name"]
+    assert d["model"] == {**o["model"], "output_stride": 32} and o["file_name"] != d["file_name"]
     assert len(o["train_seeds"]) * o["frames_per_scene"] == len(d["train_seeds"]) * d["frames_per_scene"]
-    pretrain.CONFIGS["os32"].validate()
-    model = seg.build_model(num_classes=40, **o["model"]).eval()
+    pretrain.CONFIGS["os16"].validate()
+    model = seg.build_default_model(40).eval()
     with torch.inference_mode():
         out = model(torch.zeros(1, 3, 240, 320))
     assert out["out"].shape[2:] == (240, 320) and out["features"].shape[1:] == (96, 30, 40)
+
+
+def test_recipe_check_ignores_labels_but_not_knobs() -> None:
+    """A checkpoint of the same recipe under another config name (``os32``) is the cached default; another
+    knob is not (a file of an older recipe is retrained)."""
+    d = seg.plain(pretrain.CONFIGS["default"].to_meta())
+    assert pretrain._same_recipe({**d, "name": "os32", "file_name": "base_resnet18os32_v3plus.pt"}, d)
+    assert not pretrain._same_recipe(seg.plain(pretrain.CONFIGS["os16"].to_meta()), d)
+    assert not pretrain._same_recipe({**d, "iterations": 5999}, d)
 
 
 def test_class_weights_sqrt_inverse_frequency() -> None:
@@ -274,3 +285,20 @@ def test_pretrain_command_refuses_a_share_out_of_range(tmp_path: Path, capsys: p
     assert "novel_share=2.0" in capsys.readouterr().err and not list(tmp_path.iterdir())
     assert cmd.main(["--config", "test", "--outlier-paste", "-0.5", "--out", str(tmp_path / "m.pt"), "--no-progress"]) == 1
     assert "outlier_paste=-0.5" in capsys.readouterr().err and not list(tmp_path.iterdir())
+
+
+def test_scenes_generated_in_threads_are_the_same_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``load_frames(workers=2)`` (the training's first run) writes the same scenes as one thread."""
+    import hashlib
+
+    digests = []
+    for workers in (1, 2):
+        root = tmp_path / f"w{workers}"
+        monkeypatch.setenv("SCIM_CACHE", str(root))
+        fs = pretrain.load_frames([1000, 1001, 1002], 2, 80, 60, workers=workers)
+        files = sorted(p for p in (root / "synth").rglob("*") if p.is_file() and not p.name.startswith("."))
+        h = hashlib.sha1(fs.rgb.tobytes() + fs.labels.tobytes())
+        for f in files:
+            h.update(f.relative_to(root).as_posix().encode() + f.read_bytes())
+        digests.append((len(files), h.hexdigest()))
+    assert digests[0] == digests[1] and digests[0][0] > 6

@@ -116,7 +116,8 @@ def test_augment_shapes_and_label_alignment() -> None:
 def test_short_training_lowers_loss_resumes_and_writes_a_loadable_checkpoint(tmp_path: Path) -> None:
     base = _tiny_base()
     data = PseudoLabelDataset(_frames(8), parse_classes({"41": {"name": "c1", "kind": "novel"}}))
-    cfg = TrainConfig(epochs=2, lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2)
+    cfg = TrainConfig(epochs=2, lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2,
+                      train_backbone=True)
     t = Trainer(base, data, tmp_path / "a.pt", cfg, progress=False, log=None)
     first = t.evaluate(t.train_idx)["loss"]
     res = t.fit()
@@ -260,7 +261,7 @@ def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tm
     """Class 2 never labelled in the pseudo-labels: with ``distill`` the model still predicts it there."""
     frames = _frames(8)
     full = PseudoLabelDataset([(r, np.where(t == 41, 0, t).astype(np.uint16)) for r, t in frames])
-    cfg = dict(lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2)
+    cfg = dict(lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2, train_backbone=True)
     base_run = Trainer(_tiny_base(), full, tmp_path / "base.pt",
                        TrainConfig(epochs=8, distill=0.0, **{**cfg, "lr": 1e-2}), progress=False, log=None)
     base_run.fit()
@@ -286,3 +287,27 @@ def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tm
     assert kept > 0.7 and kept > plain + 0.3, (plain, kept)
     with pytest.raises(TrainingError, match="distill"):
         TrainConfig(distill=-1.0)
+
+
+def test_default_fine_tunes_the_heads_only(tmp_path: Path) -> None:
+    """Beyond the paper, the default keeps the backbone's weights and BatchNorm statistics (it forgot less of the
+    classes a new trajectory shows); ``train_backbone=True`` (the paper's) moves them."""
+    frames = _frames(8)
+    data = PseudoLabelDataset(frames, parse_classes({"41": {"name": "c1", "kind": "novel"}}))
+    base = _tiny_base()
+    before = {k: v.clone() for k, v in base[0].state_dict().items()}
+    cfg = dict(epochs=2, lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2)
+    assert TrainConfig().train_backbone is False
+
+    def moved(train_backbone: bool) -> tuple[bool, bool]:
+        t = Trainer(base, data, tmp_path / f"b{train_backbone}.pt", TrainConfig(train_backbone=train_backbone, **cfg),
+                    progress=False, log=None)
+        t.fit()
+        after = t.model.state_dict()
+        back = any(not torch.equal(after[k], v) for k, v in before.items() if k.startswith("backbone."))
+        head = any(not torch.equal(after[k], v) for k, v in before.items()
+                   if not k.startswith("backbone.") and after[k].shape == v.shape and v.is_floating_point())
+        return back, head
+
+    assert moved(False) == (False, True)
+    assert moved(True) == (True, True)

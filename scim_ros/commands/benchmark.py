@@ -140,6 +140,8 @@ class BenchConfig:
     batch_size: int = 8
     # beyond the paper: the trainer's distillation weight on unlabelled pixels (0 = the paper's fine-tuning)
     distill: float = field(default_factory=lambda: _trainer_default("distill"))
+    # beyond the paper: the trainer's choice of fine-tuning the backbone too (False = the heads only)
+    train_backbone: bool = field(default_factory=lambda: _trainer_default("train_backbone"))
     threads: int = 2
     ablation: tuple[tuple[str, ...], ...] = (("segmentation",), ("segmentation", "geometric"),
                                              ("segmentation", "visual"), BASE_DESCRIPTORS)
@@ -463,7 +465,7 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         n_novel = sum(1 for v in table.values() if v.get("kind") == "novel")
         log(f"fine-tuning: {method} ({n_novel} novel class(es), {cfg.epochs} epoch(s))")
         tcfg = training.TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, seed=cfg.seed,
-                                    threads=cfg.threads, distill=cfg.distill)
+                                    threads=cfg.threads, distill=cfg.distill, train_backbone=cfg.train_backbone)
         tr = training.train([(r.color, p) for r, p in zip(records, pseudolabels)], base=(base_model, base_meta),
                             out=ckpt,
                             config=tcfg, progress=False, classes=table, log=log.info)
@@ -749,6 +751,10 @@ def write_report(out_dir: Path, cfg: BenchConfig, scenes: Sequence[dict[str, Any
                       f"pseudo-labels, a distillation loss (weight {cfg.distill:g}) keeps the base model's class "
                       "distribution on the pixels the pseudo-labels leave unlabelled (`core.training`, "
                       "`TrainConfig.distill`; the paper fine-tunes on the pseudo-labels alone: `--distill 0`)."]
+    if not cfg.train_backbone:
+        lines += ["", "**Fine-tuning (beyond the paper), every method alike:** the heads only (ASPP, decoder, "
+                      "classifiers); the backbone keeps the base model's weights (`TrainConfig.train_backbone`; the "
+                      "paper fine-tunes the whole network: `--train-backbone`)."]
     if cfg.select_tolerance > 0:
         lines += ["", f"**SCIM's parameter choice (beyond the paper):** of the search calls whose objective is within "
                       f"{cfg.select_tolerance:g} of the best, the one with the fewest clusters is kept (the paper keeps "
@@ -842,9 +848,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--distill", type=float, default=None,
                     help="beyond the paper: weight of the fine-tuning loss that keeps the base model's answer on "
                          "pixels without a pseudo-label, for every method (default: the trainer's, 1; 0 = the paper)")
+    ap.add_argument("--train-backbone", action="store_true",
+                    help="fine-tune the backbone too, for every method, as the paper (default: the trainer's, the "
+                         "heads only)")
     ap.add_argument("--lr", type=float, default=1e-3, help="fine-tuning learning rate (default: the trainer's 1e-3; 1e-4 did not learn the novel class on the small model)")
     ap.add_argument("--model", default=None,
-                    help="base checkpoint path, or a pretraining config name ('default', 'os32', 'test'); default: 'default'")
+                    help="base checkpoint path, or a pretraining config name ('default', 'os16', 'test'); default: 'default'")
     ap.add_argument("--dino", default=None, help="DINO ViT-S/16 weights: adds the dino descriptor to SCIM")
     ap.add_argument("--imagenet", default=None, help="ImageNet ResNet weights: adds the imagenet descriptor to SCIM")
     ap.add_argument("--resnet-arch", default="resnet101", choices=("resnet50", "resnet101"))
@@ -900,6 +909,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
         nakajima_calls=args.nakajima_calls if args.nakajima_calls is not None else (6 if q else 50),
         epochs=args.epochs if args.epochs is not None else (1 if q else _trainer_default("epochs")),
         distill=args.distill if args.distill is not None else _trainer_default("distill"),
+        train_backbone=bool(args.train_backbone) or _trainer_default("train_backbone"),
         seed=args.seed, lr=args.lr, threads=args.threads, foundation=foundation,
         dino_weights=args.dino, imagenet_weights=args.imagenet, resnet_arch=args.resnet_arch,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250,

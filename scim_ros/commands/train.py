@@ -27,8 +27,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--lr", type=float, default=None, help=f"Adam learning rate, default {d.lr} (paper: 1e-5)")
     ap.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size} (paper: 10)")
     ap.add_argument("--crop", type=int, default=None, help=f"random square crop, default {d.crop} (paper: 256)")
-    ap.add_argument("--paper-defaults", action="store_true", help="Adam lr 1e-5, batch 10, 30 epochs, 256 crops, no distillation")
-    ap.add_argument("--heads-only", action="store_true", help="freeze the backbone (cheaper on a CPU)")
+    ap.add_argument("--paper-defaults", action="store_true", help="Adam lr 1e-5, batch 10, 30 epochs, 256 crops, no distillation, the backbone fine-tuned")
+    bb = ap.add_mutually_exclusive_group()
+    bb.add_argument("--train-backbone", dest="train_backbone", action="store_true", default=None,
+                    help="fine-tune the backbone too, as the paper (--paper-defaults sets it)")
+    bb.add_argument("--heads-only", dest="train_backbone", action="store_false",
+                    help="freeze the backbone: the default (beyond the paper; it forgot less, see core.training)")
     ap.add_argument("--freeze-bn", action="store_true", help="keep the base model's BatchNorm statistics")
     ap.add_argument("--distill", type=float, default=None,
                     help=f"beyond the paper: weight of the loss that keeps the base model's answer on unlabelled "
@@ -51,13 +55,13 @@ def main(argv: list[str]) -> int:
     from scim_ros.core.training import Trainer, TrainingError, load_pseudolabel_bag
 
     base = dict(PAPER_CONFIG) if args.paper_defaults else {}
-    for key in ("epochs", "lr", "batch_size", "crop", "distill"):
+    for key in ("epochs", "lr", "batch_size", "crop", "distill", "train_backbone"):
         v = getattr(args, key)
         if v is not None:
             base[key] = v
     try:
         cfg = TrainConfig(**base, val_block=args.val_block, val_every=args.val_every, device=args.device,
-                          threads=args.threads, seed=args.seed, train_backbone=not args.heads_only,
+                          threads=args.threads, seed=args.seed,
                           freeze_bn=args.freeze_bn, max_iters_per_epoch=args.max_iters_per_epoch)
         ds = load_pseudolabel_bag(args.bag, args.label_topic, args.color_topic, args.classes_topic, args.classes,
                                   args.max_frames)

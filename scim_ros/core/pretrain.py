@@ -15,22 +15,30 @@ exact. At the end the best state is calibrated (uncertainty ``delta``, see
 
 ``cached_base_model(config)`` trains once into ``<repo>/cache/models`` under a file lock.
 
-The "default" recipe: width-32 ResNet-18 DeepLabv3+ (OS16, 96 ch,
-:data:`segmentation.DEFAULT_LIGHT_CONFIG`), 96 training scenes x 8 frames at 320x240 rescaled by
-0.5..1.2 and cropped to 160x120 (cheap iterations; the scale range still covers the 320x240
-inference scale), batch 8, AdamW 3e-3, 50 warm-up + poly, 3300 iterations, 2 torch threads,
-bfloat16 autocast with channels_last, and an exponential moving average of the weights (0.998)
-that is validated and saved.
-Measured on the 2-core machine at load 1.1-2 (session 4, ``/tmp`` runs of ``train`` with these knobs):
-training 625 s (5.28 it/s), val mIoU **0.534** on known classes, AUROC novel vs known 0.822; scenes 43 s
-when none is cached. The steps, each a full run of about 600 s; AUROC of the SML uncertainty on the
+The "default" recipe (since session 10; ``os32`` in sessions 7-9): width-32 ResNet-18 DeepLabv3+ without
+dilation (output stride 32, 96 ch, :data:`segmentation.DEFAULT_MODEL_CONFIG`), 192 training scenes x 4 frames at
+320x240 rescaled by 0.5..1.2 and cropped to 160x120, batch 8, AdamW 3e-3, 50 warm-up + poly, 5400 iterations, the
+loss at half resolution, half the crops with a pasted procedural outlier (:func:`paste_outliers`), 2 torch threads,
+bfloat16 autocast with channels_last, and an exponential moving average of the weights (0.998) that is validated
+and saved. Measured on the 2-core machine (session 10, an AMX CPU, seed 0): val mIoU **0.606**, AUROC novel vs known
+**0.954**, 653 s of training (``scim pretrain --iterations 5400``, the same recipe). With 6000 iterations (``os32`` of
+session 9): 0.624 / 0.634 (training seeds 0 / 1, 746 / 772 s, AUROC 0.948 / 0.946) and 0.615 (seed 0 on the AMX
+CPU, 730 s, AUROC 0.960; 13 min 29 s in all with 54 s of scene generation). 5400, not 6000: the demo on an empty
+cache trains this model first and has 15 minutes (6000: about 15.7 min); the curve still rose at 5400 (0.590 at
+4800, 0.600 at 5200), so the margin over the issue's 0.60 is small.
+The former default, ``os16`` (sessions 4-9): output stride 16, 96 scenes x 8 frames, 3300 iterations, full-
+resolution loss, no outliers: 625 s, val mIoU 0.534, AUROC 0.822; scenes 43 s when none is cached. On the AMX CPU of
+session 10 the same recipe and seed gave another model (bf16 kernels differ: 0.539, AUROC 0.834) whose map renders
+the demo's TV as a bed with an IoU above 0.5, so the paper's merge rule folds the TV's cluster into "bed": no novel
+class in the demo (out IoU 0 / 0) and the end-to-end test failed. The default recipe trained there finds it (demo
+out IoU 94 / 92, end-to-end TV IoU 0.85). The steps, each a full run of about 600 s; AUROC of the SML uncertainty on the
 validation scenes and on the benchmark scenes (TV, books, towel; both trajectories, 40 frames each):
 
 =====================================================================  ========  =====  =============================  =======
 recipe                                                                 val mIoU  AUROC  benchmark scenes                train s
 =====================================================================  ========  =====  =============================  =======
 session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450    0.831  .85 .73 / .91 .91 / .95 .92     591
-+ 96 scenes x 8, EMA 0.998, bf16 + channels_last, 3300 it: **default**  0.534    0.822  .93 .88 / .88 .87 / .92 .86     625
++ 96 scenes x 8, EMA 0.998, bf16 + channels_last, 3300 it: ``os16``    0.534    0.822  .93 .88 / .88 .87 / .92 .86     625
 + loss at 1/2 resolution (``loss_stride`` 2), 3800 it (6.7 it/s)        0.553    0.839  .94 .92 / .91 .91 / .79 .77     568
 + rare-class crops (``rare_crop`` 0.5)                                  0.543    0.778  .90 .87 / .84 .84 / .88 .84     583
 default with 192 scenes x 4 frames (session 5)                         0.565    0.805  .92 .86 / .79 .77 / .85 .79     674
@@ -46,6 +54,9 @@ default with 6600 iterations instead of 3300 (session 6)               0.627    
 ``os32`` + pasted outliers, strong contrast only (s. 9), seed 0         0.587    0.940  .99 .98 / .86 .86 / .77 .74     734
 + faint to strong contrast (``outlier_paste`` 0.5, the config), s. 0    0.624    0.948  .99 .97 / .91 .92 / .89 .86     746
 the same, training seed 1                                               0.634    0.946  .99 .98 / .84 .85 / .94 .91     772
+the same, seed 0, on an AMX CPU (s. 10)                                0.615    0.960  -                               730
+the same with 5400 iterations (s. 10): **the default**                  0.606    0.954  -                               653
+``os16`` (the default until s. 9), seed 0, on that AMX CPU (s. 10)      0.539    0.834  -                               511
 =====================================================================  ========  =====  =============================  =======
 
 The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
@@ -106,7 +117,8 @@ every baseline; but SCIM's mIoU falls under the stronger base model's in the boo
 (45.9 vs 50.3; 46.2 vs 49.7) and in the towel scene (43.0 vs 53.1 and 34.5 vs 37.8; 47.0 vs 49.5 and 36.2 vs 42.5),
 and the towel is still lost: seed 0 keeps it confident (12 % of its pixels uncertain), with seed 1 76 % of them are
 uncertain and the seg + visual clustering turns it into a novel class (pseudo-label out IoU 57), but the clustering
-kept for SCIM (seg + geom + visual, 5 clusters) merges it. So ``os32`` gets the outliers, the default stays.
+kept for SCIM (seg + geom + visual, 5 clusters) merges it. So ``os32`` got the outliers, the default stayed.
+Session 10: the default recipe trained on an AMX CPU lost the demo's TV (above), so ``os32`` became the default.
 Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
 sessions 4 and 5).
 The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
@@ -222,35 +234,40 @@ class PretrainConfig:
         return d
 
 
-# the shipped base model (cache/models/base_resnet18_v3plus.pt); see the module docstring for the measurements
-_DEFAULT = PretrainConfig(
+# the session-4 base model, shipped until session 9 (output stride 16); see the module docstring
+_OS16 = PretrainConfig(
     # 96 scenes x 8 frames: the session-3 recipe (48 x 16) reached val mIoU 0.60 on its own training
     # scenes and 0.45 on held-out ones, so scene diversity is worth more than frames per scene
-    train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)), val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
+    name="os16", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)),
+    val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
     frames_per_scene=8, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
     batch_size=8, iterations=3300, lr=3e-3, warmup=50, val_every=300,
     # weight average + bf16 / channels_last: 5.3 it/s vs 4.1 (session 4). The loss at half resolution
     # (loss_stride=2, 6.7 it/s, 3800 it) gave val mIoU 0.553 vs 0.534 but lost the towel in the
-    # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60): not the default
+    # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60)
     ema=0.998, amp="bf16", channels_last=True,
     # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
     # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
-    num_threads=2,
+    num_threads=2, file_name="base_resnet18os16_v3plus.pt",
+)
+
+# the shipped base model (cache/models/base_resnet18_v3plus.pt, session 10; the ``os32`` config of sessions 7-9):
+# no dilation (output stride 32), the loss at half resolution and 192 scenes x 4 frames make an iteration 1.5x
+# cheaper, 5400 iterations reach the issue's 0.60 (0.606; os32 ran 6000, 0.615-0.634, too long for the demo's
+# 15 minutes on an empty cache), and pasted outliers keep the novel objects uncertain. Why it
+# replaced os16: trained on another CPU (AMX), os16 gave a model whose map renders the demo's TV as a bed,
+# confidently enough that its cluster merges: no novel class, and the end-to-end test failed; this recipe found
+# the TV there (demo out IoU 94 / 92). See the module docstring for the figures.
+_DEFAULT = replace(
+    _OS16, name="default", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
+    iterations=5400, val_every=400, model=dict(seg.DEFAULT_MODEL_CONFIG), loss_stride=2, outlier_paste=0.5,
+    file_name=seg.DEFAULT_MODEL_FILE,
 )
 
 CONFIGS: dict[str, PretrainConfig] = {
     "default": _DEFAULT,
-    # known classes first (session 7): no dilation (output stride 32), the loss at half resolution and 192
-    # scenes x 4 frames make an iteration 1.5x cheaper; 6000 iterations (session 8) reach the issue's 0.60.
-    # Pasted outliers (session 9) keep the novel objects uncertain: val mIoU 0.624 / 0.634 and AUROC 0.948 /
-    # 0.946 with training seeds 0 / 1 in 746 / 772 s; in the benchmark SCIM's out IoU is 51 / 47 and 51 / 50
-    # (goal 40), but its mIoU falls under this stronger base model's in two scenes and the towel is lost (see
-    # the module docstring): not the default
-    "os32": replace(
-        _DEFAULT, name="os32", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
-        iterations=6000, val_every=400, model={**seg.DEFAULT_LIGHT_CONFIG, "output_stride": 32}, loss_stride=2,
-        outlier_paste=0.5, file_name="base_resnet18os32_v3plus.pt",
-    ),
+    "os32": _DEFAULT,   # its name in sessions 7-9 (then with 6000 iterations): the same file
+    "os16": _OS16,
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
         # many scenes with few frames each: scene diversity matters more than frames (val mIoU .35 vs .21)
@@ -335,9 +352,27 @@ def _scene_frames(seed: int, n_frames: int, width: int, height: int, novel: Sequ
 
 
 def load_frames(seeds: Sequence[int], frames_per_scene: int, width: int, height: int,
-                novel: Callable[[int], Sequence[int]] = novel_for_seed, progress: bool = False) -> FrameSet:
+                novel: Callable[[int], Sequence[int]] = novel_for_seed, progress: bool = False,
+                workers: int = 1) -> FrameSet:
     """All frames of the given synthetic scenes (generated / cached by :mod:`scim_ros.core.synth`);
-    ``novel(seed)`` gives the novel classes placed in each scene."""
+    ``novel(seed)`` gives the novel classes placed in each scene.
+
+    With ``workers`` > 1 the scenes are generated in that many threads first. Why: a 4-frame scene costs
+    about 0.3 s, much of it in Open3D's ray casting and numpy, which release the GIL: 20 scenes took 3.7
+    instead of 5.9 s with 2 threads (session 10), the same files (:func:`synth.cached_scene` is seeded and
+    safe for parallel callers).
+    """
+    from scim_ros.core import synth
+
+    if workers > 1 and len(seeds) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        def make(s: int) -> None:
+            synth.cached_scene(int(s), novel=tuple(novel(int(s))), n_frames=frames_per_scene, width=width,
+                               height=height, trajectories=1, threads=1)
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(make, seeds))
     rgbs, labs, infos = [], [], []
     it: Any = seeds
     if progress:
@@ -645,10 +680,11 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     load_start = os.getloadavg()
     t_data, c_data = time.perf_counter(), time.process_time()
     train_set = load_frames(cfg.train_seeds, cfg.frames_per_scene, cfg.width, cfg.height,
-                            novel=lambda s: novel_for_seed(s, cfg.novel_share), progress=progress)
+                            novel=lambda s: novel_for_seed(s, cfg.novel_share), progress=progress,
+                            workers=cfg.num_threads)
     # validation scenes all contain the novel classes: calibration of delta and AUROC need them
     val_set = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
-                          novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress)
+                          novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress, workers=cfg.num_threads)
     t_data, c_data = time.perf_counter() - t_data, time.process_time() - c_data
     train_targets = labels_to_targets(train_set.labels)
     weights = class_weights(train_targets, classes.NUM_CLASSES, cfg.class_weighting)
@@ -837,12 +873,12 @@ def cached_base_model(config: str = "default", progress: bool = False) -> Path:
 
 
 def _same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Two config metas describe the same training: the thread count changes speed, not the result,
-    and a knob missing from an older meta had its default (which kept the older behaviour)."""
+    """Two config metas describe the same training: the thread count changes speed, not the result, the
+    config's name and file are labels (``os32`` was the default's name), and a knob missing from an older meta had its default (which kept the older behaviour)."""
     defaults = seg.plain(PretrainConfig().to_meta())
 
-    def norm(d: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in {**defaults, **d}.items() if k != "num_threads"}
+    def norm(d: dict[str, Any]) -> dict[str, Any]:   # a config's name and file name are labels, not training
+        return {k: v for k, v in {**defaults, **d}.items() if k not in ("num_threads", "name", "file_name")}
 
     return norm(a) == norm(b)
 

@@ -24,10 +24,11 @@ last BatchNorm (``classifier.fuse.4``, before the final ReLU), computed at 1/4 r
 average-pooled to the 1/8 grid so both archs give ``N x F x ceil(H/8) x ceil(W/8)``.
 ``F = model.feature_dim``: 256 for DeepLabv3, ``decoder_channels`` for v3+ (96 in the default model).
 
-Default light model (:data:`DEFAULT_LIGHT_CONFIG`): ResNet-18 DeepLabv3+ at output stride 16, backbone
-width 32, 96-channel ASPP and decoder (see :mod:`scim_ros.core.pretrain` for why: a training step took
-0.51 vs 1.23 CPU-s and inference 77 vs 169 CPU-ms per 320x240 frame against the width-64 / 128-channel
-layout). Inference at 320x240, batch 1, 1 thread: 102-122 ms per frame on the shared machine
+Default model (:data:`DEFAULT_MODEL_CONFIG`, since session 10): the light layout (:data:`DEFAULT_LIGHT_CONFIG`,
+ResNet-18 DeepLabv3+ at output stride 16, backbone width 32, 96-channel ASPP and decoder) without dilation,
+at output stride 32. Why these widths: a training step took 0.51 vs 1.23 CPU-s and inference 77 vs 169 CPU-ms
+per 320x240 frame against the width-64 / 128-channel layout (:mod:`scim_ros.core.pretrain` has the recipe).
+Inference of the light layout at 320x240, batch 1, 1 thread: 102-122 ms per frame on the shared machine
 (``bench/bench_segmentation.py``). Under contention channels_last and 2 threads got slower, so
 inference stays NCHW by default.
 """
@@ -374,9 +375,14 @@ DEFAULT_LIGHT_CONFIG: dict[str, Any] = {"arch": "deeplabv3plus", "backbone": "re
                                         "aspp_channels": 96, "decoder_channels": 96, "base_width": 32}
 
 
+# the shipped base model's layout (session 10): the light layout without dilation (output stride 32), an
+# iteration 1.5x cheaper to train; features stay on the 1/8 grid (the decoder works at 1/4)
+DEFAULT_MODEL_CONFIG: dict[str, Any] = {**DEFAULT_LIGHT_CONFIG, "output_stride": 32}
+
+
 def build_default_model(num_classes: int = 40, aux: bool = False) -> SegmentationModel:
-    """The light ResNet-18 DeepLabv3+ used as the base model on CPU robots."""
-    return build_model(num_classes=num_classes, aux=aux, **DEFAULT_LIGHT_CONFIG)
+    """The light ResNet-18 DeepLabv3+ used as the base model on CPU robots (:data:`DEFAULT_MODEL_CONFIG`)."""
+    return build_model(num_classes=num_classes, aux=aux, **DEFAULT_MODEL_CONFIG)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ PARAMS: list[Param] = [
     Param("crop", 192, "square random crop in pixels (capped to the image size)"),
     Param("max_iters_per_epoch", 0, "cap iterations per epoch (0 = one pass over the data)"),
     Param("freeze_bn", False, "keep the BatchNorm statistics of the base model"),
+    Param("train_backbone", False, "fine-tune the backbone too, as the paper (beyond the paper: false, the heads only, forgot less)"),
     Param("distill", 1.0, "beyond the paper: weight of the loss that keeps the base model's answer where the pseudo-labels are silent (0 = off, the paper)"),
     Param("device", "cpu", "torch device"),
     Param("threads", 2, "torch threads (0 = torch's default)"),
@@ -66,7 +67,7 @@ class TrainerNode(Node):
         return TrainConfig(epochs=int(v["epochs"]), lr=float(v["lr"]), batch_size=int(v["batch_size"]),
                            crop=int(v["crop"]), seed=int(v["seed"]), device=str(v["device"]),
                            threads=int(v["threads"]) or None, freeze_bn=bool(v["freeze_bn"]),
-                           distill=float(v["distill"]),
+                           distill=float(v["distill"]), train_backbone=bool(v["train_backbone"]),
                            max_iters_per_epoch=int(v["max_iters_per_epoch"]) or None)
 
     def _log(self, text: str) -> None:
