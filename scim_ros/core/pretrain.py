@@ -30,8 +30,9 @@ The former default, ``os16`` (sessions 4-9): output stride 16, 96 scenes x 8 fra
 resolution loss, no outliers: 625 s, val mIoU 0.534, AUROC 0.822; scenes 43 s when none is cached. On the AMX CPU of
 session 10 the same recipe and seed gave another model (bf16 kernels differ: 0.539, AUROC 0.834) whose map renders
 the demo's TV as a bed with an IoU above 0.5, so the paper's merge rule folds the TV's cluster into "bed": no novel
-class in the demo (out IoU 0 / 0) and the end-to-end test failed. The default recipe trained there finds it (demo
-out IoU 94 / 92, end-to-end TV IoU 0.85). The steps, each a full run of about 600 s; AUROC of the SML uncertainty on the
+class in the demo (out IoU 0 / 0) and the end-to-end test failed. The ``os32`` recipe trained there finds it (6000
+iterations: demo out IoU 94 / 92, end-to-end TV IoU 0.85; 5400, the default: demo 94 / 91 in a 13 min 38 s demo on an
+empty cache, of which 600 s of training and 47 s of scenes, end-to-end 0.61). The steps, each a full run of about 600 s; AUROC of the SML uncertainty on the
 validation scenes and on the benchmark scenes (TV, books, towel; both trajectories, 40 frames each):
 
 =====================================================================  ========  =====  =============================  =======
