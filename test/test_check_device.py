@@ -1,0 +1,35 @@
+"""``tools/check_device.py``, the prepared GPU check of issue 3: its comparisons run CPU against CPU here."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("check_device", REPO / "tools" / "check_device.py")
+    mod = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_cpu_self_check_passes_every_comparison(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = _tool().main(["--device", "cpu", "--frames", "4", "--model", str(REPO / "no-such-model.pt")])
+    report = json.loads(capsys.readouterr().out)
+    assert rc == 0 and report["ok"] and report["model"] == "random default model"
+    assert report["segmentation"]["label_agreement"] == 1.0
+    assert report["mapping"]["hit_agreement"] == 1.0 and report["mapping"]["depth_median_abs_diff_m"] == 0.0
+    assert report["training"]["train_loss_cpu"] == report["training"]["train_loss_device"]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: the refusal cannot be checked")
+def test_absent_device_is_refused_with_a_reason(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _tool().main(["--device", "cuda"]) == 2
+    assert "sees no CUDA device" in capsys.readouterr().err

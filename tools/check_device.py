@@ -1,0 +1,152 @@
+#!/usr/bin/env python3
+"""Issue 3's device check: the same work on ``--device`` (default cuda) and on the CPU must agree.
+
+Why a script: the project has no GPU; a machine with one is lent now and then for a few minutes. This runs,
+in one short call, what only such a machine can check: segmentation (labels, uncertainty, features), the
+semantic map (integration + rendering) and a few fine-tuning iterations on the device, each against the
+CPU on the same synthetic frames. ``--device cpu`` runs the same comparisons CPU against CPU (a self-check
+of the script, run by the suite). Prints one JSON object; exits 0 when every check passes, 1 when one fails,
+2 when the device is absent (a clear message, nothing run).
+
+    python tools/check_device.py [--device cuda] [--model cache/models/base_resnet18_v3plus.pt] [--frames 8]
+
+Without ``--model`` (or when the file is absent) a randomly initialised default model is used: agreement of
+the two devices does not need a trained one. On a lent machine (its own Python 3.12 and CUDA torch, no network)
+the other packages (open3d, scipy, ...) travel as wheels, as the device tool's README says; not yet run on one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _o3d_device(device: str) -> str:
+    """torch device name -> Open3D device name ('cuda:0' -> 'CUDA:0')."""
+    d = torch.device(device)
+    return "CPU:0" if d.type == "cpu" else f"CUDA:{d.index or 0}"
+
+
+def _model(path: str | None) -> tuple[Any, dict[str, Any]]:
+    from scim_ros.core import segmentation as seg
+
+    if path and Path(path).is_file():
+        return seg.load_model(path)
+    torch.manual_seed(0)
+    model = seg.build_default_model(40).eval()
+    meta = seg.model_meta(model, input_norm={"scale": 1 / 255, "mean": [0.5] * 3, "std": [0.25] * 3})
+    meta["uncertainty"] = {"method": "sml", "delta": -3.0}
+    return model, meta
+
+
+def check_segmentation(model: Any, meta: dict[str, Any], rgb: np.ndarray, device: str) -> dict[str, Any]:
+    from scim_ros.core import segmentation as seg
+
+    ref = seg.Segmenter(copy.deepcopy(model), meta).predict(rgb, batch_size=4)
+    t = time.perf_counter()
+    dev = seg.Segmenter(copy.deepcopy(model).to(device), meta, device=device).predict(rgb, batch_size=4)
+    ms = 1000 * (time.perf_counter() - t) / len(rgb)
+    agree = float((ref.labels == dev.labels).mean())
+    unc = float(np.nanmedian(np.abs(ref.uncertainty - dev.uncertainty)))
+    feat = float(np.abs(ref.features - dev.features).max()) if ref.features is not None else 0.0
+    return {"label_agreement": agree, "uncertainty_median_abs_diff": unc, "features_max_abs_diff": feat,
+            "ms_per_frame": round(ms, 1), "ok": agree > 0.99 and unc < 0.05}
+
+
+def check_mapping(frames: list[Any], labels: list[np.ndarray], device: str) -> dict[str, Any]:
+    from scim_ros.core.mapping import SemanticMap
+
+    out: dict[str, Any] = {}
+    renders = {}
+    for name, dev in (("cpu", "CPU:0"), ("device", _o3d_device(device))):
+        smap = SemanticMap(voxel_size=0.03, num_classes=40, device=dev, block_count=20000)
+        t = time.perf_counter()
+        for f, lab in zip(frames, labels):
+            smap.integrate(f.depth, f.K, f.pose, labels=lab, uncertainty=np.zeros(lab.shape, np.float32))
+        out[f"{name}_integrate_ms"] = round(1000 * (time.perf_counter() - t) / len(frames), 1)
+        f = frames[len(frames) // 2]
+        renders[name] = smap.render(f.K, f.pose, f.depth.shape[1], f.depth.shape[0])
+    a, b = renders["cpu"], renders["device"]
+    both = a.valid & b.valid
+    out["hit_agreement"] = float((a.valid == b.valid).mean())
+    out["depth_median_abs_diff_m"] = float(np.median(np.abs(a.depth[both] - b.depth[both]))) if both.any() else None
+    out["label_agreement"] = float((a.labels[both] == b.labels[both]).mean()) if both.any() else None
+    out["ok"] = bool(both.any() and out["hit_agreement"] > 0.98 and out["depth_median_abs_diff_m"] < 0.01
+                     and out["label_agreement"] > 0.98)
+    return out
+
+
+def check_training(model: Any, meta: dict[str, Any], rgb: np.ndarray, labels: list[np.ndarray],
+                   device: str) -> dict[str, Any]:
+    from scim_ros.core import training
+
+    data = [(r, lab) for r, lab in zip(rgb, labels)]
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        losses = {}
+        for name, dev in (("cpu", "cpu"), ("device", device)):
+            cfg = training.TrainConfig(epochs=2, batch_size=4, crop=96, seed=0, device=dev, threads=2,
+                                       val_block=2, val_every=4)
+            t = time.perf_counter()
+            res = training.train(data, base=(copy.deepcopy(model), meta), out=Path(tmp) / f"{name}.pt", config=cfg,
+                                 progress=False, log=None)
+            out[f"{name}_seconds"] = round(time.perf_counter() - t, 1)
+            losses[name] = [h["train_loss"] for h in res.history]
+    out["train_loss_cpu"], out["train_loss_device"] = losses["cpu"], losses["device"]
+    out["ok"] = bool(all(np.isfinite(losses["device"])) and
+                     abs(losses["device"][-1] - losses["cpu"][-1]) < 0.1 * max(1.0, abs(losses["cpu"][-1])))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda", help="torch device to check against the CPU (default cuda)")
+    ap.add_argument("--model", default=str(REPO / "cache" / "models" / "base_resnet18_v3plus.pt"))
+    ap.add_argument("--frames", type=int, default=8, help="synthetic frames (320x240) of evaluation scene 0")
+    args = ap.parse_args(argv)
+    dev = torch.device(args.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        print(f"--device {args.device}: torch {torch.__version__} sees no CUDA device here; nothing checked",
+              file=sys.stderr)
+        return 2
+    if dev.type == "cuda":
+        import open3d.core as o3c
+
+        if not o3c.cuda.is_available():
+            print(f"--device {args.device}: torch has CUDA but this Open3D build has none; nothing checked",
+                  file=sys.stderr)
+            return 2
+    from scim_ros.core import synth
+    from scim_ros.core.scene import Scene
+
+    traj = synth.cached_scene(0, novel=("television",), n_frames=max(4, args.frames), width=320, height=240)[0]
+    frames = list(Scene.open(traj).frames())[: args.frames]
+    rgb = np.stack([f.color for f in frames])
+    gts = [np.where(f.labels > 40, 0, f.labels).astype(np.uint16) for f in frames]
+    model, meta = _model(args.model)
+    report: dict[str, Any] = {"device": str(dev), "torch": torch.__version__,
+                              "model": args.model if Path(args.model).is_file() else "random default model"}
+    if dev.type == "cuda":
+        report["gpu"] = torch.cuda.get_device_name(dev)
+    report["segmentation"] = check_segmentation(model, meta, rgb, args.device)
+    report["mapping"] = check_mapping(frames, gts, args.device)
+    report["training"] = check_training(model, meta, rgb, gts, args.device)
+    report["ok"] = all(report[k]["ok"] for k in ("segmentation", "mapping", "training"))
+    print(json.dumps(report, indent=1))
+    return 0 if report["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
