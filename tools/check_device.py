@@ -33,12 +33,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def _o3d_device(device: str) -> str:
-    """torch device name -> Open3D device name ('cuda:0' -> 'CUDA:0')."""
-    d = torch.device(device)
-    return "CPU:0" if d.type == "cpu" else f"CUDA:{d.index or 0}"
-
-
 def _model(path: str | None) -> tuple[Any, dict[str, Any]]:
     from scim_ros.core import segmentation as seg
 
@@ -70,7 +64,7 @@ def check_mapping(frames: list[Any], labels: list[np.ndarray], device: str) -> d
 
     out: dict[str, Any] = {}
     renders = {}
-    for name, dev in (("cpu", "CPU:0"), ("device", _o3d_device(device))):
+    for name, dev in (("cpu", "cpu"), ("device", device)):   # Open3D reads torch's device names too
         smap = SemanticMap(voxel_size=0.03, num_classes=40, device=dev, block_count=20000)
         t = time.perf_counter()
         for f, lab in zip(frames, labels):

@@ -81,7 +81,7 @@ finds no towel (SCIM out IoU 34 / 31).
 Session 7: without dilation (output stride 32) and with the loss at half resolution an iteration costs
 106 instead of 203 ms in a speed probe (batch 8 at 160x120, 2 threads), 7.8 it/s in training, so 5200
 iterations fit in 665 s and reach val mIoU **0.611** (curve: 0.535 at 3200, 0.591 at 4400, 0.607 at 4800),
-the issue's 0.60 within its 15 minutes. It is ``--config os32``, not the default: its uncertainty singles out
+the issue's 0.60 within its 15 minutes. It was ``--config os32``, not the default: its uncertainty singles out
 the benchmark's towel far less well (AUROC above), and in the benchmark (``scim benchmark --model os32
 --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 8``; run on the same weights, trained by a ``/tmp``
 script with these knobs: the config gives identical weights) SCIM finds neither the books nor the towel
@@ -258,7 +258,7 @@ _OS16 = PretrainConfig(
 # 15 minutes on an empty cache), and pasted outliers keep the novel objects uncertain. Why it
 # replaced os16: trained on another CPU (AMX), os16 gave a model whose map renders the demo's TV as a bed,
 # confidently enough that its cluster merges: no novel class, and the end-to-end test failed; this recipe found
-# the TV there (demo out IoU 94 / 92). See the module docstring for the figures.
+# the TV there (demo out IoU 94 / 91). See the module docstring for the figures.
 _DEFAULT = replace(
     _OS16, name="default", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
     iterations=5400, val_every=400, model=dict(seg.DEFAULT_MODEL_CONFIG), loss_stride=2, outlier_paste=0.5,
@@ -328,14 +328,21 @@ def novel_for_seed(seed: int, share: float = 0.5) -> tuple[int, ...]:
     return tuple(sorted(int(i) for i in rng.choice(classes.NOVEL_CLASS_IDS, size=k, replace=False)))
 
 
+def _scene_path(seed: int, n_frames: int, width: int, height: int, novel: Sequence[int],
+                threads: int | None = None) -> Path:
+    """The cached training trajectory of synthetic scene ``seed`` (generated on first use)."""
+    from scim_ros.core import synth
+
+    return synth.cached_scene(int(seed), novel=tuple(novel), n_frames=n_frames, width=width, height=height,
+                              trajectories=1, threads=threads)[0]
+
+
 def _scene_frames(seed: int, n_frames: int, width: int, height: int, novel: Sequence[int]
                   ) -> tuple[list[np.ndarray], list[np.ndarray], dict[str, Any]]:
     """(rgb list, label list, info) of the first trajectory of synthetic scene ``seed``."""
     from scim_ros.core import scene as scene_mod
-    from scim_ros.core import synth
 
-    path = synth.cached_scene(int(seed), novel=tuple(novel), n_frames=n_frames, width=width, height=height,
-                              trajectories=1)[0]
+    path = _scene_path(seed, n_frames, width, height, novel)
     sc = scene_mod.Scene.open(path)
     rgb, lab = [], []
     for fr in sc.frames():
@@ -363,17 +370,11 @@ def load_frames(seeds: Sequence[int], frames_per_scene: int, width: int, height:
     instead of 5.9 s with 2 threads (session 10), the same files (:func:`synth.cached_scene` is seeded and
     safe for parallel callers).
     """
-    from scim_ros.core import synth
-
     if workers > 1 and len(seeds) > 1:
         from concurrent.futures import ThreadPoolExecutor
 
-        def make(s: int) -> None:
-            synth.cached_scene(int(s), novel=tuple(novel(int(s))), n_frames=frames_per_scene, width=width,
-                               height=height, trajectories=1, threads=1)
-
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(make, seeds))
+            list(pool.map(lambda s: _scene_path(s, frames_per_scene, width, height, novel(int(s)), threads=1), seeds))
     rgbs, labs, infos = [], [], []
     it: Any = seeds
     if progress:
@@ -875,7 +876,8 @@ def cached_base_model(config: str = "default", progress: bool = False) -> Path:
 
 def _same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Two config metas describe the same training: the thread count changes speed, not the result, the
-    config's name and file are labels (``os32`` was the default's name), and a knob missing from an older meta had its default (which kept the older behaviour)."""
+    config's name and file are labels (``os32`` was the default's name), and a knob missing from an older
+    meta had its default (which kept the older behaviour)."""
     defaults = seg.plain(PretrainConfig().to_meta())
 
     def norm(d: dict[str, Any]) -> dict[str, Any]:   # a config's name and file name are labels, not training

@@ -58,7 +58,7 @@ epochs without it lost 3 of 6.
 Beyond the paper (session 10): the heads only (``TrainConfig.train_backbone`` False, the default; the paper
 fine-tunes everything). With the stronger default base model of session 10 (output stride 32, pasted outliers),
 full fine-tuning on one 40-frame trajectory forgot classes that only the new trajectory shows (the towel scene's
-bed, IoU 67 -> 10) and pseudo-labels on uncertain known objects (the books scene's cabinet, 63 -> 0). Measured the
+bed, IoU 67 -> 10) and known objects the pseudo-labels relabel (the books scene's cabinet, 63 -> 0). Measured the
 same way (SCIM's pseudo-labels of the three benchmark scenes, seg + geom + visual, 60 calls; 8 epochs, lr 1e-3,
 distill 1; ``/tmp`` probe of :func:`train`), change of mIoU against the base model on the training / new
 trajectory, out IoU in brackets:
@@ -66,19 +66,22 @@ trajectory, out IoU in brackets:
 ===============================  ==========================  ==========================  ====================
 fine-tuning, base model           TV                          books                       towel
 ===============================  ==========================  ==========================  ====================
-everything, default model         +21.7 / +9.7 (94 / 90)      +5.9 / **-6.1** (55 / 47)   **-5.7 / -6.3** (0 / 0)
+everything, ``os32`` model        +21.7 / +9.7 (94 / 90)      +5.9 / **-6.1** (55 / 47)   **-5.7 / -6.3** (0 / 0)
 everything, distill 3             +19.9 / +9.6 (90 / 85)      +5.8 / **-4.8** (58 / 47)   **-0.8 / -1.7** (0 / 0)
 everything, 4 epochs              +16.5 / +8.1 (89 / 86)      +4.9 / **-4.9** (67 / 63)   **-1.4** / +0.5 (0 / 0)
-heads only, default model         +18.1 / +11.8 (94 / 90)     +6.6 / +3.8 (55 / 52)       +0.7 / +3.5 (0 / 0)
+heads only, ``os32`` model        +18.1 / +11.8 (94 / 90)     +6.6 / +3.8 (55 / 52)       +0.7 / +3.5 (0 / 0)
 everything, ``os16`` model        +4.2 / +1.3 (0 / 0)         +7.2 / **-1.4** (35 / 35)   +1.5 / **-2.9** (0 / 0)
 heads only, ``os16`` model        +3.5 / +0.8 (0 / 0)         +5.8 / +1.2 (35 / 31)       +1.8 / -0.0 (0 / 0)
 ===============================  ==========================  ==========================  ====================
 
-Only the heads improve on every trajectory with the default model; with the former default (``os16``,
+``os32`` here: the default recipe with 6000 instead of 5400 iterations (val mIoU 0.615), trained on the same
+CPU; the benchmark of the default itself is in ``docs/results/benchmark_s10.md``.
+
+Only the heads improve on every trajectory with that model; with the former default (``os16``,
 trained on the same CPU) they lose less on the new trajectories too. Two pseudo-label rules tried on the
-default model changed little (ignore the uncertain pixels of merged clusters whose class differs from the
+``os32`` model changed little (ignore the uncertain pixels of merged clusters whose class differs from the
 rendered one: TV +22.1 / +9.9, books +6.1 / -5.8, towel -1.3 / -4.4; ignore every uncertain pixel of merged
-clusters: +22.2 / +10.0, +6.0 / -5.6, -1.9 / -2.7), so the paper's rules stay. The demo with the heads only:
+clusters: +22.2 / +10.0, +6.0 / -5.6, -1.9 / -2.7), so the paper's rules stay. The demo with the heads only (``os32`` model):
 TV out IoU 94 / 92 (everything: 94 / 92), mIoU 74 / 57 (everything: 77 / 55).
 """
 
