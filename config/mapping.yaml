@@ -16,7 +16,7 @@ mapping:
     block_count: 50000
     # class-count slots per voxel; label ids above it do not vote (counted)
     num_classes: 40
-    # Open3D device of the map ('CPU:0', 'CUDA:0')
+    # device of the map ('CPU:0', 'CUDA:0'; torch's 'cpu', 'cuda' too)
     map_device: "CPU:0"
     # drop blocks farther than this (m) from the camera before each frame; 0 = never
     clear_radius: 0.0

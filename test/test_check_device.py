@@ -25,7 +25,10 @@ def test_cpu_self_check_passes_every_comparison(capsys: pytest.CaptureFixture[st
     report = json.loads(capsys.readouterr().out)
     assert rc == 0 and report["ok"] and report["model"] == "random default model"
     assert report["segmentation"]["label_agreement"] == 1.0
-    assert report["mapping"]["hit_agreement"] == 1.0 and report["mapping"]["depth_median_abs_diff_m"] == 0.0
+    for method in ("mesh", "raycast"):
+        assert report["mapping"][method]["hit_agreement"] == 1.0, method
+        assert report["mapping"][method]["depth_median_abs_diff_m"] == 0.0, method
+    assert report["pretrain_resume"]["max_abs_weight_diff"] == 0.0  # resume on one device is exact
     assert report["training"]["train_loss_cpu"] == report["training"]["train_loss_device"]
 
 

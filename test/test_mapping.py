@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 from conftest import shared_path
 
-from scim_ros.core.mapping import MAX_VOXEL_ID, MapFullError, MapInputError, SemanticMap
+from scim_ros.core.mapping import MAX_VOXEL_ID, MapFullError, MapInputError, SemanticMap, o3d_device
 
 # ----------------------------------------------------------------------------------------------
 # a tiny exact test scene: box room with a table-sized box, rendered with Open3D's ray caster
@@ -422,6 +422,16 @@ def test_stats_and_memory():
         SemanticMap(block_count=10**7)  # ids would overflow int32
     with pytest.raises(MapInputError):
         SemanticMap(voxel_size=-1)
+
+
+def test_device_takes_open3d_and_torch_names() -> None:
+    """One ``device`` setting serves torch and Open3D: both spellings name the same device."""
+    assert {str(o3d_device(d)) for d in ("CPU:0", "cpu", "cpu:0", " CPU:0")} == {"CPU:0"}
+    assert str(o3d_device("cuda")) == "CUDA:0" and str(o3d_device("cuda:1")) == "CUDA:1"
+    assert str(SemanticMap(voxel_size=0.05, block_count=100, device="cpu").device) == "CPU:0"
+    for bad in ("gpu", "cuda:x", "CUDA:-1"):
+        with pytest.raises(MapInputError, match="device must be"):
+            o3d_device(bad)
 
 
 # ----------------------------------------------------------------------------------------------

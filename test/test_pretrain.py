@@ -13,12 +13,7 @@ import torch
 from scim_ros.core import classes, pretrain
 from scim_ros.core import segmentation as seg
 
-TINY = pretrain.PretrainConfig(
-    name="tiny", train_seeds=(1000, 1001), val_seeds=(900,), frames_per_scene=3, val_frames_per_scene=2,
-    width=64, height=48, crop=(48, 32), scale_range=(0.8, 1.2), batch_size=2, iterations=4, lr=1e-3, warmup=1,
-    val_every=2, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 4, "aspp_channels": 8, "decoder_channels": 8},
-    file_name="tiny.pt", num_threads=1,
-)
+TINY = pretrain.CONFIGS["smoke"]
 
 
 def test_targets_ignore_novel_and_none() -> None:
@@ -133,6 +128,23 @@ def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="outlier_paste"):
         pretrain.train(pretrain.get_config(TINY, outlier_paste=1.5), tmp_path / "x.pt", progress=False, log=None)
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_resumed_state_goes_back_to_the_models_device() -> None:
+    """States are loaded onto the CPU; the weight average must follow the model to its device (the meta
+    device stands in for a GPU here), and the generator state of older runs (a bare tensor) still loads."""
+    model = torch.nn.Linear(3, 2, device="meta")
+    ema = pretrain.EMA(model, 0.9)
+    ema.load_state_dict({"decay": 0.9, "updates": 5, "shadow": {k: torch.zeros(v.shape) for k, v in
+                                                                 model.state_dict().items()}})
+    assert {v.device.type for v in ema.shadow.values()} == {"meta"} and ema.updates == 5
+    torch.manual_seed(1)
+    st = seg.torch_rng_state()
+    a = torch.rand(3)
+    seg.set_torch_rng_state(st)
+    assert torch.equal(torch.rand(3), a)
+    seg.set_torch_rng_state(st["cpu"])
+    assert torch.equal(torch.rand(3), a)
 
 
 def test_pasted_outliers_are_ignored_patterned_and_reproducible() -> None:

@@ -3,7 +3,8 @@
 
 Why a script: the project has no GPU; a machine with one is lent now and then for a few minutes. This runs,
 in one short call, what only such a machine can check: segmentation (labels, uncertainty, features), the
-semantic map (integration + rendering) and a few fine-tuning iterations on the device, each against the
+semantic map (integration + both renderers), a few fine-tuning iterations and a stopped and resumed tiny
+base-model training on the device, each against the
 CPU on the same synthetic frames. ``--device cpu`` runs the same comparisons CPU against CPU (a self-check
 of the script, run by the suite). Prints one JSON object; exits 0 when every check passes, 1 when one fails,
 2 when the device is absent (a clear message, nothing run).
@@ -60,26 +61,63 @@ def check_segmentation(model: Any, meta: dict[str, Any], rgb: np.ndarray, device
 
 
 def check_mapping(frames: list[Any], labels: list[np.ndarray], device: str) -> dict[str, Any]:
-    from scim_ros.core.mapping import SemanticMap
+    """Integration on each device, then both renderers: the mesh one (surface pulled to the CPU) and
+    Open3D's own ray cast on the grid's device, the path only a GPU run exercises."""
+    from scim_ros.core.mapping import RENDER_METHODS, SemanticMap
 
     out: dict[str, Any] = {}
-    renders = {}
-    for name, dev in (("cpu", "cpu"), ("device", device)):   # Open3D reads torch's device names too
+    maps = {}
+    for name, dev in (("cpu", "cpu"), ("device", device)):   # the map takes torch's device names too
         smap = SemanticMap(voxel_size=0.03, num_classes=40, device=dev, block_count=20000)
         t = time.perf_counter()
         for f, lab in zip(frames, labels):
             smap.integrate(f.depth, f.K, f.pose, labels=lab, uncertainty=np.zeros(lab.shape, np.float32))
         out[f"{name}_integrate_ms"] = round(1000 * (time.perf_counter() - t) / len(frames), 1)
-        f = frames[len(frames) // 2]
-        renders[name] = smap.render(f.K, f.pose, f.depth.shape[1], f.depth.shape[0])
-    a, b = renders["cpu"], renders["device"]
-    both = a.valid & b.valid
-    out["hit_agreement"] = float((a.valid == b.valid).mean())
-    out["depth_median_abs_diff_m"] = float(np.median(np.abs(a.depth[both] - b.depth[both]))) if both.any() else None
-    out["label_agreement"] = float((a.labels[both] == b.labels[both]).mean()) if both.any() else None
-    out["ok"] = bool(both.any() and out["hit_agreement"] > 0.98 and out["depth_median_abs_diff_m"] < 0.01
-                     and out["label_agreement"] > 0.98)
+        maps[name] = smap
+    f = frames[len(frames) // 2]
+    ok = True
+    for method in RENDER_METHODS:
+        a, b = (maps[n].render(f.K, f.pose, f.depth.shape[1], f.depth.shape[0], method=method)
+                for n in ("cpu", "device"))
+        both = a.valid & b.valid
+        r: dict[str, Any] = {"hit_agreement": float((a.valid == b.valid).mean())}
+        r["depth_median_abs_diff_m"] = float(np.median(np.abs(a.depth[both] - b.depth[both]))) if both.any() else None
+        r["label_agreement"] = float((a.labels[both] == b.labels[both]).mean()) if both.any() else None
+        r["ok"] = bool(both.any() and r["hit_agreement"] > 0.98 and r["depth_median_abs_diff_m"] < 0.01
+                       and r["label_agreement"] > 0.98)
+        out[method], ok = r, ok and r["ok"]
+    out["ok"] = ok
     return out
+
+
+def check_pretrain_resume(device: str) -> dict[str, Any]:
+    """A tiny base-model training (weight average, bf16 autocast, pasted outliers) run whole and run
+    stopped after iteration 2 then resumed, on the device: the resume must restore every state there."""
+    from scim_ros.core import pretrain
+    from scim_ros.core import segmentation as seg
+
+    cfg = pretrain.get_config("smoke", ema=0.9, amp="bf16", outlier_paste=0.5)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_2(msg: str) -> None:
+        if " it 2 " in msg:
+            raise Stop
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        whole = pretrain.train(cfg, Path(tmp) / "whole.pt", device=device, progress=False, log=None)
+        try:
+            pretrain.train(cfg, Path(tmp) / "cut.pt", device=device, progress=False, log=stop_at_2)
+            return {"ok": False, "error": "the run was not stopped at iteration 2"}
+        except Stop:
+            pass
+        cut = pretrain.train(cfg, Path(tmp) / "cut.pt", resume=True, device=device, progress=False, log=None)
+        a, b = seg.load_model(whole)[0].state_dict(), seg.load_model(cut)[0].state_dict()
+        diff = max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+        return {"seconds": round(time.perf_counter() - t, 1), "max_abs_weight_diff": diff,
+                "ok": bool(np.isfinite(diff) and diff < 1e-3)}
 
 
 def check_training(model: Any, meta: dict[str, Any], rgb: np.ndarray, labels: list[np.ndarray],
@@ -134,10 +172,14 @@ def main(argv: list[str] | None = None) -> int:
                               "model": args.model if Path(args.model).is_file() else "random default model"}
     if dev.type == "cuda":
         report["gpu"] = torch.cuda.get_device_name(dev)
+        # full fp32 on both sides: TF32 convolutions (cuDNN's default) would differ by ~1e-3 and blur the check
+        torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
     report["segmentation"] = check_segmentation(model, meta, rgb, args.device)
     report["mapping"] = check_mapping(frames, gts, args.device)
     report["training"] = check_training(model, meta, rgb, gts, args.device)
-    report["ok"] = all(report[k]["ok"] for k in ("segmentation", "mapping", "training"))
+    report["pretrain_resume"] = check_pretrain_resume(args.device)
+    report["ok"] = all(report[k]["ok"] for k in ("segmentation", "mapping", "training", "pretrain_resume"))
     print(json.dumps(report, indent=1))
     return 0 if report["ok"] else 1
 

@@ -444,8 +444,9 @@ def foundation_feature_map(model: Any, rgb: np.ndarray, multiple: int, device: s
     import torch
 
     x = _pad_to(imagenet_normalise(rgb, device), multiple)
+    model = model.to(device)  # outside inference mode: moved parameters made inside it could never train again
     with torch.inference_mode():
-        out = model.to(device)(x)
+        out = model(x)
     if isinstance(out, dict):
         out = out["out"]
     return out, int(x.shape[-2]), int(x.shape[-1])

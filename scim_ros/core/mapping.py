@@ -90,6 +90,17 @@ def _to_o3d(t: torch.Tensor) -> o3c.Tensor:
     return o3c.Tensor.from_dlpack(tdl.to_dlpack(t.contiguous()))
 
 
+def o3d_device(device: str | o3c.Device) -> o3c.Device:
+    """Open3D device from either spelling, Open3D's ('CUDA:0') or torch's ('cuda', 'cuda:1'): one
+    ``device`` setting serves the network and the map, whichever library's names a user writes."""
+    if isinstance(device, o3c.Device):
+        return device
+    typ, _, idx = str(device).strip().partition(":")
+    if typ.upper() not in ("CPU", "CUDA") or not (idx == "" or idx.isdigit()):
+        raise MapInputError(f"device must be 'CPU:0', 'CUDA:<n>', 'cpu', 'cuda' or 'cuda:<n>', got {device!r}")
+    return o3c.Device(f"{typ.upper()}:{int(idx or 0)}")
+
+
 def _torch_device(device: o3c.Device) -> torch.device:
     if device.get_type() == o3c.Device.DeviceType.CUDA:
         return torch.device("cuda", device.get_id())
@@ -432,7 +443,7 @@ class SemanticMap:
         self.o3d_threads = o3d_threads
         self.torch_threads = torch_threads
 
-        self.device = o3c.Device(device)
+        self.device = o3d_device(device)
         self._tdev = _torch_device(self.device)
         if self._tdev.type == "cuda" and not (o3c.cuda.is_available() and torch.cuda.is_available()):
             raise MapInputError(f"device {device} needs CUDA builds of open3d and torch (available: "

@@ -279,6 +279,15 @@ CONFIGS: dict[str, PretrainConfig] = {
                                         "decoder_channels": 64},
         file_name="test_resnet18w16_v3plus_v3.pt", num_threads=1,
     ),
+    # a few seconds: checks that training (and its resume) runs at all, in the suite and on a lent device
+    # (tools/check_device.py); the model learns nothing useful
+    "smoke": PretrainConfig(
+        name="smoke", train_seeds=(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 1), val_seeds=(VAL_SEED_BASE,),
+        frames_per_scene=3, val_frames_per_scene=2, width=64, height=48, crop=(48, 32), scale_range=(0.8, 1.2),
+        batch_size=2, iterations=4, lr=1e-3, warmup=1, val_every=2,
+        model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 4, "aspp_channels": 8, "decoder_channels": 8},
+        file_name="smoke.pt", num_threads=1,
+    ),
 }
 
 
@@ -660,7 +669,8 @@ class EMA:
 
     def load_state_dict(self, st: dict[str, Any]) -> None:
         self.decay, self.updates = float(st["decay"]), int(st["updates"])
-        self.shadow = {k: v.clone() for k, v in st["shadow"].items()}
+        # a state is loaded onto the CPU: each average goes back to the device of the model it follows
+        self.shadow = {k: v.to(self.shadow[k].device).clone() for k, v in st["shadow"].items()}
 
 
 def last_state_path(out: Path) -> Path:
@@ -722,7 +732,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         gen.set_state(st["gen"])
         if ema is not None:
             ema.load_state_dict(st["ema"])
-        torch.set_rng_state(st["torch_rng"])
+        seg.set_torch_rng_state(st["torch_rng"])
         start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
         history, train_time = list(st["history"]), float(st["train_time"])
         train_cpu = float(st.get("train_cpu", 0.0))
@@ -749,7 +759,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     def save_last(it: int) -> None:
         seg.atomic_torch_save({"config": cfg.to_meta(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                             "scheduler": sched.state_dict(), "gen": gen.get_state(),
-                            "torch_rng": torch.get_rng_state(), "iteration": it, "best": best,
+                            "torch_rng": seg.torch_rng_state(), "iteration": it, "best": best,
                             "best_state": best_state, "history": history, "train_time": train_time, "train_cpu": train_cpu,
                             "order": order, "pos": pos, "ema": None if ema is None else ema.state_dict()}, last)
 

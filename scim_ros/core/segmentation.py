@@ -578,6 +578,24 @@ def save_checkpoint(path: str | os.PathLike[str], model: SegmentationModel, meta
     return atomic_torch_save({"state_dict": sd, "meta": meta}, path)
 
 
+def torch_rng_state() -> dict[str, Any]:
+    """torch's generators for a resumable state: the CPU one, and the CUDA ones once CUDA is in use
+    (dropout on a GPU draws from those, so a resume that restored only the CPU's would diverge)."""
+    st: dict[str, Any] = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def set_torch_rng_state(st: Any) -> None:
+    """Restore :func:`torch_rng_state`; a bare tensor is the CPU-only form of older states."""
+    if isinstance(st, torch.Tensor):
+        st = {"cpu": st}
+    torch.set_rng_state(st["cpu"])
+    if st.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"][:torch.cuda.device_count()])
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
     """``torch.save`` to a temp file in the same folder, then rename: a killed run leaves no half file."""
     path = Path(path)

@@ -544,7 +544,7 @@ class Trainer:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "epoch": self.epoch, "history": self.history,
                 "best_score": self.best_score, "best_epoch": self.best_epoch,
-                "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
+                "rng": {"numpy": self.rng.bit_generator.state, "torch": seg.torch_rng_state()},
                 "split": {"train": self.train_idx, "val": self.val_idx},
                 "config": asdict(self.config), "meta": self.meta, "n_frames": len(self.dataset)}
 
@@ -578,7 +578,7 @@ class Trainer:
         self.epoch, self.history = int(st["epoch"]), list(st["history"])
         self.best_score, self.best_epoch = float(st["best_score"]), int(st["best_epoch"])
         self.rng.bit_generator.state = st["rng"]["numpy"]
-        torch.set_rng_state(st["rng"]["torch"])
+        seg.set_torch_rng_state(st["rng"]["torch"])
         self.log(f"resumed from {p} after epoch {self.epoch} (best held-out mIoU {self.best_score:.3f})")
         return True
 

@@ -66,7 +66,7 @@ PARAMS: list[Param] = [
     Param("block_resolution", 8, "voxels per block edge (4, 8 or 16)"),
     Param("block_count", 50000, "most voxel blocks (bounds memory; a frame needing more is dropped as map_full)"),
     Param("num_classes", 40, "class-count slots per voxel; label ids above it do not vote (counted)"),
-    Param("map_device", "CPU:0", "Open3D device of the map ('CPU:0', 'CUDA:0')"),
+    Param("map_device", "CPU:0", "device of the map ('CPU:0', 'CUDA:0'; torch's 'cpu', 'cuda' too)"),
     Param("clear_radius", 0.0, "drop blocks farther than this (m) from the camera before each frame; 0 = never"),
     Param("threads", 2, "Open3D / torch threads of the map (0 = library default)"),
     Param("integrate_color", False, "also synchronise /camera/color/image_raw and integrate colour"),
