@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -36,3 +37,25 @@ def test_cpu_self_check_passes_every_comparison(capsys: pytest.CaptureFixture[st
 def test_absent_device_is_refused_with_a_reason(capsys: pytest.CaptureFixture[str]) -> None:
     assert _tool().main(["--device", "cuda"]) == 2
     assert "sees no CUDA device" in capsys.readouterr().err
+
+
+def test_prepared_cache_runs_without_open3d(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """The lent machines have no Open3D (its wheel is far over what a call may carry): ``--prepare`` puts the
+    scenes and the model into one folder, and the check then runs every torch part and says the map was skipped."""
+    tool = _tool()
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"only copied by --prepare")
+    cache = tmp_path / "devcache"
+    monkeypatch.setenv("SCIM_CACHE", str(cache))  # restored afterwards; the tool sets it from --cache
+    assert tool.main(["--prepare", "--cache", str(cache), "--model", str(model)]) == 0
+    assert json.loads(capsys.readouterr().out)["carry"] == [str(cache)]
+    assert (cache / "models" / "m.pt").is_file() and len(list((cache / "synth").glob("*/COMPLETE"))) == 4
+    monkeypatch.setitem(sys.modules, "open3d.core", None)   # import open3d.core now fails
+    monkeypatch.setitem(sys.modules, "open3d", None)        # and so would rendering a scene: all must be cached
+    rc = tool.main(["--device", "cpu", "--frames", "4", "--cache", str(cache),
+                    "--model", str(tmp_path / "no-such-model.pt")])
+    report = json.loads(capsys.readouterr().out)
+    assert rc == 3 and report["ok"] and report["skipped"] == ["mapping"]
+    assert "open3d cannot be imported" in report["mapping"]["skipped"]
+    assert report["training"]["ok"] and report["pretrain_resume"]["max_abs_weight_diff"] == 0.0

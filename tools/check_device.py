@@ -4,16 +4,21 @@
 Why a script: the project has no GPU; a machine with one is lent now and then for a few minutes. This runs,
 in one short call, what only such a machine can check: segmentation (labels, uncertainty, features), the
 semantic map (integration + both renderers), a few fine-tuning iterations and a stopped and resumed tiny
-base-model training on the device, each against the
-CPU on the same synthetic frames. ``--device cpu`` runs the same comparisons CPU against CPU (a self-check
-of the script, run by the suite). Prints one JSON object; exits 0 when every check passes, 1 when one fails,
-2 when the device is absent (a clear message, nothing run).
+base-model training on the device, each against the CPU on the same synthetic frames. ``--device cpu`` runs
+the same comparisons CPU against CPU (a self-check of the script, run by the suite). Prints one JSON object;
+exits 0 when every check passes, 1 when one fails, 2 when the device is absent (a clear message, nothing
+run), 3 when every check that could run passed but the map was skipped (no Open3D, or one without CUDA).
 
-    python tools/check_device.py [--device cuda] [--model cache/models/base_resnet18_v3plus.pt] [--frames 8]
+    python tools/check_device.py [--device cuda] [--model F.pt] [--frames 8] [--cache DIR] [--prepare]
 
-Without ``--model`` (or when the file is absent) a randomly initialised default model is used: agreement of
-the two devices does not need a trained one. On a lent machine (its own Python 3.12 and CUDA torch, no network)
-the other packages (open3d, scipy, ...) travel as wheels, as the device tool's README says; not yet run on one.
+Without a model file a randomly initialised default model is used: agreement of the two devices does not need
+a trained one. The lent machines (Python 3.12, their own CUDA torch, scipy, tqdm, yaml; no network) have no
+Open3D, and its wheel (~400 MB) is far over the 64 MiB a call may carry: the map part cannot run there, and
+the synthetic scenes (rendered with Open3D) must travel ready-made. So, here, then with the device tool:
+
+    python tools/check_device.py --prepare --cache .devcache      # scenes + the base model (~17 MB)
+    run(command="PYTHONUNBUFFERED=1 python3 tools/check_device.py --device cuda --cache .devcache",
+        carry=[".devcache"], timeout_s=300)
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import sys
 import tempfile
 import time
@@ -142,46 +148,90 @@ def check_training(model: Any, meta: dict[str, Any], rgb: np.ndarray, labels: li
     return out
 
 
+def _open3d_missing(device: torch.device) -> str | None:
+    """Why the map cannot be checked here, or None. The lent machines have no Open3D, and its wheel
+    (about 400 MB) is far over what a call may carry (64 MiB): there the map part is skipped, said so."""
+    try:
+        import open3d.core as o3c
+    except ImportError as e:
+        return f"open3d cannot be imported here ({e})"
+    if device.type == "cuda" and not o3c.cuda.is_available():
+        return "this Open3D build has no CUDA"
+    return None
+
+
+def _scene(frames: int) -> Path:
+    """The check's scene: evaluation scene 0 with its television, at least 8 frames (one cache entry)."""
+    from scim_ros.core import synth
+
+    return synth.cached_scene(0, novel=("television",), n_frames=max(8, frames), width=320, height=240)[0]
+
+
+def prepare(cache: Path, model: str, frames: int) -> list[str]:
+    """Generate, into ``cache``, every synthetic scene the check reads (rendering them needs Open3D) and
+    copy the model there: the folder is all a machine without Open3D needs. Returns what to carry."""
+    import shutil
+
+    from scim_ros.core import pretrain
+
+    _scene(frames)
+    with tempfile.TemporaryDirectory() as tmp:  # the smoke training on the CPU reads (so caches) its scenes
+        pretrain.train("smoke", Path(tmp) / "smoke.pt", progress=False, log=None)
+    if Path(model).is_file():
+        (cache / "models").mkdir(parents=True, exist_ok=True)
+        shutil.copy2(model, cache / "models" / Path(model).name)
+    return [str(cache)]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda", help="torch device to check against the CPU (default cuda)")
-    ap.add_argument("--model", default=str(REPO / "cache" / "models" / "base_resnet18_v3plus.pt"))
+    ap.add_argument("--model", default=None, help="checkpoint (default: <cache>/models/base_resnet18_v3plus.pt)")
     ap.add_argument("--frames", type=int, default=8, help="synthetic frames (320x240) of evaluation scene 0")
+    ap.add_argument("--cache", default=None, help="the project cache to read scenes from ($SCIM_CACHE; default cache/)")
+    ap.add_argument("--prepare", action="store_true",
+                    help="only generate the scenes into --cache and copy the model there (for a machine without Open3D)")
     args = ap.parse_args(argv)
+    if args.cache:
+        os.environ["SCIM_CACHE"] = str(Path(args.cache).resolve())
+    from scim_ros.core import synth
+    from scim_ros.core.scene import Scene
+
+    cache = synth.cache_root()
+    model_path = args.model or str(cache / "models" / "base_resnet18_v3plus.pt")
+    if args.prepare:
+        default_model = str(REPO / "cache" / "models" / "base_resnet18_v3plus.pt")
+        print(json.dumps({"carry": prepare(cache, args.model or default_model, args.frames)}))
+        return 0
     dev = torch.device(args.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         print(f"--device {args.device}: torch {torch.__version__} sees no CUDA device here; nothing checked",
               file=sys.stderr)
         return 2
-    if dev.type == "cuda":
-        import open3d.core as o3c
-
-        if not o3c.cuda.is_available():
-            print(f"--device {args.device}: torch has CUDA but this Open3D build has none; nothing checked",
-                  file=sys.stderr)
-            return 2
-    from scim_ros.core import synth
-    from scim_ros.core.scene import Scene
-
-    traj = synth.cached_scene(0, novel=("television",), n_frames=max(4, args.frames), width=320, height=240)[0]
+    traj = _scene(args.frames)
     frames = list(Scene.open(traj).frames())[: args.frames]
     rgb = np.stack([f.color for f in frames])
     gts = [np.where(f.labels > 40, 0, f.labels).astype(np.uint16) for f in frames]
-    model, meta = _model(args.model)
+    model, meta = _model(model_path)
     report: dict[str, Any] = {"device": str(dev), "torch": torch.__version__,
-                              "model": args.model if Path(args.model).is_file() else "random default model"}
+                              "model": model_path if Path(model_path).is_file() else "random default model"}
     if dev.type == "cuda":
         report["gpu"] = torch.cuda.get_device_name(dev)
         # full fp32 on both sides: TF32 convolutions (cuDNN's default) would differ by ~1e-3 and blur the check
         torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
         torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
-    report["segmentation"] = check_segmentation(model, meta, rgb, args.device)
-    report["mapping"] = check_mapping(frames, gts, args.device)
-    report["training"] = check_training(model, meta, rgb, gts, args.device)
-    report["pretrain_resume"] = check_pretrain_resume(args.device)
-    report["ok"] = all(report[k]["ok"] for k in ("segmentation", "mapping", "training", "pretrain_resume"))
+    checks = {"segmentation": lambda: check_segmentation(model, meta, rgb, args.device),
+              "mapping": lambda: check_mapping(frames, gts, args.device),
+              "training": lambda: check_training(model, meta, rgb, gts, args.device),
+              "pretrain_resume": lambda: check_pretrain_resume(args.device)}
+    no_map = _open3d_missing(dev)
+    for name, run in checks.items():
+        report[name] = {"skipped": no_map} if name == "mapping" and no_map else run()
+    ran = [k for k in checks if "skipped" not in report[k]]
+    report["ok"] = all(report[k]["ok"] for k in ran)
+    report["skipped"] = [k for k in checks if k not in ran]
     print(json.dumps(report, indent=1))
-    return 0 if report["ok"] else 1
+    return 1 if not report["ok"] else 3 if report["skipped"] else 0
 
 
 if __name__ == "__main__":
