@@ -38,6 +38,8 @@ nodes:
       - recorder.yaml
       - bag: runs/online/outputs
         topics:
+          # the colour frames too: with them this bag is what `scim train` / the trainer node fine-tune on
+          - /camera/color/image_raw:sensor_msgs/msg/Image
           - /scim/semantics/labels:sensor_msgs/msg/Image
           - /scim/semantics/uncertainty:sensor_msgs/msg/Image
           - /scim/pseudolabels:sensor_msgs/msg/Image

@@ -128,6 +128,18 @@ def test_config_errors_and_overrides(tmp_path: Path) -> None:
     assert _run(bad).returncode == 2
 
 
+@pytest.mark.parametrize("graph", ["graph_online.yaml", "graph_demo.yaml"])
+def test_shipped_graphs_record_what_the_trainer_reads(graph: str) -> None:
+    """The README trains on either graph's recording: it must hold the colour frames, the pseudo-labels and
+    their class table on the topics `scim train` reads by default."""
+    from scim_ros.core import training
+
+    cfg = launcher.load_config(REPO / "config" / graph, ["player.bag=bags/x"])
+    rec = next(n for n in cfg.nodes if n.name == "recorder")
+    topics = {t.split(":")[0] for prm in rec.params if isinstance(prm, dict) for t in prm.get("topics", [])}
+    assert {training.COLOR_TOPIC, training.LABEL_TOPIC, training.CLASSES_TOPIC} <= topics, topics
+
+
 def _load_launch_file():
     spec = importlib.util.spec_from_file_location("scim_launch_file", REPO / "launch" / "scim.launch.py")
     mod = importlib.util.module_from_spec(spec)

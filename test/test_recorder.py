@@ -164,3 +164,13 @@ def test_sigkill_mid_recording_is_marked_incomplete_and_recoverable(small_bag: P
     assert all(np.array_equal(a, want[s]) for s, a in partial)
     rep = bag.recover(out)
     assert rep.messages == len(partial) and bag.bag_info(out).message_count == len(partial)
+
+
+def test_done_flags_on_the_stop_topic() -> None:
+    """A Bool, any node's status JSON (``stage``, or the older ``state``) or the plain word."""
+    from scim_ros.ros.recorder_node import is_done
+
+    assert is_done(True) and not is_done(False)
+    assert is_done('{"node": "discovery", "stage": "done"}') and is_done('{"node": "player", "state": "done"}')
+    assert not is_done('{"node": "discovery", "stage": "clustering"}') and not is_done("[1, 2]")
+    assert is_done(" Done ") and not is_done("running")

@@ -173,6 +173,17 @@ def test_mismatch_lists_differences(tmp_path: Path) -> None:
     assert "classifier.cls.weight: expected (6, 128, 1, 1), checkpoint (9, 3, 1, 1)" in msg.replace("256", "128")
 
 
+def test_missing_default_model_says_how_to_make_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fresh clone has no base model until `scim pretrain` / `scim demo`: a node started before then
+    must say so, not only that a file is missing."""
+    monkeypatch.setenv("SCIM_MODEL", str(tmp_path / "base.pt"))
+    with pytest.raises(seg.CheckpointError, match="scim pretrain.*model_path"):
+        seg.load_checkpoint()
+    with pytest.raises(seg.CheckpointError) as e:
+        seg.load_checkpoint(tmp_path / "other.pt")
+    assert "does not exist" in str(e.value) and "pretrain" not in str(e.value)
+
+
 def test_checkpoint_rejects_code(tmp_path: Path) -> None:
     import pickle
 

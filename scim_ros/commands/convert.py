@@ -13,6 +13,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     ap.add_argument("--frame-id", default="camera_color_optical_frame", help="frame_id of the camera messages")
     ap.add_argument("--max-frames", type=int, default=None, help="convert only the first N valid frames")
+    ap.add_argument("--label-map", default=None, metavar="TSV",
+                    help="ScanNet label tsv (scannetv2-labels.combined.tsv) for label-filt/; default: in the scene "
+                         "folder, then its parent (ScanNet keeps it at the dataset root: pass it)")
     ap.add_argument("--force", action="store_true",
                     help="replace an existing bag (the old one is removed only once the new one is complete)")
     args = ap.parse_args(argv)
@@ -21,7 +24,7 @@ def main(argv: list[str]) -> int:
 
     try:
         rep = convert_scene(args.scene, args.out, storage=args.storage, frame_id=args.frame_id,
-                            force=args.force, max_frames=args.max_frames)
+                            force=args.force, max_frames=args.max_frames, label_map=args.label_map)
     except (BagError, FileNotFoundError, ValueError) as exc:
         print(f"scim convert: {exc}", file=sys.stderr)
         return 1

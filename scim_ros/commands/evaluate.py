@@ -66,8 +66,9 @@ def _split_name(spec: str, kind: str, n: int) -> tuple[str, str]:
 
 
 def iter_gt(path: str | os.PathLike, every: int = 1, need_color: bool = False,
-            max_frames: int | None = None) -> Iterator[GTFrame]:
-    """Ground-truth frames of a scene folder / .sens file or a bag (``/scim/gt/labels``)."""
+            max_frames: int | None = None, label_map: str | os.PathLike | None = None) -> Iterator[GTFrame]:
+    """Ground-truth frames of a scene folder / .sens file or a bag (``/scim/gt/labels``); ``label_map``:
+    the ScanNet tsv of a scene folder (see ``Scene.open``)."""
     p = Path(path)
     if (p / "metadata.yaml").is_file() or p.with_name(p.name + ".partial").exists():
         yield from _iter_gt_bag(p, every, need_color, max_frames)
@@ -75,7 +76,7 @@ def iter_gt(path: str | os.PathLike, every: int = 1, need_color: bool = False,
     from scim_ros.core.scene import Scene
 
     try:
-        scene = Scene.open(p)
+        scene = Scene.open(p, label_map=label_map)
     except (FileNotFoundError, ValueError) as e:
         raise EvaluateError(f"ground truth {p}: {e}") from e
     n = 0
@@ -176,7 +177,8 @@ class BagPredictions:
 
 def evaluate_sources(gt: str, sources: list[Source], every: int = 1, max_frames: int | None = None,
                      novel: list[int] | None = None, device: str = "cpu", batch_size: int = 4,
-                     num_pred_ids: int = 200, ignore_gt: tuple[int, ...] = (0,)) -> dict[str, dict[str, Any]]:
+                     num_pred_ids: int = 200, ignore_gt: tuple[int, ...] = (0,),
+                     label_map: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
     """Evaluate every source on the same GT frames; returns ``{name: result}`` (JSON-safe)."""
     from scim_ros.core.evaluation import Evaluator, result_to_json
 
@@ -217,7 +219,7 @@ def evaluate_sources(gt: str, sources: list[Source], every: int = 1, max_frames:
                 evaluators[s.name].update(f.labels, p)
         pending.clear()
 
-    for fr in iter_gt(gt, every, need_color, max_frames):
+    for fr in iter_gt(gt, every, need_color, max_frames, label_map):
         if need_color and fr.color is not None and fr.color.shape[:2] != fr.labels.shape:
             raise EvaluateError(f"frame {fr.index}: colour {fr.color.shape[:2]} and labels {fr.labels.shape} differ")
         pending.append(fr)
@@ -279,6 +281,8 @@ def main(argv: list[str]) -> int:
                     help="novel (outlier) GT class ids for out IoU (default: scene_meta.json, else 25 23 27)")
     ap.add_argument("--ignore-gt", type=int, nargs="*", default=[],
                     help="GT classes to leave out besides 0 (the paper ignores bookshelf, 10, in scene 0598)")
+    ap.add_argument("--label-map", default=None, metavar="TSV",
+                    help="ScanNet label tsv of a GT scene folder (default: in the folder, then its parent)")
     ap.add_argument("--every", type=int, default=1, help="evaluate every N-th GT frame")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--device", default="cpu")
@@ -317,7 +321,8 @@ def main(argv: list[str]) -> int:
         torch.set_num_threads(args.threads)
     try:
         results = evaluate_sources(args.gt, sources, args.every, args.max_frames, args.novel, args.device,
-                                   args.batch_size, ignore_gt=tuple(sorted({0, *args.ignore_gt})))
+                                   args.batch_size, ignore_gt=tuple(sorted({0, *args.ignore_gt})),
+                                   label_map=args.label_map)
     except (EvaluateError, ValueError, FileNotFoundError) as e:
         print(f"scim evaluate: {e}", file=sys.stderr)
         return 1

@@ -371,7 +371,7 @@ class _ExportScene(Scene):
                 return c
         raise SceneError(
             f"{self.path}: has label-filt/ but no label map {LABEL_MAP_NAME} (looked for "
-            + ", ".join(str(c) for c in candidates) + "); pass label_map=PATH"
+            + ", ".join(str(c) for c in candidates) + "); give it with --label-map TSV (label_map=PATH in Python)"
         )
 
     def _read_stamps(self) -> dict[int, int]:

@@ -521,7 +521,11 @@ def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu")
     """(model in eval mode on ``device``, meta). Raises :class:`CheckpointError` on any mismatch."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
+        hint = ""
+        if path.resolve() == default_checkpoint_path().resolve():   # the embedded default, not made yet
+            hint = ("; it is the default base model, made by `scim pretrain` (about 10 min on 2 cores) or on first "
+                    "use by `scim demo`: run one, or give a checkpoint (the nodes' model_path, or $SCIM_MODEL)")
+        raise CheckpointError(f"checkpoint {path} does not exist{hint}")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)  # never executes code
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad checkpoint

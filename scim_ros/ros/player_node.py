@@ -238,7 +238,8 @@ class Player:
     # -- reporting
     def status(self, state: str) -> dict[str, Any]:
         dt = max(1e-9, time.monotonic() - self.t_start)
-        return {"node": self.node.get_name(), "state": state, "mode": self.cfg["mode"], "bag": str(self.cfg["bag"]),
+        # "stage" as every node's /scim/status (common.StatusPublisher); "state" kept for older readers
+        return {"node": self.node.get_name(), "stage": state, "state": state, "mode": self.cfg["mode"], "bag": str(self.cfg["bag"]),
                 "frames": self.frames, "total_frames": self.total_frames, "acknowledged": self.acked,
                 "in_flight": len(self.pending), "timeouts": self.timeouts, "messages": self.messages,
                 "unacknowledged": sorted(self.unacknowledged),
@@ -332,7 +333,7 @@ class Player:
                 res = fut.result() if fut.done() else None
                 summary["finalize"] = ("ok" if res.success else "failed: " + res.message) if res else "timeout"
                 self.log.info(f"finalize: {summary['finalize']}")
-        summary["state"] = "interrupted" if self.stop.is_set() else "done"
+        summary["stage"] = summary["state"] = "interrupted" if self.stop.is_set() else "done"
         self.finished = True
         self.status_pub.publish(self._String(data=json.dumps(summary)))
         self.done_pub.publish(self._Bool(data=True))

@@ -50,6 +50,17 @@ PARAMS: list[Param] = [
 _INTERNAL = {"/rosout", "/parameter_events"}
 
 
+def is_done(data: Any) -> bool:
+    """Whether a ``stop_on_topic`` message says done: a Bool true, a status JSON whose ``stage`` (every
+    node's /scim/status) or ``state`` (older player / recorder reports) is ``done``, or the word itself."""
+    if isinstance(data, bool):
+        return data
+    try:
+        obj = json.loads(data)
+    except (TypeError, ValueError):
+        return str(data).strip().lower() == "done"
+    return isinstance(obj, dict) and "done" in (obj.get("stage"), obj.get("state"))
+
 class Recorder:
     def __init__(self, node: Any, cfg: dict[str, Any]) -> None:
         from std_msgs.msg import String
@@ -85,7 +96,10 @@ class Recorder:
         self.t0 = time.monotonic()
         self._stop_at: float | None = None
         self._String = String
-        self.status_pub = node.create_publisher(String, cfg["status_topic"], 10)
+        # transient-local as the other /scim/status publishers: a subscriber asking for the last stages
+        # (transient-local) would not match a volatile publisher and would never hear the recorder
+        self.status_pub = node.create_publisher(String, cfg["status_topic"],
+                                                common.make_qos("reliable", 10, "transient_local"))
         self._subscribe_known()
         self._disc_timer = node.create_timer(max(0.05, float(cfg["discovery_period_s"])), self._discover)
         self._status_timer = node.create_timer(max(0.1, float(cfg["status_period_s"])), self._report)
@@ -159,16 +173,7 @@ class Recorder:
             self.request_stop(f"{n} messages on {topic}")
 
     def _on_stop_msg(self, msg: Any) -> None:
-        data = msg.data
-        if isinstance(data, bool):
-            done = data
-        else:
-            try:
-                obj = json.loads(data)
-                done = isinstance(obj, dict) and obj.get("state") == "done"
-            except (TypeError, ValueError):
-                done = str(data).strip().lower() == "done"
-        if done:
+        if is_done(msg.data):
             self.request_stop(f"done on {self.cfg['stop_on_topic']}")
 
     def request_stop(self, reason: str, delay: float | None = None) -> None:
@@ -229,7 +234,7 @@ class Recorder:
             pass
 
     def status(self, state: str) -> dict[str, Any]:
-        return {"node": self.node.get_name(), "state": state, "bag": str(self.cfg["bag"]),
+        return {"node": self.node.get_name(), "stage": state, "state": state, "bag": str(self.cfg["bag"]),
                 "messages": sum(self.counts.values()), "dropped": self.dropped, "topics": dict(self.counts),
                 "seconds": round(time.monotonic() - self.t0, 3)}
 
