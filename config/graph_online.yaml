@@ -16,8 +16,8 @@ nodes:
       - mode: lossless
         wait_for_topics: ["/scim/map/keyframes"]   # integrated by the mapper
         max_in_flight: 2
-        # colour subscribers to wait for before the first frame (segmentation, discovery): none may miss a frame
-        wait_for_subscribers: 2
+        # colour subscribers to wait for before the first frame (segmentation, discovery, recorder): none may miss a frame
+        wait_for_subscribers: 3
         start_delay_s: 1.0     # the other topics of those nodes match a moment later
         call_finalize: true
 

@@ -29,7 +29,8 @@ def test_cpu_self_check_passes_every_comparison(capsys: pytest.CaptureFixture[st
     for method in ("mesh", "raycast"):
         assert report["mapping"][method]["hit_agreement"] == 1.0, method
         assert report["mapping"][method]["depth_median_abs_diff_m"] == 0.0, method
-    assert report["pretrain_resume"]["max_abs_weight_diff"] == 0.0  # resume on one device is exact
+    r = report["pretrain_resume"]   # resume on one device is exact: weights and every logged loss
+    assert r["max_abs_weight_diff"] == 0.0 and r["losses_whole"] == r["losses_resumed"] and len(r["losses_whole"]) == 2
     assert report["training"]["train_loss_cpu"] == report["training"]["train_loss_device"]
 
 
@@ -48,9 +49,15 @@ def test_prepared_cache_runs_without_open3d(tmp_path: Path, monkeypatch: pytest.
     model.write_bytes(b"only copied by --prepare")
     cache = tmp_path / "devcache"
     monkeypatch.setenv("SCIM_CACHE", str(cache))  # restored afterwards; the tool sets it from --cache
+    assert tool.main(["--prepare", "--cache", str(cache), "--model", str(tmp_path / "absent.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err and not cache.exists()
     assert tool.main(["--prepare", "--cache", str(cache), "--model", str(model)]) == 0
-    assert json.loads(capsys.readouterr().out)["carry"] == [str(cache)]
-    assert (cache / "models" / "m.pt").is_file() and len(list((cache / "synth").glob("*/COMPLETE"))) == 4
+    prepared = json.loads(capsys.readouterr().out)
+    dest = cache / "models" / tool.MODEL_NAME   # the name a run without --model reads
+    assert prepared == {"carry": [str(cache)], "model": str(dest), "frames": 8}
+    assert dest.read_bytes() == model.read_bytes() and len(list((cache / "synth").glob("*/COMPLETE"))) == 4
+    assert tool.main(["--prepare", "--cache", str(cache), "--model", str(dest)]) == 0   # already there: kept
+    capsys.readouterr()
     monkeypatch.setitem(sys.modules, "open3d.core", None)   # import open3d.core now fails
     monkeypatch.setitem(sys.modules, "open3d", None)        # and so would rendering a scene: all must be cached
     rc = tool.main(["--device", "cpu", "--frames", "4", "--cache", str(cache),
@@ -59,3 +66,6 @@ def test_prepared_cache_runs_without_open3d(tmp_path: Path, monkeypatch: pytest.
     assert rc == 3 and report["ok"] and report["skipped"] == ["mapping"]
     assert "open3d cannot be imported" in report["mapping"]["skipped"]
     assert report["training"]["ok"] and report["pretrain_resume"]["max_abs_weight_diff"] == 0.0
+    # a scene that was not prepared cannot be rendered without Open3D: said, nothing checked
+    assert tool.main(["--device", "cpu", "--frames", "9", "--cache", str(cache)]) == 2
+    assert "run --prepare with the same --cache and --frames" in capsys.readouterr().err

@@ -133,8 +133,9 @@ class Probe:
         self.ex.add_node(self.node)
         self.status: list[dict] = []
         on_status = lambda m: self.status.append(json.loads(m.data))  # noqa: E731
-        # volatile: matches every publisher (the recorder's is volatile); transient-local as well: the nodes'
-        # StatusPublisher keeps its last stages, so a "ready" sent before the probe was matched still arrives
+        # volatile: matches every publisher; transient-local as well: the nodes' StatusPublisher keeps its
+        # last stages, so a "ready" sent before the probe was matched still arrives (a status published
+        # before both matched may arrive twice: the checks filter, they do not count)
         self.node.create_subscription(String, "/scim/status", on_status, common.make_qos("reliable", 100))
         self.node.create_subscription(String, "/scim/status", on_status,
                                       common.make_qos("reliable", 100, "transient_local"))

@@ -89,10 +89,17 @@ def train_whole_and_resumed(cfg: pretrain.PretrainConfig, tmp_path: Path) -> tup
     return seg.load_checkpoint(full), seg.load_checkpoint(cut)
 
 
+def _iterates(s: seg.Segmenter) -> list[tuple[int, float, float]]:
+    """(iteration, loss, val mIoU) of every validation: the iterations after the cut come from the resumed
+    run, also when the kept best state predates the cut."""
+    return [(h["iteration"], h["loss"], h["miou"]) for h in s.meta["train"]["history"]]
+
+
 def test_train_resume_is_exact_and_meta_complete(tmp_path: Path) -> None:
     a, b = train_whole_and_resumed(TINY, tmp_path)
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
+    assert _iterates(a) == _iterates(b) and [i for i, _, _ in _iterates(a)] == [2, 4]
     meta = a.meta
     assert meta["arch"] == "deeplabv3plus" and meta["class_ids"] == list(range(1, 41))
     assert meta["input"]["scale"] == pytest.approx(1 / 256)
@@ -116,6 +123,7 @@ def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
         assert v.is_contiguous(), k  # saved in the plain layout whatever the training layout
+    assert _iterates(a) == _iterates(b)
     assert a.meta["train"]["config"]["ema"] == 0.9 and a.meta["train"]["config"]["amp"] == "bf16"
     plain = seg.load_checkpoint(pretrain.train(TINY, tmp_path / "plain.pt", progress=False, log=None))
     assert any(not torch.equal(v, plain.model.state_dict()[k]) for k, v in a.model.state_dict().items())
@@ -130,7 +138,7 @@ def test_resume_is_exact_with_weight_average_and_bf16(tmp_path: Path) -> None:
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_resumed_state_goes_back_to_the_models_device() -> None:
+def test_resumed_state_goes_back_to_the_models_device(monkeypatch: pytest.MonkeyPatch) -> None:
     """States are loaded onto the CPU; the weight average must follow the model to its device (the meta
     device stands in for a GPU here), and the generator state of older runs (a bare tensor) still loads."""
     model = torch.nn.Linear(3, 2, device="meta")
@@ -145,6 +153,17 @@ def test_resumed_state_goes_back_to_the_models_device() -> None:
     assert torch.equal(torch.rand(3), a)
     seg.set_torch_rng_state(st["cpu"])
     assert torch.equal(torch.rand(3), a)
+    # with CUDA in use the GPU generators travel too (dropout on a GPU draws from them)
+    calls: list[object] = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: ["gpu0", "gpu1"])
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", calls.append)
+    st = seg.torch_rng_state()
+    assert st["cuda"] == ["gpu0", "gpu1"]
+    seg.set_torch_rng_state(st)
+    assert calls == [["gpu0"]]   # as many as this machine has
 
 
 def test_pasted_outliers_are_ignored_patterned_and_reproducible() -> None:

@@ -88,6 +88,8 @@ def test_label_map_keeps_last_duplicate_and_missing_tsv_is_an_error(synth_scene,
     gt = [g.labels for g in evaluate.iter_gt(tmp_path / "bag")]
     np.testing.assert_array_equal(gt[0], f.labels)
     assert [g.labels.tolist() for g in evaluate.iter_gt(scene, max_frames=1, label_map=tsv)] == [f.labels.tolist()]
+    with pytest.raises(SceneError, match="does not exist"):   # a given map that is not there is never ignored
+        Scene.open(scene, label_map=tmp_path / "typo.tsv")
     # found in the parent folder too
     shutil.copy(tsv, tmp_path / LABEL_MAP_NAME)
     assert Scene.open(scene).label_map_path == tmp_path / LABEL_MAP_NAME

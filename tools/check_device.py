@@ -16,7 +16,8 @@ a trained one. The lent machines (Python 3.12, their own CUDA torch, scipy, tqdm
 Open3D, and its wheel (~400 MB) is far over the 64 MiB a call may carry: the map part cannot run there, and
 the synthetic scenes (rendered with Open3D) must travel ready-made. So, here, then with the device tool:
 
-    python tools/check_device.py --prepare --cache .devcache      # scenes + the base model (~17 MB)
+    python tools/check_device.py --prepare --cache .devcache      # scenes + the base model (~17 MB; the same
+                                                                  # --frames as the run; --model F: another one)
     run(command="PYTHONUNBUFFERED=1 python3 tools/check_device.py --device cuda --cache .devcache",
         carry=[".devcache"], timeout_s=300)
 """
@@ -120,10 +121,16 @@ def check_pretrain_resume(device: str) -> dict[str, Any]:
         except Stop:
             pass
         cut = pretrain.train(cfg, Path(tmp) / "cut.pt", resume=True, device=device, progress=False, log=None)
-        a, b = seg.load_model(whole)[0].state_dict(), seg.load_model(cut)[0].state_dict()
+        (ma, ta), (mb, tb) = seg.load_model(whole), seg.load_model(cut)
+        a, b = ma.state_dict(), mb.state_dict()
         diff = max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+        # the checkpoint keeps the best state, which may predate the cut: the losses of the iterations after
+        # it (in the history) show whether the resumed run went on as the whole one did
+        la, lb = ([h["loss"] for h in m["train"]["history"]] for m in (ta, tb))
+        loss_diff = max(abs(x - y) for x, y in zip(la, lb)) if len(la) == len(lb) else float("inf")
         return {"seconds": round(time.perf_counter() - t, 1), "max_abs_weight_diff": diff,
-                "ok": bool(np.isfinite(diff) and diff < 1e-3)}
+                "losses_whole": la, "losses_resumed": lb, "max_abs_loss_diff": loss_diff,
+                "ok": bool(np.isfinite(diff) and diff < 1e-3 and loss_diff < 1e-3)}
 
 
 def check_training(model: Any, meta: dict[str, Any], rgb: np.ndarray, labels: list[np.ndarray],
@@ -160,6 +167,9 @@ def _open3d_missing(device: torch.device) -> str | None:
     return None
 
 
+MODEL_NAME = "base_resnet18_v3plus.pt"
+
+
 def _scene(frames: int) -> Path:
     """The check's scene: evaluation scene 0 with its television, at least 8 frames (one cache entry)."""
     from scim_ros.core import synth
@@ -167,9 +177,10 @@ def _scene(frames: int) -> Path:
     return synth.cached_scene(0, novel=("television",), n_frames=max(8, frames), width=320, height=240)[0]
 
 
-def prepare(cache: Path, model: str, frames: int) -> list[str]:
+def prepare(cache: Path, model: Path | None, frames: int) -> dict[str, Any]:
     """Generate, into ``cache``, every synthetic scene the check reads (rendering them needs Open3D) and
-    copy the model there: the folder is all a machine without Open3D needs. Returns what to carry."""
+    copy the model there, under the name a run without ``--model`` reads: the folder is all a machine
+    without Open3D needs. Returns what to carry and the model's path in it (None: none was there)."""
     import shutil
 
     from scim_ros.core import pretrain
@@ -177,10 +188,12 @@ def prepare(cache: Path, model: str, frames: int) -> list[str]:
     _scene(frames)
     with tempfile.TemporaryDirectory() as tmp:  # the smoke training on the CPU reads (so caches) its scenes
         pretrain.train("smoke", Path(tmp) / "smoke.pt", progress=False, log=None)
-    if Path(model).is_file():
-        (cache / "models").mkdir(parents=True, exist_ok=True)
-        shutil.copy2(model, cache / "models" / Path(model).name)
-    return [str(cache)]
+    dest = cache / "models" / MODEL_NAME
+    if model is not None and model.is_file():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if model.resolve() != dest.resolve():
+            shutil.copy2(model, dest)
+    return {"carry": [str(cache)], "model": str(dest) if dest.is_file() else None, "frames": max(8, frames)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,17 +211,26 @@ def main(argv: list[str] | None = None) -> int:
     from scim_ros.core.scene import Scene
 
     cache = synth.cache_root()
-    model_path = args.model or str(cache / "models" / "base_resnet18_v3plus.pt")
+    model_path = args.model or str(cache / "models" / MODEL_NAME)
     if args.prepare:
-        default_model = str(REPO / "cache" / "models" / "base_resnet18_v3plus.pt")
-        print(json.dumps({"carry": prepare(cache, args.model or default_model, args.frames)}))
+        src = Path(args.model) if args.model else REPO / "cache" / "models" / MODEL_NAME
+        if args.model and not src.is_file():
+            print(f"--model {args.model} does not exist; nothing prepared", file=sys.stderr)
+            return 2
+        print(json.dumps(prepare(cache, src, args.frames)))
         return 0
     dev = torch.device(args.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         print(f"--device {args.device}: torch {torch.__version__} sees no CUDA device here; nothing checked",
               file=sys.stderr)
         return 2
-    traj = _scene(args.frames)
+    try:
+        traj = _scene(args.frames)
+    except ImportError as e:   # not cached, and no Open3D to render it
+        print(f"the check's scene ({max(8, args.frames)} frames) is not in {cache} and cannot be rendered here "
+              f"({e}): run --prepare with the same --cache and --frames where Open3D is; nothing checked",
+              file=sys.stderr)
+        return 2
     frames = list(Scene.open(traj).frames())[: args.frames]
     rgb = np.stack([f.color for f in frames])
     gts = [np.where(f.labels > 40, 0, f.labels).astype(np.uint16) for f in frames]

@@ -740,14 +740,17 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             order, pos = st["order"], int(st["pos"])
         say(f"pretrain[{cfg.name}]: resumed at iteration {start}/{cfg.iterations} (best mIoU {best:.3f})")
 
-    def validate(it: int) -> float:
+    def validate(it: int, loss: float | None = None) -> float:
         nonlocal best, best_state
         model.eval()
         net = model if ema is None else ema.averaged(model)
         # labels only: the AUROC and the calibration come from the full evaluation of the best state
         r = evaluate(seg.Segmenter(net, meta, device=device), val_set, uncertainty=False)
         score = r["miou"]
-        history.append({"iteration": it, "miou": round(score, 4), "pixel_acc": round(r["pixel_acc"], 4),
+        # the training loss of that iteration too: a resumed run must reproduce it, whether or not the
+        # best state (what the checkpoint keeps) changed after the cut
+        history.append({"iteration": it, "loss": None if loss is None else round(loss, 6),
+                        "miou": round(score, 4), "pixel_acc": round(r["pixel_acc"], 4),
                         "train_s": round(train_time, 1), "cpu_s": round(train_cpu, 1),
                         "loadavg": round(os.getloadavg()[0], 2)})
         if score > best:
@@ -811,7 +814,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
             if done % cfg.val_every == 0 or done == cfg.iterations:
                 train_time += time.perf_counter() - t0
                 train_cpu += time.process_time() - c0
-                score = validate(done)
+                score = validate(done, float(loss.detach()))
                 save_last(done)
                 say(f"pretrain[{cfg.name}]: it {done} loss {float(loss.detach()):.3f} val mIoU {score:.3f} best {best:.3f}")
                 t0, c0 = time.perf_counter(), time.process_time()

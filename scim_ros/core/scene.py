@@ -326,6 +326,8 @@ class _ExportScene(Scene):
     def __init__(self, path: Path, label_map: str | os.PathLike | None = None):
         self.path = path
         self.name = path.name
+        if label_map is not None and not Path(label_map).is_file():
+            raise SceneError(f"label map {label_map} (given for {path}) does not exist")
         depth = _numbered(path / "depth", ".png")
         if not depth:
             raise SceneError(f"{path / 'depth'}: no <i>.png depth images")
@@ -371,7 +373,8 @@ class _ExportScene(Scene):
                 return c
         raise SceneError(
             f"{self.path}: has label-filt/ but no label map {LABEL_MAP_NAME} (looked for "
-            + ", ".join(str(c) for c in candidates) + "); give it with --label-map TSV (label_map=PATH in Python)"
+            + ", ".join(str(c) for c in candidates) + ")" + ("" if label_map is not None else
+                                                           "; give it with --label-map TSV (label_map=PATH in Python)")
         )
 
     def _read_stamps(self) -> dict[int, int]:
