@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from scim_ros.core import segmentation as seg
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -53,7 +55,7 @@ def test_prepared_cache_runs_without_open3d(tmp_path: Path, monkeypatch: pytest.
     assert "does not exist" in capsys.readouterr().err and not cache.exists()
     assert tool.main(["--prepare", "--cache", str(cache), "--model", str(model)]) == 0
     prepared = json.loads(capsys.readouterr().out)
-    dest = cache / "models" / tool.MODEL_NAME   # the name a run without --model reads
+    dest = cache / "models" / seg.DEFAULT_MODEL_FILE   # the name a run without --model reads
     assert prepared == {"carry": [str(cache)], "model": str(dest), "frames": 8}
     assert dest.read_bytes() == model.read_bytes() and len(list((cache / "synth").glob("*/COMPLETE"))) == 4
     assert tool.main(["--prepare", "--cache", str(cache), "--model", str(dest)]) == 0   # already there: kept

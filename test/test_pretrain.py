@@ -74,17 +74,9 @@ def test_augment_keeps_image_and_labels_aligned() -> None:
 def train_whole_and_resumed(cfg: pretrain.PretrainConfig, tmp_path: Path) -> tuple[seg.Segmenter, seg.Segmenter]:
     """The model of one uninterrupted run and of a run stopped after iteration 2 and resumed."""
     full = pretrain.train(cfg, tmp_path / "full.pt", progress=False, log=None)
-
-    class Stop(Exception):
-        pass
-
-    def stop_at_2(msg: str) -> None:
-        if " it 2 " in msg:
-            raise Stop
-
-    with pytest.raises(Stop):
-        pretrain.train(cfg, tmp_path / "cut.pt", progress=False, log=stop_at_2)
-    assert pretrain.last_state_path(tmp_path / "cut.pt").is_file() and not (tmp_path / "cut.pt").exists()
+    last = pretrain.train_interrupted(cfg, tmp_path / "cut.pt", 2)
+    assert last == pretrain.last_state_path(tmp_path / "cut.pt")
+    assert last.is_file() and not (tmp_path / "cut.pt").exists()
     cut = pretrain.train(cfg, tmp_path / "cut.pt", resume=True, progress=False, log=None)
     return seg.load_checkpoint(full), seg.load_checkpoint(cut)
 

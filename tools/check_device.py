@@ -104,22 +104,10 @@ def check_pretrain_resume(device: str) -> dict[str, Any]:
     from scim_ros.core import segmentation as seg
 
     cfg = pretrain.get_config("smoke", ema=0.9, amp="bf16", outlier_paste=0.5)
-
-    class Stop(Exception):
-        pass
-
-    def stop_at_2(msg: str) -> None:
-        if " it 2 " in msg:
-            raise Stop
-
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         whole = pretrain.train(cfg, Path(tmp) / "whole.pt", device=device, progress=False, log=None)
-        try:
-            pretrain.train(cfg, Path(tmp) / "cut.pt", device=device, progress=False, log=stop_at_2)
-            return {"ok": False, "error": "the run was not stopped at iteration 2"}
-        except Stop:
-            pass
+        pretrain.train_interrupted(cfg, Path(tmp) / "cut.pt", 2, device=device)
         cut = pretrain.train(cfg, Path(tmp) / "cut.pt", resume=True, device=device, progress=False, log=None)
         (ma, ta), (mb, tb) = seg.load_model(whole), seg.load_model(cut)
         a, b = ma.state_dict(), mb.state_dict()
@@ -167,9 +155,6 @@ def _open3d_missing(device: torch.device) -> str | None:
     return None
 
 
-MODEL_NAME = "base_resnet18_v3plus.pt"
-
-
 def _scene(frames: int) -> Path:
     """The check's scene: evaluation scene 0 with its television, at least 8 frames (one cache entry)."""
     from scim_ros.core import synth
@@ -188,7 +173,9 @@ def prepare(cache: Path, model: Path | None, frames: int) -> dict[str, Any]:
     _scene(frames)
     with tempfile.TemporaryDirectory() as tmp:  # the smoke training on the CPU reads (so caches) its scenes
         pretrain.train("smoke", Path(tmp) / "smoke.pt", progress=False, log=None)
-    dest = cache / "models" / MODEL_NAME
+    from scim_ros.core import segmentation as seg
+
+    dest = cache / "models" / seg.DEFAULT_MODEL_FILE
     if model is not None and model.is_file():
         dest.parent.mkdir(parents=True, exist_ok=True)
         if model.resolve() != dest.resolve():
@@ -207,13 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cache:
         os.environ["SCIM_CACHE"] = str(Path(args.cache).resolve())
+    from scim_ros.core import segmentation as seg
     from scim_ros.core import synth
     from scim_ros.core.scene import Scene
 
     cache = synth.cache_root()
-    model_path = args.model or str(cache / "models" / MODEL_NAME)
+    model_path = args.model or str(cache / "models" / seg.DEFAULT_MODEL_FILE)
     if args.prepare:
-        src = Path(args.model) if args.model else REPO / "cache" / "models" / MODEL_NAME
+        src = Path(args.model) if args.model else seg.default_checkpoint_path()
         if args.model and not src.is_file():
             print(f"--model {args.model} does not exist; nothing prepared", file=sys.stderr)
             return 2

@@ -677,6 +677,28 @@ def last_state_path(out: Path) -> Path:
     return out.with_name(out.name + ".last")
 
 
+class _Interrupted(Exception):
+    pass
+
+
+def train_interrupted(config: str | PretrainConfig, out: str | os.PathLike[str], iteration: int,
+                      device: str = "cpu") -> Path:
+    """Run :func:`train` and break it off right after the validation at ``iteration``, as a kill would:
+    the resumable ``.last`` state is left and no checkpoint. For checks that a resume goes on exactly
+    (the suite, ``tools/check_device.py``); returns the state's path."""
+    mark = f" it {int(iteration)} "
+
+    def stop(msg: str) -> None:
+        if mark in msg:
+            raise _Interrupted
+
+    try:
+        train(config, out, device=device, progress=False, log=stop)
+    except _Interrupted:
+        return last_state_path(Path(out))
+    raise ValueError(f"training {out} ended without a validation at iteration {iteration}")
+
+
 def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] | None = None,
           resume: bool = False, device: str = "cpu", progress: bool = True,
           log: Callable[[str], None] | None = print, **overrides: Any) -> Path:

@@ -373,8 +373,7 @@ class _ExportScene(Scene):
                 return c
         raise SceneError(
             f"{self.path}: has label-filt/ but no label map {LABEL_MAP_NAME} (looked for "
-            + ", ".join(str(c) for c in candidates) + ")" + ("" if label_map is not None else
-                                                           "; give it with --label-map TSV (label_map=PATH in Python)")
+            + ", ".join(str(c) for c in candidates) + "); give it with --label-map TSV (label_map=PATH in Python)"
         )
 
     def _read_stamps(self) -> dict[int, int]:

@@ -77,6 +77,11 @@ def qos_from_params(values: dict[str, Any]) -> Any:
     return make_qos(values.get("qos_reliability", "reliable"), values.get("qos_depth", 10))
 
 
+def status_qos() -> Any:
+    """``/scim/status`` publishers: reliable, transient-local, depth 10 (a late subscriber gets the last stages)."""
+    return make_qos("reliable", 10, "transient_local")
+
+
 def latched_qos() -> Any:
     """Reliable, transient-local, depth 1: late subscribers still get the last message."""
     return make_qos("reliable", 1, "transient_local")
@@ -587,7 +592,7 @@ class StatusPublisher:
         self._String = String
         self.node = node
         self.counters = counters
-        self.pub = node.create_publisher(String, topic, make_qos("reliable", 10, "transient_local"))
+        self.pub = node.create_publisher(String, topic, status_qos())
         self.last: dict[str, Any] = {}
 
     def publish(self, stage: str, progress: float | None = None, counters: dict[str, int] | None = None,

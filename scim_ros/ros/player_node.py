@@ -239,8 +239,8 @@ class Player:
     def status(self, state: str) -> dict[str, Any]:
         dt = max(1e-9, time.monotonic() - self.t_start)
         # "stage" as every node's /scim/status (common.StatusPublisher); "state" kept for older readers
-        return {"node": self.node.get_name(), "stage": state, "state": state, "mode": self.cfg["mode"], "bag": str(self.cfg["bag"]),
-                "frames": self.frames, "total_frames": self.total_frames, "acknowledged": self.acked,
+        return {"node": self.node.get_name(), "stage": state, "state": state, "mode": self.cfg["mode"],
+                "bag": str(self.cfg["bag"]), "frames": self.frames, "total_frames": self.total_frames, "acknowledged": self.acked,
                 "in_flight": len(self.pending), "timeouts": self.timeouts, "messages": self.messages,
                 "unacknowledged": sorted(self.unacknowledged),
                 "fps": round(self.frames / dt, 3), "seconds": round(dt, 3)}

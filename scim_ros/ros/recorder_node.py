@@ -61,6 +61,7 @@ def is_done(data: Any) -> bool:
         return str(data).strip().lower() == "done"
     return isinstance(obj, dict) and "done" in (obj.get("stage"), obj.get("state"))
 
+
 class Recorder:
     def __init__(self, node: Any, cfg: dict[str, Any]) -> None:
         from std_msgs.msg import String
@@ -98,8 +99,7 @@ class Recorder:
         self._String = String
         # transient-local as the other /scim/status publishers: a subscriber asking for the last stages
         # (transient-local) would not match a volatile publisher and would never hear the recorder
-        self.status_pub = node.create_publisher(String, cfg["status_topic"],
-                                                common.make_qos("reliable", 10, "transient_local"))
+        self.status_pub = node.create_publisher(String, cfg["status_topic"], common.status_qos())
         self._subscribe_known()
         self._disc_timer = node.create_timer(max(0.05, float(cfg["discovery_period_s"])), self._discover)
         self._status_timer = node.create_timer(max(0.1, float(cfg["status_period_s"])), self._report)
