@@ -8,7 +8,7 @@ import sys
 
 
 def main(argv: list[str]) -> int:
-    from scim_ros.core import pretrain
+    from scim_ros.core import precision, pretrain
 
     ap = argparse.ArgumentParser(prog="scim pretrain", description=__doc__)
     ap.add_argument("--out", default=None, help="checkpoint path (default: cache/models/<config file name>)")
@@ -20,9 +20,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: the config's: 2 for default, 1 for test; on a busy machine 1 can be faster)")
     ap.add_argument("--seed", type=int, default=None, help="training seed")
-    ap.add_argument("--amp", choices=("none", "bf16"), default=None,
-                    help="bfloat16 autocast (default: the config's, bf16 for default); 'none' on a CPU without "
-                         "native bfloat16, with --out and $SCIM_MODEL (another recipe: the cached default is retrained)")
+    ap.add_argument("--amp", choices=precision.AMP_CHOICES, default=None,
+                    help="precision: 'auto' (the default recipe's) takes bfloat16 autocast where the CPU or GPU "
+                         "computes it natively (AVX512-BF16, AMX) and float32 elsewhere; 'bf16' and 'none' force one")
     ap.add_argument("--novel-share", type=float, default=None,
                     help="share of training scenes with novel objects, their pixels ignored (default: the config's, "
                          "0.5); 0 trains on scenes without any, as the paper's data (another recipe: use --out)")

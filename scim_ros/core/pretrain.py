@@ -151,7 +151,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from scim_ros.core import classes
+from scim_ros.core import classes, precision
 from scim_ros.core import segmentation as seg
 from scim_ros.core import uncertainty as unc
 
@@ -191,9 +191,9 @@ class PretrainConfig:
     # exponential moving average of the weights (0: off); validation, the best state and the saved
     # model use the average, which smooths the noisy high-learning-rate iterates of a short schedule
     ema: float = 0.0
-    # "bf16": autocast forward / loss in bfloat16 (weights, optimiser and BatchNorm stay float32);
-    # with channels_last this is 1.37x faster per iteration on this machine's AVX512-BF16 cores
-    amp: str = "none"
+    # autocast of forward / loss (weights, optimiser and BatchNorm stay float32): "auto" takes bfloat16
+    # where the device computes it natively and float32 elsewhere (:mod:`precision`), "bf16", "none"
+    amp: str = "auto"
     channels_last: bool = False
     # the loss on logits upsampled to 1 / loss_stride of the crop (targets subsampled to match):
     # the full-resolution upsampling, softmax and their backward were 23 % of an iteration
@@ -216,8 +216,8 @@ class PretrainConfig:
 
     def validate(self) -> None:
         """Reject knobs out of range before any data is generated or loaded."""
-        if self.amp not in ("none", "bf16"):
-            raise ValueError(f"pretrain config amp={self.amp!r}: choose 'none' or 'bf16'")
+        if self.amp not in precision.AMP_CHOICES:
+            raise ValueError(f"pretrain config amp={self.amp!r}: choose one of {', '.join(precision.AMP_CHOICES)}")
         if int(self.loss_stride) < 1 or not 0.0 <= self.rare_crop <= 1.0:
             raise ValueError(f"pretrain config loss_stride={self.loss_stride} (>= 1), rare_crop={self.rare_crop} (0..1)")
         if not 0.0 <= self.novel_share <= 1.0:
@@ -246,7 +246,7 @@ _OS16 = PretrainConfig(
     # weight average + bf16 / channels_last: 5.3 it/s vs 4.1 (session 4). The loss at half resolution
     # (loss_stride=2, 6.7 it/s, 3800 it) gave val mIoU 0.553 vs 0.534 but lost the towel in the
     # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60)
-    ema=0.998, amp="bf16", channels_last=True,
+    ema=0.998, amp="auto", channels_last=True,
     # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
     # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
     num_threads=2, file_name="base_resnet18os16_v3plus.pt",
@@ -277,7 +277,7 @@ CONFIGS: dict[str, PretrainConfig] = {
         width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=600, lr=4e-3,
         warmup=15, val_every=100, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
                                         "decoder_channels": 64},
-        file_name="test_resnet18w16_v3plus_v3.pt", num_threads=1,
+        file_name="test_resnet18w16_v3plus_v3.pt", num_threads=1, amp="none",
     ),
     # a few seconds: checks that training (and its resume) runs at all, in the suite and on a lent device
     # (tools/check_device.py); the model learns nothing useful
@@ -286,7 +286,7 @@ CONFIGS: dict[str, PretrainConfig] = {
         frames_per_scene=3, val_frames_per_scene=2, width=64, height=48, crop=(48, 32), scale_range=(0.8, 1.2),
         batch_size=2, iterations=4, lr=1e-3, warmup=1, val_every=2,
         model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 4, "aspp_channels": 8, "decoder_channels": 8},
-        file_name="smoke.pt", num_threads=1,
+        file_name="smoke.pt", num_threads=1, amp="none",
     ),
 }
 
@@ -708,6 +708,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     out = Path(out) if out is not None else MODEL_DIR / cfg.file_name
     say = log or (lambda s: None)
     seg.set_threads(cfg.num_threads)
+    prec = precision.resolve(cfg.amp, device)
+    say(f"pretrain[{cfg.name}]: precision {'bfloat16 autocast' if prec.amp == 'bf16' else 'float32'} ({prec.reason})")
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
 
@@ -816,7 +818,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
                 y = F.interpolate(y[:, None].float(), size=out_size, mode="nearest")[:, 0].long()
                 if omask is not None:
                     omask = F.interpolate(omask[:, None].float(), size=out_size, mode="nearest")[:, 0] > 0.5
-            with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
+            with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=prec.amp == "bf16"):
                 outd = model(x, out_size=out_size)
             loss = F.cross_entropy(outd["out"].float(), y, weight=weights, ignore_index=IGNORE_INDEX)
             if "aux" in outd:
@@ -861,6 +863,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     meta["uncertainty"] = {"method": "sml", "params": dict(unc.SML_DEFAULTS), **cal}
     meta["train"] = {
         "config": cfg.to_meta(), "seed": cfg.seed, "device": device, "torch": str(torch.__version__),
+        "precision": prec.to_meta(), "cpu": precision.cpu_name(),
         "host": platform.node(), "data": {"train": train_set.scenes, "val": val_set.scenes,
                                           "train_frames": len(train_set), "val_frames": len(val_set)},
         "iterations": cfg.iterations, "iterations_this_run": iters_run, "train_time_s": round(train_time, 1),
@@ -913,7 +916,8 @@ def _same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Two config metas describe the same training: the thread count changes speed, not the result, the
     config's name and file are labels (``os32`` was the default's name), and a knob missing from an older
     meta had its default (which kept the older behaviour)."""
-    defaults = seg.plain(PretrainConfig().to_meta())
+    # knobs whose default changed: an older meta without them was trained with the old default
+    defaults = {**seg.plain(PretrainConfig().to_meta()), "amp": "none"}
 
     def norm(d: dict[str, Any]) -> dict[str, Any]:   # a config's name and file name are labels, not training
         return {k: v for k, v in {**defaults, **d}.items() if k not in ("num_threads", "name", "file_name")}
