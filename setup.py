@@ -9,7 +9,7 @@ NODES = ["player", "recorder", "segmentation", "mapping", "rendering", "discover
 
 setup(
     name=package_name,
-    version="0.1.0",
+    version="0.2.0",
     packages=find_packages(include=["scim_ros", "scim_ros.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
@@ -17,7 +17,7 @@ setup(
         ("share/" + package_name + "/launch", glob("launch/*.py")),
         ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
     ],
-    package_data={"scim_ros": ["data/*", "data/**/*"]},
+    package_data={"scim_ros": ["models/*.pt", "models/*.json"]},
     include_package_data=True,
     python_requires=">=3.10",
     install_requires=[

@@ -9,20 +9,13 @@ ground-truth object is >= 0.5.
 The graph runs twice, once per model, each at the resolution it was trained for: the shipped default
 model at 320x240 and the suite's small test model of ``core.pretrain`` at 160x120. Every check runs on
 both, but the novel-IoU check only on the default model: the test model cannot single out the TV
-(AUROC 0.53 of its uncertainty, TV vs known pixels), which is a limit of that 2-minute model, not of
-discovery. The default model's run is skipped, with the reason, when that model is not cached, and
-fails instead when ``SCIM_REQUIRE_DEFAULT_MODEL=1`` (``.ci/run`` sets it and runs the demo, which
-trains the model, before the tests).
+(its uncertainty barely separates TV and known pixels), which is a limit of that small model, not of
+discovery. The shipped model's weights are fixed, so its run does not depend on how a CPU trains.
 
 Knobs for investigating: ``SCIM_E2E_MODEL`` / ``SCIM_E2E_DEFAULT_MODEL`` (another checkpoint for the
 small-model / the default-model run), ``SCIM_E2E_CALLS`` (optimisation calls, default 40) and
-``SCIM_E2E_SEED`` (discovery seed, default 0).
-Measured (session 5, default model, seeds 0-5, ``SCIM_E2E_CALLS=c SCIM_E2E_SEED=s pytest
-test/test_graph_e2e.py -k "default_model and novel"``): TV IoU >= 0.5 in 6 of 6 seeds with 40 calls
-(0.74-0.83), 5 of 6 with 24 (seed 4: 0.43), 4 of 6 with 12 (seed 1: no novel class, the coarsest
-near-best call has 2 clusters; seed 4: 0.43). Earlier: the default model fails at 160x120, half its
-resolution (IoU <= 0.001; about half of the known pixels are uncertain there too: delta is
-calibrated at 320x240); session 2's base model split the TV into 10 small novel clusters (IoU 0.01).
+``SCIM_E2E_SEED`` (discovery seed, default 0), e.g. ``SCIM_E2E_SEED=s pytest test/test_graph_e2e.py -k
+"default_model and novel"`` to see the margin over discovery seeds.
 """
 
 from __future__ import annotations
@@ -167,19 +160,12 @@ class Probe:
         rclpy.shutdown(context=self.ctx)
 
 
-def default_model_or_skip() -> Path:
-    """The shipped default base model, or a skip with the reason when it is not cached (training it
-    takes about 10 minutes: too long for the suite on a fresh machine)."""
-    from scim_ros.core import pretrain
-    from scim_ros.core import segmentation as seg
+def shipped_model() -> Path:
+    """The default base model shipped in the package (its weights are fixed, so what the graph finds with it
+    depends on the CPU only through float32 rounding)."""
+    from scim_ros.core import manifest
 
-    path = seg.default_checkpoint_path()
-    if not (path.is_file() and pretrain._trained_with(path, pretrain.get_config("default"))):
-        why = f"the default base model is not cached at {path} (./scim.sh demo trains it)"
-        if os.environ.get("SCIM_REQUIRE_DEFAULT_MODEL") == "1":
-            pytest.fail(f"{why}; SCIM_REQUIRE_DEFAULT_MODEL=1 (.ci/run runs the demo before the tests)")
-        pytest.skip(why)
-    return path
+    return manifest.shipped_model_path()
 
 
 @pytest.fixture(scope="module", params=sorted(MODELS))
@@ -192,7 +178,7 @@ def run(request, tmp_path_factory):
     t_start = time.monotonic()
     W, H = MODELS[request.param]
     # SCIM_E2E_DEFAULT_MODEL / SCIM_E2E_MODEL: run the graph with another checkpoint at that resolution
-    env, fallback = (("SCIM_E2E_DEFAULT_MODEL", default_model_or_skip) if request.param == "default_model"
+    env, fallback = (("SCIM_E2E_DEFAULT_MODEL", shipped_model) if request.param == "default_model"
                      else ("SCIM_E2E_MODEL", lambda: cached_base_model("test")))
     model = Path(os.environ[env]) if os.environ.get(env) else fallback()
     tmp = tmp_path_factory.mktemp("e2e")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -230,14 +229,14 @@ def test_cached_model_from_another_recipe_is_stale(tmp_path: Path) -> None:
         return path
 
     meta = seg.plain(cfg.to_meta())
-    assert pretrain._trained_with(fake(meta), cfg)
-    assert pretrain._trained_with(fake({**meta, "num_threads": 7}), cfg)  # threads: speed, not result
+    assert pretrain.trained_with(fake(meta), cfg)
+    assert pretrain.trained_with(fake({**meta, "num_threads": 7}), cfg)  # threads: speed, not result
     older = {k: v for k, v in meta.items() if k not in ("ema", "amp", "channels_last")}
-    assert pretrain._trained_with(fake(older), cfg)  # knobs added later had the default then
-    assert not pretrain._trained_with(fake({**meta, "iterations": 1}), cfg)
-    assert not pretrain._trained_with(fake({**meta, "ema": 0.99}), cfg)
+    assert pretrain.trained_with(fake(older), cfg)  # knobs added later had the default then
+    assert not pretrain.trained_with(fake({**meta, "iterations": 1}), cfg)
+    assert not pretrain.trained_with(fake({**meta, "ema": 0.99}), cfg)
     (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
-    assert not pretrain._trained_with(tmp_path / "broken.pt", cfg)
+    assert not pretrain.trained_with(tmp_path / "broken.pt", cfg)
 
 
 def test_cached_test_model_loads_and_predicts() -> None:
@@ -254,9 +253,8 @@ def test_default_config_is_the_default_architecture() -> None:
     """The shipped base model must be what ``build_default_model`` builds (others load or extend it)."""
     cfg = pretrain.CONFIGS["default"]
     assert cfg.model == seg.DEFAULT_MODEL_CONFIG and cfg.file_name == seg.DEFAULT_MODEL_FILE
-    assert pretrain.MODEL_DIR / cfg.file_name == seg.default_checkpoint_path() or "SCIM_MODEL" in os.environ
     assert cfg.width == 320 and cfg.height == 240  # validated at the inference resolution
-    assert pretrain.CONFIGS["os32"] is cfg        # the default's name in sessions 7-9
+    assert set(pretrain.CONFIGS) == {"default", "os16", "test", "smoke"}
 
 
 def test_default_config_changes_only_its_documented_knobs_from_os16() -> None:
@@ -277,12 +275,12 @@ def test_default_config_changes_only_its_documented_knobs_from_os16() -> None:
 
 
 def test_recipe_check_ignores_labels_but_not_knobs() -> None:
-    """A checkpoint of the same recipe under another config name (``os32``) is the cached default; another
-    knob is not (a file of an older recipe is retrained)."""
+    """A checkpoint of the same recipe under another config name is the same model; another knob is not (a
+    cached file of an older recipe is retrained)."""
     d = seg.plain(pretrain.CONFIGS["default"].to_meta())
-    assert pretrain._same_recipe({**d, "name": "os32", "file_name": "base_resnet18os32_v3plus.pt"}, d)
-    assert not pretrain._same_recipe(seg.plain(pretrain.CONFIGS["os16"].to_meta()), d)
-    assert not pretrain._same_recipe({**d, "iterations": 5999}, d)
+    assert pretrain.same_recipe({**d, "name": "other", "file_name": "other.pt", "num_threads": 1}, d)
+    assert not pretrain.same_recipe(seg.plain(pretrain.CONFIGS["os16"].to_meta()), d)
+    assert not pretrain.same_recipe({**d, "iterations": 5999}, d)
 
 
 def test_class_weights_sqrt_inverse_frequency() -> None:

@@ -174,10 +174,16 @@ def test_mismatch_lists_differences(tmp_path: Path) -> None:
 
 
 def test_missing_default_model_says_how_to_make_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A fresh clone has no base model until `scim pretrain` / `scim demo`: a node started before then
-    must say so, not only that a file is missing."""
-    monkeypatch.setenv("SCIM_MODEL", str(tmp_path / "base.pt"))
-    with pytest.raises(seg.CheckpointError, match="scim pretrain.*model_path"):
+    """A missing shipped model (a broken install) says how to get it back, not only that a file is missing;
+    a missing $SCIM_MODEL says that the variable names it."""
+    from scim_ros.core import manifest
+
+    monkeypatch.delenv("SCIM_MODEL", raising=False)
+    monkeypatch.setattr(manifest, "shipped_model_path", lambda: tmp_path / "base.pt")
+    with pytest.raises(seg.CheckpointError, match="reinstall the package.*scim pretrain --overwrite.*model_path"):
+        seg.load_checkpoint()
+    monkeypatch.setenv("SCIM_MODEL", str(tmp_path / "env.pt"))
+    with pytest.raises(seg.CheckpointError, match=r"env.pt does not exist \(\$SCIM_MODEL names it\)"):
         seg.load_checkpoint()
     with pytest.raises(seg.CheckpointError) as e:
         seg.load_checkpoint(tmp_path / "other.pt")
@@ -226,6 +232,6 @@ def test_save_load_roundtrip_and_predict(tmp_path: Path) -> None:
 def test_default_checkpoint_path(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("SCIM_MODEL", raising=False)
     p = seg.default_checkpoint_path()
-    assert p == Path(seg.__file__).resolve().parents[2] / "cache" / "models" / "base_resnet18_v3plus.pt"
+    assert p == Path(seg.__file__).resolve().parents[1] / "models" / "base_resnet18_v3plus.pt" and p.is_file()
     monkeypatch.setenv("SCIM_MODEL", "/x/y.pt")
     assert seg.default_checkpoint_path() == Path("/x/y.pt")

@@ -138,16 +138,16 @@ MIN_AUROC = {"default": 0.8, "test": 0.65}
 
 
 def test_uncertainty_separates_novel_objects_with_base_model() -> None:
-    """SML uncertainty of the pretrained base model flags novel objects (TV, books, towel).
+    """SML uncertainty of the shipped base model flags novel objects (TV, books, towel).
 
-    Uses the full default model when it is cached, else the fast "test" model (trained once into
-    the cache if absent). Scenes are evaluation seeds (never seen in training), all 3 novel classes.
+    Scenes are evaluation seeds (never seen in training), all 3 novel classes. The weights are fixed (the
+    shipped file), and float32 inference differs between CPUs only in the last bits, so the margin over
+    the bound does not depend on the CPU.
     """
     from scim_ros.core import classes, pretrain
     from scim_ros.core import segmentation as seg
 
-    default = pretrain.MODEL_DIR / pretrain.CONFIGS["default"].file_name
-    name = "default" if default.is_file() else "test"
+    name = "default"
     s = seg.load_checkpoint(pretrain.cached_base_model(name))
     cfg = s.meta["train"]["config"]
     torch.set_num_threads(1)

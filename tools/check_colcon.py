@@ -37,6 +37,11 @@ SKIP_DIRS = {".venv", "cache", "runs", "bags", "build", "install", "log", "__pyc
              ".ruff_cache"}
 
 results: list[tuple[bool | None, str]] = []
+# run in the installed package: the default base model resolves inside it and loads with its manifest checked
+MODEL_CODE = ("import os\nos.environ.pop('SCIM_MODEL', None)\ntry:\n"
+              "    from scim_ros.core import segmentation as _s\n    _p = _s.default_checkpoint_path()\n"
+              "    _s.load_checkpoint(_p)\n    out['model'] = 'OK ' + str(_p)\n"
+              "except Exception as exc:\n    out['model'] = 'ERROR ' + repr(exc)\n")
 
 
 def report(ok: bool | None, what: str, detail: str = "") -> bool:
@@ -151,7 +156,8 @@ def check_tree(mode: str, ws: Path, scripts: dict[str, str], runpy_: str, pytest
             "f.__module__ + ':' + f.__name__\n    except Exception as exc:\n"
             "        out['entry_points'][e.name] = 'ERROR ' + repr(exc)\ntry:\n"
             "    from ament_index_python.packages import get_package_share_directory as g\n"
-            "    out['share'] = g('scim_ros')\nexcept ImportError:\n    out['share'] = None\nprint(json.dumps(out))")
+            "    out['share'] = g('scim_ros')\nexcept ImportError:\n    out['share'] = None\n" + MODEL_CODE +
+            "print(json.dumps(out))")
     res = run([runpy_, "-c", code], ws, env)
     if res.returncode != 0:
         report(False, f"[{mode}] import scim_ros from the install tree with {runpy_}", tail(res))
@@ -162,6 +168,8 @@ def check_tree(mode: str, ws: Path, scripts: dict[str, str], runpy_: str, pytest
     bad = {k: v for k, v in info["entry_points"].items() if scripts.get(k) != v}
     report(not bad and set(info["entry_points"]) == set(scripts),
            f"[{mode}] every console-script entry point loads ({len(info['entry_points'])})", json.dumps(bad))
+    report(info["model"].startswith("OK ") and Path(info["model"][3:]).resolve().is_relative_to(ws.resolve()),
+           f"[{mode}] the shipped default model loads from the install tree (sha256 checked)", info["model"])
     if info["share"] is None:
         report(None, f"[{mode}] get_package_share_directory (ament_index_python is not importable)")
     else:
@@ -176,6 +184,24 @@ def check_tree(mode: str, ws: Path, scripts: dict[str, str], runpy_: str, pytest
                str(src / "test" / "test_ros_package.py") + "::test_installed_tree"], src, env)
     report(res.returncode == 0 and " passed" in res.stdout,
            f"[{mode}] installed launch file: nodes, parameter files, env (fake launch modules)", tail(res, 1500))
+
+
+def check_pip_install(ws: Path, runpy_: str) -> None:
+    """A non-editable ``pip install`` of the clone into a fresh folder: the package, with its shipped model,
+    must work without the sources (nothing found through the repository's location)."""
+    src, target = ws / "src" / PKG, ws / "pip_target"
+    res = run([runpy_, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(target),
+               str(src)], ws, timeout=900)
+    if not report(res.returncode == 0, "pip install (non-editable) of the clone into a fresh folder", tail(res)):
+        return
+    env = {k: v for k, v in os.environ.items() if k != "SCIM_MODEL"}
+    env["PYTHONPATH"] = str(target)
+    code = "import json, scim_ros\nout = {'file': scim_ros.__file__}\n" + MODEL_CODE + "print(json.dumps(out))"
+    res = run([runpy_, "-c", code], ws / "pip_target", env)
+    info = json.loads(res.stdout.strip().splitlines()[-1]) if res.returncode == 0 else {"file": "", "model": tail(res)}
+    report(Path(info["file"]).resolve().is_relative_to(target.resolve()) and info["model"].startswith("OK ")
+           and Path(info["model"][3:]).resolve().is_relative_to(target.resolve()),
+           "the pip-installed package imports and loads its shipped model (sha256 checked)", json.dumps(info))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -227,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
                         tail(res) if res.returncode or warn else "")
             if ok:
                 check_tree(mode, ws, scripts, runpy_, pytest_ok)
+        check_pip_install(ws, runpy_)
     finally:
         if tmp and not args.keep:
             shutil.rmtree(ws, ignore_errors=True)

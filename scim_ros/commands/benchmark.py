@@ -114,6 +114,13 @@ def parse_scenes(text: str) -> list[SceneSpec]:
     return out
 
 
+def _discovery_default(name: str) -> Any:
+    """A default of :class:`core.discovery.DiscoveryConfig` (the graph's and `scim discover`'s too)."""
+    from scim_ros.core.discovery import DiscoveryConfig
+
+    return getattr(DiscoveryConfig(), name)
+
+
 def _trainer_default(name: str) -> Any:
     """A default of the trainer's :class:`TrainConfig` (one place for the fine-tuning defaults)."""
     from scim_ros.core.training import TrainConfig
@@ -129,14 +136,14 @@ class BenchConfig:
     width: int = 320
     height: int = 240
     n_calls: int = 100
-    epochs: int = 3
+    epochs: int = field(default_factory=lambda: _trainer_default("epochs"))
     seed: int = 0
     frame_step: int = 5
     samples_per_frame: int = 100
     nakajima_calls: int = 50
     nakajima_frame_step: int = 20
     voxel_size: float = 0.03
-    lr: float = 1e-4
+    lr: float = field(default_factory=lambda: _trainer_default("lr"))
     batch_size: int = 8
     # beyond the paper: the trainer's distillation weight on unlabelled pixels (0 = the paper's fine-tuning)
     distill: float = field(default_factory=lambda: _trainer_default("distill"))
@@ -154,7 +161,7 @@ class BenchConfig:
     # beyond the paper: share of uncertain pixels from which a SCIM cluster never merges (0 = no such row)
     keep_uncertain_novel: float = DEFAULT_KEEP_UNCERTAIN
     # beyond the paper: SCIM keeps the fewest-clusters call within this of the best objective (0 = argmax)
-    select_tolerance: float = 0.08   # = core.discovery.SELECT_TOLERANCE (test_discovery checks)
+    select_tolerance: float = field(default_factory=lambda: _discovery_default("select_tolerance"))
     model: str = ""
     model_digest: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -648,7 +655,7 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
 
 
 def goals(scenes: Sequence[dict[str, Any]], average: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issue's goals, each with the values it was judged on."""
+    """The benchmark's goals, each with the values it was judged on."""
     from scim_ros.core.experiment import mean_of
 
     out = []
@@ -851,7 +858,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-backbone", action="store_true",
                     help="fine-tune the backbone too, for every method, as the paper (default: the trainer's, the "
                          "heads only)")
-    ap.add_argument("--lr", type=float, default=1e-3, help="fine-tuning learning rate (default: the trainer's 1e-3; 1e-4 did not learn the novel class on the small model)")
+    ap.add_argument("--lr", type=float, default=_trainer_default("lr"),
+                    help="fine-tuning learning rate (default: the trainer's; 1e-4 did not learn the novel class on the small model)")
     ap.add_argument("--model", default=None,
                     help="base checkpoint path, or a pretraining config name ('default', 'os16', 'test'); default: 'default'")
     ap.add_argument("--dino", default=None, help="DINO ViT-S/16 weights: adds the dino descriptor to SCIM")
@@ -865,11 +873,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="beyond the paper: adds the row 'SCIM + uncertain-cluster rule' (SCIM's clusters, "
                          "pseudo-labels recompiled so that a cluster with at least SHARE uncertain pixels never "
                          f"merges into a known class); 0 = no such row (default {DEFAULT_KEEP_UNCERTAIN})")
-    ap.add_argument("--select-tolerance", type=float, default=0.08,
+    ap.add_argument("--select-tolerance", type=float, default=_discovery_default("select_tolerance"),
                     help="beyond the paper: SCIM keeps the search call with the fewest clusters among those within "
-                         "this of the best objective (0 = the paper's argmax; default 0.08)")
+                         "this of the best objective (0 = the paper's argmax; default: discovery's)")
     ap.add_argument("--quick", action="store_true", help="smoke-test configuration (few frames, few calls, 1 epoch)")
-    ap.add_argument("--out", default=str(REPO / "runs" / "benchmark" / "report.md"),
+    ap.add_argument("-o", "--out", default=str(REPO / "runs" / "benchmark" / "report.md"),
                     help="report path (pictures, results.json and scenes/ go next to it)")
     ap.add_argument("--seed", type=int, default=0, help="seed of sampling, optimisation and training")
     ap.add_argument("--threads", type=int, default=2, help="torch / open3d threads")
@@ -928,8 +936,11 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
 
 def resolve_model(model: str | None) -> Path:
     from scim_ros.core import pretrain
+    from scim_ros.core import segmentation as seg
 
     name = model or "default"
+    if name == "default":   # $SCIM_MODEL, else the shipped model
+        return seg.default_checkpoint_path()
     if name in pretrain.CONFIGS:
         return pretrain.cached_base_model(name, progress=True)
     p = Path(name)

@@ -1,6 +1,7 @@
 """``scim demo``: the main job on the embedded default, end to end through the ROS node graph.
 
-Steps (progress printed at each): base model (trained once, cached) → synthetic scene with a
+Steps (progress printed at each): base model (the one shipped in the package, or ``--model`` /
+``$SCIM_MODEL``) → synthetic scene with a
 novel object (two trajectories) → rosbag2 of the training trajectory → ``scim launch`` of
 ``config/graph_demo.yaml`` (lossless player, segmentation, mapper/discovery, recorder) → finalize →
 recorded ``/scim/pseudolabels`` → adapted model (``core.training``) → evaluation of base vs
@@ -57,7 +58,7 @@ def run_graph(bag: Path, out_bag: Path, model: Path, run_dir: Path, args: argpar
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="scim demo", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=str(REPO / "runs" / "demo"), help="output folder (replaced)")
+    ap.add_argument("-o", "--out", default=str(REPO / "runs" / "demo"), help="output folder (replaced)")
     ap.add_argument("--seed", type=int, default=0, help="scene seed (evaluation seeds are 0..99)")
     ap.add_argument("--novel", default="television", help="novel object: television, books or towel")
     ap.add_argument("--frames", type=int, default=150, help="frames per trajectory")
@@ -67,13 +68,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--epochs", type=int, default=4, help="fine-tuning epochs (4 keeps the demo short on 2 cores; "
                                                         "the trainer's own default is 8)")
     ap.add_argument("--eval-every", type=int, default=2, help="evaluate every k-th frame of each trajectory")
-    ap.add_argument("--model", default=None, help="base checkpoint (default: the embedded base model, "
-                                                 "trained on first use)")
+    ap.add_argument("--model", default=None, help="base checkpoint (default: $SCIM_MODEL, else the base model "
+                                                 "shipped in the package)")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
 
     from scim_ros.core import bag as bagmod
-    from scim_ros.core import classes, experiment, pretrain, segmentation, synth, training
+    from scim_ros.core import classes, experiment, segmentation, synth, training
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -86,10 +87,12 @@ def main(argv: list[str]) -> int:
     t_start = time.time()
 
     step("base model")
-    if args.model:
-        model = Path(args.model)
-    else:
-        model = pretrain.cached_base_model("default", progress=True)
+    model = Path(args.model) if args.model else segmentation.default_checkpoint_path()
+    try:
+        base = segmentation.load_checkpoint(model, device=args.device)   # fails early on a missing / damaged file
+    except segmentation.CheckpointError as e:
+        print(f"scim demo: {e}", file=sys.stderr)
+        return 1
     step.info(f"checkpoint {model}")
 
     step(f"synthetic scene seed {args.seed} with a {classes.class_name(novel_id)} ({args.frames} frames, {args.size})")
@@ -117,7 +120,6 @@ def main(argv: list[str]) -> int:
     step.info(f"adapted checkpoint {tr.checkpoint} (best epoch {tr.best_epoch}, {tr.seconds:.0f} s)")
 
     step("evaluation: base vs adapted on the training and the new trajectory")
-    base = segmentation.load_checkpoint(model, device=args.device)
     adapted = segmentation.load_checkpoint(adapted_ckpt, device=args.device)
     results: dict[str, dict[str, Any]] = {}
     for name, seg in (("base model", base), ("adapted (SCIM)", adapted)):

@@ -270,7 +270,9 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="scim evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("gt", help="scene folder / .sens with labels, or a bag with /scim/gt/labels")
-    ap.add_argument("--model", action="append", default=[], metavar="[NAME=]CKPT", help="checkpoint to run")
+    ap.add_argument("--model", action="append", default=[], metavar="[NAME=]CKPT",
+                    help="checkpoint to run (without any source: the default base model, $SCIM_MODEL or the "
+                         "shipped one, as 'base')")
     ap.add_argument("--pred", action="append", default=[], metavar="[NAME=]DIR", help="folder of PNG predictions")
     ap.add_argument("--pred-bag", action="append", default=[], metavar="[NAME=]BAG[:TOPIC]",
                     help="bag with predictions (default topic /scim/pseudolabels)")
@@ -304,8 +306,9 @@ def main(argv: list[str]) -> int:
         sources.append(Source(name, "pred-bag", bag, topic if sep else (args.topic or "/scim/pseudolabels"),
                               unsupervised=args.unsupervised))
     if not sources:
-        print("scim evaluate: give at least one of --model, --pred, --pred-bag", file=sys.stderr)
-        return 2
+        from scim_ros.core.segmentation import default_checkpoint_path
+
+        sources.append(Source("base", "model", str(default_checkpoint_path())))
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
         print(f"scim evaluate: source names must be unique, got {names} (use NAME=PATH)", file=sys.stderr)

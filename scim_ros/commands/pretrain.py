@@ -5,13 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def main(argv: list[str]) -> int:
     from scim_ros.core import precision, pretrain
 
     ap = argparse.ArgumentParser(prog="scim pretrain", description=__doc__)
-    ap.add_argument("--out", default=None, help="checkpoint path (default: cache/models/<config file name>)")
+    ap.add_argument("-o", "--out", default=None,
+                    help="checkpoint path (default: the package's shipped model for the default recipe, which this "
+                         "reproduces; <cache>/models/<file> for the others); a manifest is written beside it")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at the output path")
     ap.add_argument("--config", default="default", choices=sorted(pretrain.CONFIGS), help="training configuration")
     ap.add_argument("--epochs", type=float, default=None,
                     help="passes over the training frames (sets the number of iterations; poly LR follows)")
@@ -44,8 +48,12 @@ def main(argv: list[str]) -> int:
         if iterations < 1:
             ap.error("--iterations must be >= 1")
         cfg = pretrain.get_config(cfg, iterations=iterations, val_every=min(cfg.val_every, iterations))
+    out = Path(args.out) if args.out else pretrain.default_out(cfg)
+    if out.exists() and not (args.overwrite or args.resume):
+        print(f"scim pretrain: {out} exists; pass --overwrite to replace it (or --out elsewhere)", file=sys.stderr)
+        return 1
     try:
-        path = pretrain.train(cfg, out=args.out, resume=args.resume, device=args.device,
+        path = pretrain.train(cfg, out=out, resume=args.resume, device=args.device,
                               progress=not args.no_progress)
     except (ValueError, OSError) as e:
         print(f"scim pretrain: {e}", file=sys.stderr)

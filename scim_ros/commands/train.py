@@ -1,4 +1,4 @@
-"""``scim train BAG --model BASE_CKPT -o OUT_CKPT``: fine-tune on recorded pseudo-labels.
+"""``scim train BAG [--model BASE_CKPT] -o OUT_CKPT``: fine-tune on recorded pseudo-labels.
 
 BAG holds ``/scim/pseudolabels`` (mono16) and ``/camera/color/image_raw`` (matched by header
 stamp) and the class table on ``/scim/pseudolabels/classes`` (or a ``classes.json`` beside it).
@@ -21,8 +21,9 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="scim train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bag", help="rosbag2 with pseudo-labels and colour frames")
-    ap.add_argument("--model", required=True, help="base checkpoint")
+    ap.add_argument("--model", default=None, help="base checkpoint (default: $SCIM_MODEL, else the shipped base model)")
     ap.add_argument("-o", "--out", required=True, type=Path, help="adapted checkpoint to write")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out (never --model)")
     ap.add_argument("--epochs", type=int, default=None, help=f"default {d.epochs} (paper: {PAPER_CONFIG['epochs']})")
     ap.add_argument("--lr", type=float, default=None, help=f"Adam learning rate, default {d.lr} (paper: 1e-5)")
     ap.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size} (paper: 10)")
@@ -52,7 +53,16 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
 
+    from scim_ros.core.segmentation import default_checkpoint_path
     from scim_ros.core.training import Trainer, TrainingError, load_pseudolabel_bag
+
+    model = Path(args.model) if args.model else default_checkpoint_path()
+    if args.out.exists() and model.exists() and args.out.resolve() == model.resolve():
+        print(f"scim train: -o {args.out} is the base model itself; write the adapted model elsewhere", file=sys.stderr)
+        return 1
+    if args.out.exists() and not (args.overwrite or args.resume):
+        print(f"scim train: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 1
 
     base = dict(PAPER_CONFIG) if args.paper_defaults else {}
     for key in ("epochs", "lr", "batch_size", "crop", "distill", "train_backbone"):
@@ -75,7 +85,7 @@ def main(argv: list[str]) -> int:
             u = rep["unmatched_labels"]
             print(f"  {len(u)} pseudo-labels have no colour frame with the same stamp and are left out "
                   f"(first stamps: {u[:5]})")
-        trainer = Trainer(args.model, ds, args.out, cfg, progress=not args.no_progress)
+        trainer = Trainer(model, ds, args.out, cfg, progress=not args.no_progress)
         if args.resume:
             trainer.resume()
         res = trainer.fit()

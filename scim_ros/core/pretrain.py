@@ -8,129 +8,35 @@ mapped to ignore; a share of the training scenes contain them (so the model sees
 
 Training: random scale + crop, horizontal flip, brightness / contrast / hue jitter; AdamW with a
 linear warm-up and a poly schedule sized to the real number of iterations; a fixed validation
-split evaluated every ``val_every`` iterations (labels only: 1.4 instead of 3.1 s per validation of the
-default recipe, the same mIoU); the best state by validation mIoU over known classes is kept; a last-state file (model, optimiser, scheduler, RNG, best) makes ``resume``
+split evaluated every ``val_every`` iterations (labels only); the best state by validation mIoU over
+known classes is kept; a last-state file (model, optimiser, scheduler, RNG, best) makes ``resume``
 exact. At the end the best state is calibrated (uncertainty ``delta``, see
-:func:`scim_ros.core.uncertainty.calibrate_delta`) and saved atomically with its metadata.
+:func:`scim_ros.core.uncertainty.calibrate_delta`) and saved atomically with its metadata and a
+manifest (:mod:`scim_ros.core.manifest`).
 
-``cached_base_model(config)`` trains once into ``<repo>/cache/models`` under a file lock.
+The ``default`` recipe makes the base model shipped in the package (``scim_ros/models``; its manifest
+holds the figures: val mIoU, AUROC, delta, training time, CPU, precision): a width-32 ResNet-18
+DeepLabv3+ without dilation (output stride 32, :data:`segmentation.DEFAULT_MODEL_CONFIG`), 192 training
+scenes x 4 frames at 320x240 rescaled by 0.5..1.2 and cropped to 160x120, batch 8, AdamW 3e-3, 50
+warm-up + poly, 5400 iterations, the loss at half resolution, half the crops with a pasted procedural
+outlier (:func:`paste_outliers`), an exponential moving average of the weights (0.998) that is validated
+and saved, 2 torch threads, and precision ``auto`` (:mod:`scim_ros.core.precision`: bfloat16 autocast
+where the CPU computes it natively, float32 elsewhere). Why these choices:
 
-The "default" recipe (since session 10; ``os32`` in sessions 7-9): width-32 ResNet-18 DeepLabv3+ without
-dilation (output stride 32, 96 ch, :data:`segmentation.DEFAULT_MODEL_CONFIG`), 192 training scenes x 4 frames at
-320x240 rescaled by 0.5..1.2 and cropped to 160x120, batch 8, AdamW 3e-3, 50 warm-up + poly, 5400 iterations, the
-loss at half resolution, half the crops with a pasted procedural outlier (:func:`paste_outliers`), 2 torch threads,
-bfloat16 autocast with channels_last, and an exponential moving average of the weights (0.998) that is validated
-and saved. Measured on the 2-core machine (session 10, an AMX CPU, seed 0): val mIoU **0.606**, AUROC novel vs known
-**0.954**, 653 s of training (``scim pretrain --iterations 5400``, the same recipe). With 6000 iterations (``os32`` of
-session 9): 0.624 / 0.634 (training seeds 0 / 1, 746 / 772 s, AUROC 0.948 / 0.946) and 0.615 (seed 0 on the AMX
-CPU, 730 s, AUROC 0.960; 13 min 29 s in all with 54 s of scene generation). 5400, not 6000: the demo on an empty
-cache trains this model first and has 15 minutes (6000: about 15.7 min); the curve still rose at 5400 (0.590 at
-4800, 0.600 at 5200), so the margin over the issue's 0.60 is small.
-The former default, ``os16`` (sessions 4-9): output stride 16, 96 scenes x 8 frames, 3300 iterations, full-
-resolution loss, no outliers: 625 s, val mIoU 0.534, AUROC 0.822; scenes 43 s when none is cached. On the AMX CPU of
-session 10 the same recipe and seed gave another model (bf16 kernels differ: 0.539, AUROC 0.834) whose map renders
-the demo's TV as a bed with an IoU above 0.5, so the paper's merge rule folds the TV's cluster into "bed": no novel
-class in the demo (out IoU 0 / 0) and the end-to-end test failed. The ``os32`` recipe trained there finds it (6000
-iterations: demo out IoU 94 / 92, end-to-end TV IoU 0.85; 5400, the default: demo 94 / 91 in a 13 min 38 s demo on an
-empty cache, of which 600 s of training and 47 s of scenes, end-to-end 0.61). The steps, each a full run of about 600 s; AUROC of the SML uncertainty on the
-validation scenes and on the benchmark scenes (TV, books, towel; both trajectories, 40 frames each):
+- many scenes with few frames each: scene diversity is worth more than frames per scene (a model
+  trained on 48 scenes x 16 frames fits its own scenes far better than held-out ones);
+- output stride 32 and the loss at half resolution make an iteration about 1.5x cheaper than output
+  stride 16 with a full-resolution loss, so more iterations fit the same time;
+- pasted outliers (outlier exposure with procedural objects, never the novel classes; the energy loss
+  of Liu et al. 2020) keep unfamiliar surfaces uncertain: without them the novel-vs-known AUROC of the
+  uncertainty falls from about 0.95 to about 0.85 at the same mIoU;
+- the weight average smooths the noisy iterates of a short high-learning-rate schedule.
 
-=====================================================================  ========  =====  =============================  =======
-recipe                                                                 val mIoU  AUROC  benchmark scenes                train s
-=====================================================================  ========  =====  =============================  =======
-session 3: 48 scenes x 16 frames, fp32, 2400 it                         0.450    0.831  .85 .73 / .91 .91 / .95 .92     591
-+ 96 scenes x 8, EMA 0.998, bf16 + channels_last, 3300 it: ``os16``    0.534    0.822  .93 .88 / .88 .87 / .92 .86     625
-+ loss at 1/2 resolution (``loss_stride`` 2), 3800 it (6.7 it/s)        0.553    0.839  .94 .92 / .91 .91 / .79 .77     568
-+ rare-class crops (``rare_crop`` 0.5)                                  0.543    0.778  .90 .87 / .84 .84 / .88 .84     583
-default with 192 scenes x 4 frames (session 5)                         0.565    0.805  .92 .86 / .79 .77 / .85 .79     674
-default with 384 scenes x 2 frames (session 5)                         0.542    0.856  .92 .88 / .80 .80 / .87 .81     716
-default, training seed 1 instead of 0 (session 5)                      0.522    0.804  .89 .87 / .85 .82 / .85 .78     604
-default with 6600 iterations instead of 3300 (session 6)               0.627    0.876  .97 .94 / .80 .81 / .86 .80     1243
-``os32`` (s. 7): output stride 32, ``loss_stride`` 2, 192 x 4, 5200 it  0.611    0.837  .86 .77 / .86 .84 / .68 .70     665
-``os32`` 5200 it, training seed 1 instead of 0 (session 8)              0.574    0.830  .85 .75 / .87 .87 / .80 .76     614
-``os32`` 6000 it (session 8), seed 0                                    0.631    0.856  .90 .82 / .87 .86 / .65 .72     674
-``os32`` 6000 it, training seed 1                                       0.621    0.802  .92 .85 / .81 .82 / .62 .66     699
-``os32`` 5200 it, ``novel_share`` 0: no novel object in training        0.506    0.793  .71 .60 / .85 .88 / .88 .85     601
-``os32`` 5200 it + LogitNorm, tau 0.04 (not kept)                       0.594    0.823  .41 .38 / .81 .80 / .54 .62     617
-``os32`` + pasted outliers, strong contrast only (s. 9), seed 0         0.587    0.940  .99 .98 / .86 .86 / .77 .74     734
-+ faint to strong contrast (``outlier_paste`` 0.5, the config), s. 0    0.624    0.948  .99 .97 / .91 .92 / .89 .86     746
-the same, training seed 1                                               0.634    0.946  .99 .98 / .84 .85 / .94 .91     772
-the same, seed 0, on an AMX CPU (s. 10)                                0.615    0.960  -                               730
-the same with 5400 iterations (s. 10): **the default**                  0.606    0.954  -                               653
-``os16`` (the default until s. 9), seed 0, on that AMX CPU (s. 10)      0.539    0.834  -                               511
-=====================================================================  ========  =====  =============================  =======
-
-The benchmark (``scim benchmark --frames 40 --n-calls 60 --nakajima-calls 30 --epochs 4``) decided
-between the first two new rows: with the half-resolution loss the towel is confidently a known
-class and every method's towel out IoU is 0 (SCIM out IoU 32 / 30 on average vs 61 / 60 with the
-default).
-Session 5: more scenes with fewer frames each (the default probed at 0.61 on its own training frames,
-0.50 on 16 held-out scenes: both under-fitted and short of scenes) raised val mIoU to 0.565 with
-192 x 4, but the uncertainty singles out the books and the towel less well (AUROC column), and the
-benchmark lost them: SCIM out IoU 23 / 21 on average, 0 for the books and the towel, mIoU 48 / 40
-(base 46 / 41). Every other model, a second seed of the default recipe included, singles out the
-books and the towel less well than the shipped one: the novel-object AUROC moves with the training
-run as much as with the recipe. With the seed-1 model the benchmark gives SCIM out IoU 0 / 0 (the
-clustering isolates the TV, IoU 78, but the paper's merge rule folds its cluster into a known class;
-the books reach the pseudo-labels, IoU 38, among 10 novel classes, which the benchmark's 20
-fine-tuning iterations do not teach the model; the towel is not isolated), so the benchmark's
-figures hold for the shipped model, not for the recipe. The default stays the 96 x 8 recipe, seed 0.
-Session 6: twice the iterations reach val mIoU 0.627 (0.60 is a matter of compute), but in 20.7 min, over the
-15-minute goal and far over what the demo's 15 minutes on an empty cache leave; in the benchmark that model
-finds no towel (SCIM out IoU 34 / 31).
-Session 7: without dilation (output stride 32) and with the loss at half resolution an iteration costs
-106 instead of 203 ms in a speed probe (batch 8 at 160x120, 2 threads), 7.8 it/s in training, so 5200
-iterations fit in 665 s and reach val mIoU **0.611** (curve: 0.535 at 3200, 0.591 at 4400, 0.607 at 4800),
-the issue's 0.60 within its 15 minutes. It was ``--config os32``, not the default: its uncertainty singles out
-the benchmark's towel far less well (AUROC above), and in the benchmark (``scim benchmark --model os32
---frames 40 --n-calls 60 --nakajima-calls 30 --epochs 8``; run on the same weights, trained by a ``/tmp``
-script with these knobs: the config gives identical weights) SCIM finds neither the books nor the towel
-(out IoU TV 67 / 60, books 0 / 0, towel 0 / 0: 22 / 20 on average) and no goal is met. Every model labels
-the towel a door; the shipped one is uncertain on 64 % of its pixels, this one on 9 %. Each of the four
-models with a higher val mIoU that went through the benchmark (sessions 4 to 7) lost a novel object there.
-Session 8: a second training seed of the 5200-iteration ``os32`` recipe reached only 0.574, so the config now
-runs 6000 iterations: val mIoU **0.631 / 0.621** with seeds 0 / 1 in 674 / 699 s of training (8.9 / 8.6 it/s),
-the issue's goals over two seeds; the towel stays confidently a door (AUROC rows above). Benchmark of the
-seed-0 model (the command above with ``--model`` its file, 10.5 min): base mIoU 49 / 46 (shipped 43 / 39),
-SCIM out IoU TV 56 / 44, books 51 / 45, towel 0 / 0 (36 / 30 on average, goal 40), SCIM's mIoU under the base
-model's on the towel scene, Nakajima ahead on out IoU: no goal met.
-Three ways to keep the novel objects uncertain with the ``os32`` recipe, none kept (the same
-``/tmp`` AUROC probe on the benchmark scenes, 40 frames per trajectory, 2 threads): (1) training scenes without
-any novel object (``novel_share=0``, the paper's data drops the images of its outlier classes): the towel is
-singled out again (.88 / .85) but the TV is called a picture (.71 / .60) and val mIoU falls to 0.506, most in
-the classes that hold the novel objects in the validation scenes (IoU against the ``os32`` model: bookshelf 83 ->
-30, cabinet 58 -> 39; curtain 77 -> 20), which such training never shows filled;
-(2) LogitNorm (Wei et al. 2022, the loss on logits divided by 0.04 times their norm): val mIoU 0.594, but the
-raw max logit no longer ranks the novel objects (TV .41 / .38); (3) SML's per-class standardisation of the max
-logit (mean / std per predicted class on 48 training scenes x 4 frames, then the same post-processing), applied
-to the ``os32`` and the shipped models: lower on every scene (os32 TV .86 -> .72, towel .68 -> .61; shipped TV
-.93 -> .90, towel .92 -> .86), which supports the paper's leaving it out.
-Session 9: outlier exposure without the novel classes (``outlier_paste``, :func:`paste_outliers`): half of the
-training crops get one procedural patch (random shape, two random colours, smooth noise / stripes / checks), its
-pixels ignored by the cross-entropy and their logsumexp pushed under 4 by a squared hinge (weight 0.1; the energy
-loss of Liu et al. 2020, whose logsumexp bounds the max logit the uncertainty reads). With the ``os32`` recipe it
-lifts the validation AUROC from 0.86 / 0.80 to **0.948 / 0.946** (seeds 0 / 1) at val mIoU **0.624 / 0.634** in
-746 / 772 s of training, and the benchmark-scene AUROC of every novel object to the shipped model's level or above
-(rows above); the first try, patches of strongly contrasting colours only, cost val mIoU (0.587) and left the towel
-at .77 / .74. The benchmark (the command above with ``--model`` each file, about 10 min each) now meets two of its
-three goals with either seed: SCIM out IoU 51 / 47 (seed 0) and 51 / 50 (seed 1) on average (goal 40), above
-every baseline; but SCIM's mIoU falls under the stronger base model's in the books scene's new trajectory
-(45.9 vs 50.3; 46.2 vs 49.7) and in the towel scene (43.0 vs 53.1 and 34.5 vs 37.8; 47.0 vs 49.5 and 36.2 vs 42.5),
-and the towel is still lost: seed 0 keeps it confident (12 % of its pixels uncertain), with seed 1 76 % of them are
-uncertain and the seg + visual clustering turns it into a novel class (pseudo-label out IoU 57), but the clustering
-kept for SCIM (seg + geom + visual, 5 clusters) merges it. So ``os32`` got the outliers, the default stayed.
-Session 10: the default recipe trained on an AMX CPU lost the demo's TV (above), so ``os32`` became the default.
-Training times vary with the machine by about 15 % (the same 3300 iterations took 575 to 716 s over
-sessions 4 and 5).
-The session-4 models (rows 2 to 4) are still improving at their last validation (+0.02 over the
-last 10 % of the schedule): the 15-minute budget, not the recipe, bounds them. Rare-class crops
-(crops centred on a pixel of a class drawn ~ f_c^-1/2) did not lift mIoU beyond noise and cost
-uncertainty quality, so they stay off, as class weighting did (session 2 probes of 700 iterations:
-lr 3e-3 0.247, lr 1e-3 0.239, lr 1e-3 + ``class_weighting="sqrt_inv"`` 0.248 with AUROC 0.665 vs
-0.775). Timing of every validation is in the meta (``train.history``: ``train_s``, ``cpu_s``,
-``loadavg``), totals in ``train.train_cpu_s``. bf16 needs a CPU with native bfloat16 (AVX512-BF16 or
-AMX) to be fast; elsewhere use ``scim pretrain --amp none --out FILE`` and ``$SCIM_MODEL=FILE`` (another
-recipe: :func:`cached_base_model` would retrain the default one).
+Rare-class crops (``rare_crop``) and class weighting (``class_weighting``) are available but off: they
+did not lift mIoU beyond noise and cost uncertainty quality. ``os16`` is the light layout at output
+stride 16 without outliers (96 scenes x 8 frames, 3300 iterations): a cheaper, weaker alternative.
+The same recipe and seed give other weights on another CPU (kernels differ), which is why the default
+model is shipped rather than trained on first use; ``scim pretrain --overwrite`` retrains it in place.
 """
 
 from __future__ import annotations
@@ -151,12 +57,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from scim_ros.core import classes, precision
+from scim_ros.core import classes, manifest, precision
 from scim_ros.core import segmentation as seg
 from scim_ros.core import uncertainty as unc
 
 IGNORE_INDEX = 255
-MODEL_DIR = seg.REPO_ROOT / "cache" / "models"
 TRAIN_SEED_BASE = 1000
 VAL_SEED_BASE = 900
 
@@ -182,7 +87,7 @@ class PretrainConfig:
     poly_power: float = 0.9
     val_every: int = 150
     seed: int = 0
-    model: dict[str, Any] = field(default_factory=lambda: dict(seg.DEFAULT_LIGHT_CONFIG))
+    model: dict[str, Any] = field(default_factory=lambda: dict(seg.DEFAULT_MODEL_CONFIG))
     file_name: str = seg.DEFAULT_MODEL_FILE
     num_threads: int = 2
     # per-class loss weights from the training label frequencies: "none" or "sqrt_inv"
@@ -235,30 +140,19 @@ class PretrainConfig:
         return d
 
 
-# the session-4 base model, shipped until session 9 (output stride 16); see the module docstring
+# the light layout at output stride 16 without outliers: cheaper, weaker (see the module docstring)
 _OS16 = PretrainConfig(
-    # 96 scenes x 8 frames: the session-3 recipe (48 x 16) reached val mIoU 0.60 on its own training
-    # scenes and 0.45 on held-out ones, so scene diversity is worth more than frames per scene
     name="os16", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 96)),
     val_seeds=tuple(range(VAL_SEED_BASE, VAL_SEED_BASE + 4)),
     frames_per_scene=8, val_frames_per_scene=8, width=320, height=240, crop=(160, 120), scale_range=(0.5, 1.2),
-    batch_size=8, iterations=3300, lr=3e-3, warmup=50, val_every=300,
-    # weight average + bf16 / channels_last: 5.3 it/s vs 4.1 (session 4). The loss at half resolution
-    # (loss_stride=2, 6.7 it/s, 3800 it) gave val mIoU 0.553 vs 0.534 but lost the towel in the
-    # benchmark (AUROC 0.79 / 0.77 vs 0.92 / 0.86; SCIM out IoU 32 / 30 vs 61 / 60)
+    batch_size=8, iterations=3300, lr=3e-3, warmup=50, val_every=300, model=dict(seg.LIGHT_CONFIG),
     ema=0.998, amp="auto", channels_last=True,
-    # 2 threads on an idle machine: 0.24 s/it vs 0.45 s/it with 1 (session 2, /tmp speed probe of this
-    # recipe); on a busy machine spinning OpenMP threads can make 2 threads slower than 1: pass --threads 1
+    # 2 threads on an idle machine are about twice as fast as 1; on a busy machine spinning OpenMP threads
+    # can make 2 threads slower than 1: pass --threads 1
     num_threads=2, file_name="base_resnet18os16_v3plus.pt",
 )
 
-# the shipped base model (cache/models/base_resnet18_v3plus.pt, session 10; the ``os32`` config of sessions 7-9):
-# no dilation (output stride 32), the loss at half resolution and 192 scenes x 4 frames make an iteration 1.5x
-# cheaper, 5400 iterations reach the issue's 0.60 (0.606; os32 ran 6000, 0.615-0.634, too long for the demo's
-# 15 minutes on an empty cache), and pasted outliers keep the novel objects uncertain. Why it
-# replaced os16: trained on another CPU (AMX), os16 gave a model whose map renders the demo's TV as a bed,
-# confidently enough that its cluster merges: no novel class, and the end-to-end test failed; this recipe found
-# the TV there (demo out IoU 94 / 91). See the module docstring for the figures.
+# the shipped base model (scim_ros/models/base_resnet18_v3plus.pt): see the module docstring
 _DEFAULT = replace(
     _OS16, name="default", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 192)), frames_per_scene=4,
     iterations=5400, val_every=400, model=dict(seg.DEFAULT_MODEL_CONFIG), loss_stride=2, outlier_paste=0.5,
@@ -267,7 +161,6 @@ _DEFAULT = replace(
 
 CONFIGS: dict[str, PretrainConfig] = {
     "default": _DEFAULT,
-    "os32": _DEFAULT,   # its name in sessions 7-9 (then with 6000 iterations): the same file
     "os16": _OS16,
     # fast model for tests and pipeline checks (well under 2 minutes on 2 cores)
     "test": PretrainConfig(
@@ -275,7 +168,7 @@ CONFIGS: dict[str, PretrainConfig] = {
         name="test", train_seeds=tuple(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 48)),
         val_seeds=(VAL_SEED_BASE, VAL_SEED_BASE + 1), frames_per_scene=4, val_frames_per_scene=6,
         width=160, height=120, crop=(128, 96), scale_range=(0.8, 1.2), batch_size=8, iterations=600, lr=4e-3,
-        warmup=15, val_every=100, model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
+        warmup=15, val_every=100, model={**seg.LIGHT_CONFIG, "base_width": 16, "aspp_channels": 64,
                                         "decoder_channels": 64},
         file_name="test_resnet18w16_v3plus_v3.pt", num_threads=1, amp="none",
     ),
@@ -285,7 +178,7 @@ CONFIGS: dict[str, PretrainConfig] = {
         name="smoke", train_seeds=(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 1), val_seeds=(VAL_SEED_BASE,),
         frames_per_scene=3, val_frames_per_scene=2, width=64, height=48, crop=(48, 32), scale_range=(0.8, 1.2),
         batch_size=2, iterations=4, lr=1e-3, warmup=1, val_every=2,
-        model={**seg.DEFAULT_LIGHT_CONFIG, "base_width": 4, "aspp_channels": 8, "decoder_channels": 8},
+        model={**seg.LIGHT_CONFIG, "base_width": 4, "aspp_channels": 8, "decoder_channels": 8},
         file_name="smoke.pt", num_threads=1, amp="none",
     ),
 }
@@ -375,9 +268,9 @@ def load_frames(seeds: Sequence[int], frames_per_scene: int, width: int, height:
     ``novel(seed)`` gives the novel classes placed in each scene.
 
     With ``workers`` > 1 the scenes are generated in that many threads first. Why: a 4-frame scene costs
-    about 0.3 s, much of it in Open3D's ray casting and numpy, which release the GIL: 20 scenes took 3.7
-    instead of 5.9 s with 2 threads (session 10), the same files (:func:`synth.cached_scene` is seeded and
-    safe for parallel callers).
+    about 0.3 s, much of it in Open3D's ray casting and numpy, which release the GIL: 20 scenes take about
+    0.6x the time with 2 threads, the same files (:func:`synth.cached_scene` is seeded and safe for parallel
+    callers).
     """
     if workers > 1 and len(seeds) > 1:
         from concurrent.futures import ThreadPoolExecutor
@@ -699,13 +592,27 @@ def train_interrupted(config: str | PretrainConfig, out: str | os.PathLike[str],
     raise ValueError(f"training {out} ended without a validation at iteration {iteration}")
 
 
+def model_dir() -> Path:
+    """Where base models of recipes other than the shipped default are cached (``<cache>/models``)."""
+    from scim_ros.core import synth
+
+    return synth.cache_root() / "models"
+
+
+def default_out(cfg: PretrainConfig) -> Path:
+    """Where :func:`train` writes without ``out``: the package's own file for the default recipe (which
+    it reproduces), the cache for the others."""
+    return manifest.shipped_model_path() if cfg.name == "default" else model_dir() / cfg.file_name
+
+
 def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] | None = None,
           resume: bool = False, device: str = "cpu", progress: bool = True,
           log: Callable[[str], None] | None = print, **overrides: Any) -> Path:
-    """Train the base model; returns the checkpoint path (written atomically, with meta)."""
+    """Train the base model; returns the checkpoint path (written atomically, with meta, and a manifest
+    beside it)."""
     cfg = get_config(config, **overrides)
     cfg.validate()
-    out = Path(out) if out is not None else MODEL_DIR / cfg.file_name
+    out = Path(out) if out is not None else default_out(cfg)
     say = log or (lambda s: None)
     seg.set_threads(cfg.num_threads)
     prec = precision.resolve(cfg.amp, device)
@@ -748,7 +655,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     last = last_state_path(out)
     if resume and last.is_file():
         st = torch.load(last, map_location="cpu", weights_only=True)
-        if not _same_recipe(st["config"], seg.plain(cfg.to_meta())):
+        if not same_recipe(st["config"], seg.plain(cfg.to_meta())):
             raise ValueError(f"{last} was written by a different config; delete it or drop --resume")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
@@ -874,7 +781,9 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
         "val": {k: v for k, v in r.items() if not k.startswith("_")},
         "novel_class_ids": list(classes.NOVEL_CLASS_IDS), "ignore": "0 and novel ids mapped to ignore",
     }
+    manifest.remove(out)   # no stale hash beside the new file, even if the run dies between the two writes
     seg.save_checkpoint(out, model, meta)
+    manifest.write(out, manifest.from_meta(out, meta))
     say(f"pretrain[{cfg.name}]: wrote {out} (val mIoU {r['miou']:.3f}, AUROC {r.get('auroc_sml', float('nan')):.3f},"
         f" delta {cal['delta']:.3f}, {train_time:.0f}s training)")
     with contextlib.suppress(FileNotFoundError):
@@ -894,25 +803,46 @@ def _file_lock(path: Path) -> Iterator[None]:
 
 
 def cached_base_model(config: str = "default", progress: bool = False) -> Path:
-    """Path of the cached base model of ``config`` (a :data:`CONFIGS` name), training it once if absent.
+    """Path of the base model of ``config`` (a :data:`CONFIGS` name).
 
-    A file lock makes parallel callers (pytest workers, nodes) wait for one training run. For
-    ``"default"`` the path is :func:`segmentation.default_checkpoint_path` when ``$SCIM_MODEL``
-    is unset.
+    ``default`` is the model shipped in the package, never trained on first use (the same recipe gives
+    other weights on another CPU, and the figures in the docs are the shipped model's). The other recipes
+    train once into :func:`model_dir` under a file lock, so parallel callers (pytest workers, nodes) wait
+    for one training run.
     """
     cfg = get_config(config)
-    out = MODEL_DIR / cfg.file_name
-    if out.is_file() and _trained_with(out, cfg):
+    if cfg.name == "default":
+        path = manifest.shipped_model_path()
+        if not path.is_file():
+            raise seg.CheckpointError(f"the shipped default base model {path} is missing: reinstall the package or "
+                                      "run `scim pretrain --overwrite` (about 25 min on 2 cores without bfloat16)")
+        return path
+    out = model_dir() / cfg.file_name
+    if out.is_file() and trained_with(out, cfg):
         return out
     with _file_lock(out.with_name(out.name + ".lock")):
-        if not (out.is_file() and _trained_with(out, cfg)):
+        if not (out.is_file() and trained_with(out, cfg)):
             if out.is_file():
                 print(f"pretrain[{cfg.name}]: {out} was trained with another recipe; training the current one")
             train(cfg, out, resume=True, progress=progress, log=None)
     return out
 
 
-def _same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
+def check_checkpoint(path: str | os.PathLike[str], config: str | PretrainConfig = "default",
+                     device: str = "cpu") -> dict[str, Any]:
+    """Evaluate a base model on its recipe's validation scenes: ``miou``, ``auroc`` and, from its manifest,
+    ``manifest_miou`` / ``manifest_auroc`` (None without one). Why: a shipped file must still give the
+    figures it was shipped with (a changed renderer, model code or loader would show here first)."""
+    cfg = get_config(config)
+    val = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
+                      novel=lambda s: classes.NOVEL_CLASS_IDS, workers=cfg.num_threads)
+    r = evaluate(seg.load_checkpoint(path, device=device), val)
+    m = manifest.read(path) or {}
+    return {"miou": r["miou"], "auroc": r.get("auroc_sml"), "frames": len(val),
+            "manifest_miou": m.get("val_miou"), "manifest_auroc": m.get("val_auroc")}
+
+
+def same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Two config metas describe the same training: the thread count changes speed, not the result, the
     config's name and file are labels (``os32`` was the default's name), and a knob missing from an older
     meta had its default (which kept the older behaviour)."""
@@ -925,13 +855,13 @@ def _same_recipe(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return norm(a) == norm(b)
 
 
-def _trained_with(path: Path, cfg: PretrainConfig) -> bool:
+def trained_with(path: Path, cfg: PretrainConfig) -> bool:
     """Whether the cached checkpoint at ``path`` was trained by ``cfg`` (a file from an older recipe is stale)."""
     try:
         meta = torch.load(path, map_location="cpu", weights_only=True).get("meta", {})
     except Exception:  # an unreadable file is as good as none: train anew (written atomically)
         return False
     done = meta.get("train", {}).get("config")
-    return isinstance(done, dict) and _same_recipe(done, seg.plain(cfg.to_meta()))
+    return isinstance(done, dict) and same_recipe(done, seg.plain(cfg.to_meta()))
 
 

@@ -24,9 +24,9 @@ last BatchNorm (``classifier.fuse.4``, before the final ReLU), computed at 1/4 r
 average-pooled to the 1/8 grid so both archs give ``N x F x ceil(H/8) x ceil(W/8)``.
 ``F = model.feature_dim``: 256 for DeepLabv3, ``decoder_channels`` for v3+ (96 in the default model).
 
-Default model (:data:`DEFAULT_MODEL_CONFIG`, since session 10): the light layout (:data:`DEFAULT_LIGHT_CONFIG`,
-ResNet-18 DeepLabv3+ at output stride 16, backbone width 32, 96-channel ASPP and decoder) without dilation,
-at output stride 32. Why these widths: a training step took 0.51 vs 1.23 CPU-s and inference 77 vs 169 CPU-ms
+Default model (:data:`DEFAULT_MODEL_CONFIG`): the light layout (:data:`LIGHT_CONFIG`, ResNet-18 DeepLabv3+
+at output stride 16, backbone width 32, 96-channel ASPP and decoder) without dilation, at output stride 32.
+Why these widths: a training step took 0.51 vs 1.23 CPU-s and inference 77 vs 169 CPU-ms
 per 320x240 frame against the width-64 / 128-channel layout (:mod:`scim_ros.core.pretrain` has the recipe).
 Inference of the light layout at 320x240, batch 1, 1 thread: 102-122 ms per frame on the shared machine
 (``bench/bench_segmentation.py``). Under contention channels_last and 2 threads got slower, so
@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scim_ros.core import classes
+from scim_ros.core import classes, manifest
 
 ARCHS: tuple[str, ...] = ("deeplabv3", "deeplabv3plus")
 # block type and number of blocks per stage, as torchvision's resnet18/50/101
@@ -59,8 +59,7 @@ BACKBONES: dict[str, tuple[str, tuple[int, int, int, int]]] = {
 }
 # released SCIM convention: RGB / 256, no mean/std
 SCIM_INPUT: dict[str, Any] = {"scale": 1.0 / 256.0, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
-DEFAULT_MODEL_FILE = "base_resnet18_v3plus.pt"
-REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_MODEL_FILE = manifest.SHIPPED_MODEL_FILE
 
 
 class CheckpointError(ValueError):
@@ -367,17 +366,16 @@ def build_model(arch: str = "deeplabv3", backbone: str = "resnet50", num_classes
                                          int(aspp_channels), int(decoder_channels), int(base_width)))
 
 
-# default light model for CPU robots (chosen by bench/bench_segmentation.py, see docs in there)
-# base_width 32 / 96 channels (pretrain owner, measured under load, 1 thread): 0.51 vs 1.23 CPU-s per training
-# iteration (batch 8, 160x120 crops) and 77 vs 169 CPU-ms per 320x240 frame at inference vs width 64 / 128 ch,
-# so about twice the iterations fit the 2-core training budget.
-DEFAULT_LIGHT_CONFIG: dict[str, Any] = {"arch": "deeplabv3plus", "backbone": "resnet18", "output_stride": 16,
-                                        "aspp_channels": 96, "decoder_channels": 96, "base_width": 32}
+# a light layout for CPU robots (bench/bench_segmentation.py): base_width 32 / 96 channels took 0.51 vs 1.23
+# CPU-s per training iteration (batch 8, 160x120 crops) and 77 vs 169 CPU-ms per 320x240 frame at inference
+# against width 64 / 128 channels, so about twice the iterations fit a 2-core training budget
+LIGHT_CONFIG: dict[str, Any] = {"arch": "deeplabv3plus", "backbone": "resnet18", "output_stride": 16,
+                                "aspp_channels": 96, "decoder_channels": 96, "base_width": 32}
 
 
-# the shipped base model's layout (session 10): the light layout without dilation (output stride 32), an
-# iteration 1.5x cheaper to train; features stay on the 1/8 grid (the decoder works at 1/4)
-DEFAULT_MODEL_CONFIG: dict[str, Any] = {**DEFAULT_LIGHT_CONFIG, "output_stride": 32}
+# the shipped base model's layout: the light layout without dilation (output stride 32), an iteration 1.5x
+# cheaper to train; features stay on the 1/8 grid (the decoder works at 1/4)
+DEFAULT_MODEL_CONFIG: dict[str, Any] = {**LIGHT_CONFIG, "output_stride": 32}
 
 
 def build_default_model(num_classes: int = 40, aux: bool = False) -> SegmentationModel:
@@ -522,10 +520,16 @@ def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu")
     path = Path(path)
     if not path.is_file():
         hint = ""
-        if path.resolve() == default_checkpoint_path().resolve():   # the embedded default, not made yet
-            hint = ("; it is the default base model, made by `scim pretrain` (about 10 min on 2 cores) or on first "
-                    "use by `scim demo`: run one, or give a checkpoint (the nodes' model_path, or $SCIM_MODEL)")
+        if path.resolve() == manifest.shipped_model_path().resolve():
+            hint = ("; it is the default base model shipped in the package: reinstall the package, or make it "
+                    "with `scim pretrain --overwrite`, or give a checkpoint (the nodes' model_path, or $SCIM_MODEL)")
+        elif os.environ.get("SCIM_MODEL") and path == Path(os.environ["SCIM_MODEL"]):
+            hint = " ($SCIM_MODEL names it)"
         raise CheckpointError(f"checkpoint {path} does not exist{hint}")
+    try:
+        manifest.verify(path)
+    except manifest.ManifestError as e:
+        raise CheckpointError(str(e)) from e
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)  # never executes code
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad checkpoint
@@ -617,9 +621,9 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
 
 
 def default_checkpoint_path() -> Path:
-    """``$SCIM_MODEL`` or ``<repo>/cache/models/base_resnet18_v3plus.pt`` (repo from the package location)."""
+    """``$SCIM_MODEL`` or the default base model shipped in the package (:func:`manifest.shipped_model_path`)."""
     env = os.environ.get("SCIM_MODEL")
-    return Path(env) if env else REPO_ROOT / "cache" / "models" / DEFAULT_MODEL_FILE
+    return Path(env) if env else manifest.shipped_model_path()
 
 
 # ---------------------------------------------------------------------------------------------
