@@ -18,6 +18,7 @@ from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
 
 from scim_ros import conversions as cv  # noqa: E402
 from scim_ros.ros import common  # noqa: E402
@@ -363,38 +364,43 @@ def test_mapping_bad_messages_are_counted_drops(h):
                                     for d in statuses(status, "mapping")), 10)
 
 
+def _trigger(h, name: str):
+    cli = h.probe.create_client(Trigger, name)
+    assert cli.wait_for_service(timeout_sec=5)
+    fut = cli.call_async(Trigger.Request())
+    assert h.spin_until(fut.done, 20)
+    return fut.result()
+
+
+def test_mapping_save_without_a_path_fails(h):
+    start_mapping(h)
+    r = _trigger(h, "/scim/map/save")
+    assert not r.success and "map_path" in r.message  # no path given at launch
+
+
 def test_mapping_save_load_services(h, tmp_path):
     from geometry_msgs.msg import PoseStamped
-    from std_srvs.srv import Trigger
 
-    store, mapping, rendering, pubs = start_mapping(h)
+    path = tmp_path / "m.npz"
+    store, mapping, rendering, pubs = start_mapping(h, map_path=str(path))
     keyframes = h.listen("/scim/map/keyframes", PoseStamped)
     send(pubs, frame_msgs(100))
     assert h.spin_until(lambda: len(keyframes) == 1, 20)
-
-    def call(name: str):
-        cli = h.probe.create_client(Trigger, name)
-        assert cli.wait_for_service(timeout_sec=5)
-        fut = cli.call_async(Trigger.Request())
-        assert h.spin_until(fut.done, 20)
-        return fut.result()
-
-    r = call("/scim/map/save")
-    assert not r.success and "map_path" in r.message  # no path yet
-    path = tmp_path / "m.npz"
-    mapping.set_parameters([Parameter("map_path", value=str(path))])
-    r = call("/scim/map/save")
-    assert r.success, r.message
-    assert path.is_file() and (tmp_path / "m.npz.keyframes.json").is_file()
-    send(pubs, frame_msgs(200, x=0.05))
-    assert h.spin_until(lambda: len(keyframes) == 2, 20)
-    r = call("/scim/map/load")
-    assert r.success and "1 keyframes" in r.message, r.message
-    assert [k.stamp_ns for k in store.keyframes] == [100] and store.map.frames_integrated == 1
-    mapping.set_parameters([Parameter("map_path", value=str(tmp_path / "missing.npz"))])
-    r = call("/scim/map/load")
+    r = _trigger(h, "/scim/map/load")
     assert not r.success and "does not exist" in r.message
     assert [k.stamp_ns for k in store.keyframes] == [100]  # a failed load leaves the map alone
+    # the file is fixed at launch: nobody on the graph can point the save at another one
+    res = mapping.set_parameters([Parameter("map_path", value=str(tmp_path / "elsewhere.npz"))])
+    assert not res[0].successful and mapping.get_parameter("map_path").value == str(path)
+    r = _trigger(h, "/scim/map/save")
+    assert r.success, r.message
+    assert path.is_file() and (tmp_path / "m.npz.keyframes.json").is_file()
+    assert not (tmp_path / "elsewhere.npz").exists()
+    send(pubs, frame_msgs(200, x=0.05))
+    assert h.spin_until(lambda: len(keyframes) == 2, 20)
+    r = _trigger(h, "/scim/map/load")
+    assert r.success and "1 keyframes" in r.message, r.message
+    assert [k.stamp_ns for k in store.keyframes] == [100] and store.map.frames_integrated == 1
 
 
 def test_render_keyframes_service_publishes_with_source_header(h):

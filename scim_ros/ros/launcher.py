@@ -5,7 +5,7 @@ A launch config (the same file drives ``launch/scim.launch.py`` under a full ROS
     launch:
       transport: shm          # shm (Fast DDS shared memory only, config/fastdds_shm.xml) | default
       domain_id: null         # null: keep $ROS_DOMAIN_ID, else pick one for this launch
-      discovery_range: LOCALHOST
+      discovery_range: LOCALHOST   # with shm the nodes get SYSTEM_DEFAULT: no socket at all (node_discovery_range)
       grace_period_s: 5.0
     nodes:
       - name: player
@@ -103,6 +103,44 @@ def _remaps(raw: Any, where: str) -> list[tuple[str, str]]:
     return out
 
 
+def known_parameters(module: str | None, ros_nodes: list[str]) -> dict[str, set[str]] | None:
+    """Parameter names of the rclpy nodes a scim_ros process runs (node name -> names), from each node
+    module's ``PARAMS`` table; None for other packages' executables (nothing to check against)."""
+    import importlib
+
+    if not module or not module.startswith("scim_ros.ros."):
+        return None
+    names = ros_nodes or [module.rsplit(".", 1)[1].removesuffix("_node")]
+    known = {}
+    for n in names:
+        try:
+            mod = importlib.import_module(f"scim_ros.ros.{n}_node" if ros_nodes else module)
+        except ImportError:   # e.g. no rclpy in the launching environment: the node itself will say so
+            return None
+        known[n] = {p.name for p in getattr(mod, "PARAMS", [])} | {"use_sim_time"}
+    return known
+
+
+def _check_overrides(extra: dict[str, dict[str, Any]], name: str, module: str | None, ros_nodes: list[str]) -> None:
+    """``-p`` keys must name a node that reads them: a multi-node process by one of its nodes, and a parameter
+    that node declares (a silently ignored override is worse than an error)."""
+    if ros_nodes and name in extra and name not in ros_nodes:
+        raise LaunchError(f"override {name}.{next(iter(extra[name]))}: {name!r} runs several nodes "
+                          f"({', '.join(ros_nodes)}): name the one the parameter belongs to")
+    known = known_parameters(module, ros_nodes)
+    if known is None:
+        return
+    for node, names in known.items():
+        bad = sorted(set(extra.get(node, {})) - names)
+        if bad:
+            import difflib
+
+            hints = [m for b in bad for m in difflib.get_close_matches(b, names, n=1)]
+            raise LaunchError(f"override {node}.{bad[0]}: node {node!r} has no parameter {bad[0]!r}"
+                              + (f" (did you mean {hints[0]!r}?)" if hints else "")
+                              + f"; its parameters: {', '.join(sorted(names))}")
+
+
 def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> LaunchConfig:
     """Parse and check a launch config; ``overrides`` are ``NODE.PARAM=VALUE`` (VALUE as YAML)."""
     path = Path(path)
@@ -144,6 +182,7 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
         else:
             raise LaunchError(f"{where}: needs 'module' or 'executable'")
         ros_nodes = [str(r) for r in n.get("ros_nodes") or []]
+        _check_overrides(extra, name, str(n["module"]) if "module" in n else None, ros_nodes)
         params: list[Path | dict] = []
         for p in n.get("parameters") or []:
             if isinstance(p, dict):
@@ -183,11 +222,30 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
                         grace_period_s=float(opts.get("grace_period_s", 5.0)))
 
 
+def node_discovery_range(cfg: LaunchConfig) -> str:
+    """The nodes' ``ROS_AUTOMATIC_DISCOVERY_RANGE`` for the launch's ``discovery_range``.
+
+    With the SHM-only transport, ``LOCALHOST`` is passed as ``SYSTEM_DEFAULT``. Why: in its LOCALHOST
+    mode the Jazzy rmw replaces the profile's transports by its own shared memory plus a UDP transport
+    bound to every interface (so a peer on the network could reach the graph), while the SHM-only
+    profile, which ``SYSTEM_DEFAULT`` leaves in force, opens no socket at all and cannot leave the host.
+    """
+    if cfg.transport == "shm" and cfg.discovery_range == "LOCALHOST":
+        return "SYSTEM_DEFAULT"
+    return cfg.discovery_range
+
+
+def tool_env_hint(env: dict[str, str]) -> str:
+    """What another shell exports to see this graph with ROS tools (``ros2 topic echo`` ...)."""
+    keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_DEFAULT_PROFILES_FILE")
+    return "export " + " ".join(f"{k}={env[k]}" for k in keys if env.get(k))
+
+
 def graph_env(cfg: LaunchConfig, base: dict[str, str] | None = None) -> dict[str, str]:
     """Environment shared by all nodes: discovery range, domain id, transport profile, unbuffered logs,
     passive OpenMP waiting."""
     env = dict(os.environ if base is None else base)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = cfg.discovery_range
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = node_discovery_range(cfg)
     if cfg.domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(cfg.domain_id)
     elif "ROS_DOMAIN_ID" not in env:
@@ -266,6 +324,7 @@ class Launcher:
         width = max([len(n.name) for n in nodes] + [6])
         self.say(f"domain {env['ROS_DOMAIN_ID']}, transport {self.cfg.transport}, "
                  f"{len(nodes)} nodes: {', '.join(n.name for n in nodes)}")
+        self.say(f"to see the graph from another shell: {tool_env_hint(env)}")
         for spec in nodes:
             cmd = node_command(spec, tmpdir)
             p = subprocess.Popen(cmd, env={**env, **spec.env}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -16,8 +16,8 @@ and ``/scim/map/keyframes`` (PoseStamped, header of the frame) once per integrat
 of keyframes the finalize step renders, and the per-frame acknowledgement a lossless player can wait for.
 
 Services (std_srvs/Trigger): ``/scim/map/save`` and ``/scim/map/load`` write / read the map at the
-``map_path`` parameter (``ros2 param set /mapping map_path /tmp/x.npz`` first to change it); the
-keyframe list travels in ``<map_path>.keyframes.json`` beside it.
+``map_path`` parameter (read-only: fixed at launch, so nobody on the graph can point the save at another
+file); the keyframe list travels in ``<map_path>.keyframes.json`` beside it.
 
 The map lives in a :class:`MapStore` that the rendering and discovery nodes of the same process
 share (``discovery_node`` runs mapping + rendering + discovery in one process, so the map is never
@@ -83,7 +83,7 @@ PARAMS: list[Param] = [
                                   "t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit"),
     Param("render_method", "mesh", "how renders find the surface: 'mesh' (marching cubes once per map state + "
                                    "Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)"),
-    Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure"),
+    Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure", read_only=True),
     Param("frame_id", "map", "frame of /scim/map/voxels"),
     Param("status_period_s", 2.0, "seconds between /scim/status messages"),
     *common.POSE_PARAMS,

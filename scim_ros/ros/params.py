@@ -16,6 +16,9 @@ class Param:
     name: str
     default: Any
     description: str
+    # fixed at launch: a file or folder the node reads or writes must not be moved at run time by whoever
+    # reaches the graph (``ros2 param set /mapping map_path /etc/x`` then ``/scim/map/save``)
+    read_only: bool = False
 
 
 def declare(node: Any, params: list[Param]) -> dict[str, Any]:
@@ -28,7 +31,8 @@ def declare(node: Any, params: list[Param]) -> dict[str, Any]:
             # an empty list would be typed BYTE_ARRAY and reject a string list from a params file
             dynamic = isinstance(p.default, (list, tuple)) and len(p.default) == 0
             node.declare_parameter(p.name, p.default,
-                                   ParameterDescriptor(description=p.description, dynamic_typing=dynamic))
+                                   ParameterDescriptor(description=p.description, dynamic_typing=dynamic,
+                                                       read_only=p.read_only))
         value = node.get_parameter(p.name).value
         if value is None and isinstance(p.default, (list, tuple)):
             value = list(p.default)  # `name: []` in a params file arrives unset

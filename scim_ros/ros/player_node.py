@@ -28,7 +28,7 @@ from scim_ros.ros import common
 from scim_ros.ros.params import Param, declare
 
 PARAMS: list[Param] = [
-    Param("bag", "", "rosbag2 folder to play"),
+    Param("bag", "", "rosbag2 folder to play", read_only=True),
     Param("topics", [], "topics to publish (empty: all topics of the bag)"),
     Param("mode", "lossless", "'lossless' (paced by wait_for_topics) or 'realtime' (bag time x rate)"),
     Param("rate", 1.0, "realtime mode: playback speed factor"),

@@ -27,7 +27,7 @@ from scim_ros.ros.params import Param, declare
 from scim_ros.ros.player_node import message_class, split_topic_spec
 
 PARAMS: list[Param] = [
-    Param("bag", "", "rosbag2 folder to create"),
+    Param("bag", "", "rosbag2 folder to create", read_only=True),
     Param("storage", "mcap", "'mcap' or 'sqlite3'"),
     Param("topics", [], "topics to record: 'name' (type from the graph) or 'name:pkg/msg/Type'"),
     Param("all_topics", False, "record every topic discovered (except ROS internals) when 'topics' is empty"),

@@ -43,7 +43,7 @@ KEYFRAMES_SERVICE = "/scim/render/keyframes"
 REQUEST_TOPIC = "/scim/render/request"
 
 PARAMS: list[Param] = [
-    Param("map_path", "", "standalone only: saved map to load at start (.npz from /scim/map/save)"),
+    Param("map_path", "", "standalone only: saved map to load at start (.npz from /scim/map/save)", read_only=True),
     Param("map_device", "CPU:0", "standalone only: Open3D device of the loaded map"),
     Param("render_requests", False, "render every PoseStamped on /scim/render/request (K from camera info)"),
     Param("publish_depth", 100, "history depth of the render publishers (reliable)"),

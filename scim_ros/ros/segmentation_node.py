@@ -34,7 +34,7 @@ FEATURES_TOPIC = "/scim/semantics/features"
 
 PARAMS: list[Param] = [
     Param("model_path", "", "segmentation checkpoint (.pt); empty = core.segmentation.default_checkpoint_path() "
-                            "($SCIM_MODEL or cache/models/base_resnet18_v3plus.pt)"),
+                            "($SCIM_MODEL, else the base model shipped in the package)", read_only=True),
     Param("device", "cpu", "torch device of the network ('cpu', 'cuda', 'cuda:0')"),
     Param("threads", 2, "torch intra-op threads (0 = torch's default)"),
     Param("queue_size", 2, "colour frames waiting for inference; a full queue drops its oldest frame (counted)"),

@@ -23,10 +23,10 @@ from scim_ros.ros.params import Param, declare
 NODE_NAME = "trainer"
 
 PARAMS: list[Param] = [
-    Param("bag", "", "recorded rosbag2 with /scim/pseudolabels and /camera/color/image_raw (required)"),
-    Param("base_model", "", "checkpoint to extend; empty = core.segmentation.default_checkpoint_path()"),
-    Param("out", "", "adapted checkpoint to write (.pt, required)"),
-    Param("classes_file", "", "class table JSON when the bag has no /scim/pseudolabels/classes (empty = the bag's)"),
+    Param("bag", "", "recorded rosbag2 with /scim/pseudolabels and /camera/color/image_raw (required)", read_only=True),
+    Param("base_model", "", "checkpoint to extend; empty = core.segmentation.default_checkpoint_path()", read_only=True),
+    Param("out", "", "adapted checkpoint to write (.pt, required)", read_only=True),
+    Param("classes_file", "", "class table JSON when the bag has no /scim/pseudolabels/classes (empty = the bag's)", read_only=True),
     Param("max_frames", 0, "use at most this many frames of the bag (0 = all)"),
     Param("epochs", 8, "fine-tuning epochs"),
     Param("lr", 1e-3, "learning rate (Adam); 1e-3 for the small CPU model (1e-4 did not learn the novel class, see core.training)"),
