@@ -2,7 +2,7 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>scim_ros</name>
-  <version>0.1.0</version>
+  <version>0.2.0</version>
   <description>SCIM as a ROS 2 node graph: segmentation with uncertainty, semantic TSDF mapping, clustering-based novel class discovery, pseudo-labels and self-supervised adaptation.</description>
   <maintainer email="scim_ros@example.com">scim_ros developers</maintainer>
   <license>BSD-3-Clause</license>

@@ -1,25 +1,24 @@
 #!/usr/bin/env python3
-"""Issue 3's device check: the same work on ``--device`` (default cuda) and on the CPU must agree.
+"""Device check: the same work on ``--device`` (default cuda) and on the CPU must agree.
 
-Why a script: the project has no GPU; a machine with one is lent now and then for a few minutes. This runs,
-in one short call, what only such a machine can check: segmentation (labels, uncertainty, features), the
-semantic map (integration + both renderers), a few fine-tuning iterations and a stopped and resumed tiny
-base-model training on the device, each against the CPU on the same synthetic frames. ``--device cpu`` runs
-the same comparisons CPU against CPU (a self-check of the script, run by the suite). Prints one JSON object;
-exits 0 when every check passes, 1 when one fails, 2 when the device is absent (a clear message, nothing
-run), 3 when every check that could run passed but the map was skipped (no Open3D, or one without CUDA).
+Why a script: it runs, in one short call on a GPU machine, what only such a machine can check: segmentation
+(labels, uncertainty, features), the semantic map (integration + both renderers), a few fine-tuning iterations
+and a stopped and resumed tiny base-model training on the device, each against the CPU on the same synthetic
+frames. ``--device cpu`` runs the same comparisons CPU against CPU (a self-check of the script, run by the
+suite). Prints one JSON object; exits 0 when every check passes, 1 when one fails, 2 when the device is absent
+(a clear message, nothing run), 3 when every check that could run passed but the map was skipped (no Open3D,
+or one without CUDA).
 
     python tools/check_device.py [--device cuda] [--model F.pt] [--frames 8] [--cache DIR] [--prepare]
 
 Without a model file a randomly initialised default model is used: agreement of the two devices does not need
-a trained one. The lent machines (Python 3.12, their own CUDA torch, scipy, tqdm, yaml; no network) have no
-Open3D, and its wheel (~400 MB) is far over the 64 MiB a call may carry: the map part cannot run there, and
-the synthetic scenes (rendered with Open3D) must travel ready-made. So, here, then with the device tool:
+a trained one. On a GPU machine without Open3D (its wheel is about 400 MB) the map part cannot run and the
+synthetic scenes (rendered with Open3D) must come ready-made: prepare them where Open3D is installed, copy the
+folder over, and run the check there:
 
     python tools/check_device.py --prepare --cache .devcache      # scenes + the base model (~17 MB; the same
                                                                   # --frames as the run; --model F: another one)
-    run(command="PYTHONUNBUFFERED=1 python3 tools/check_device.py --device cuda --cache .devcache",
-        carry=[".devcache"], timeout_s=300)
+    PYTHONUNBUFFERED=1 python3 tools/check_device.py --device cuda --cache .devcache
 """
 
 from __future__ import annotations
@@ -144,8 +143,8 @@ def check_training(model: Any, meta: dict[str, Any], rgb: np.ndarray, labels: li
 
 
 def _open3d_missing(device: torch.device) -> str | None:
-    """Why the map cannot be checked here, or None. The lent machines have no Open3D, and its wheel
-    (about 400 MB) is far over what a call may carry (64 MiB): there the map part is skipped, said so."""
+    """Why the map cannot be checked here, or None: without Open3D (or without its CUDA build) the map part
+    is skipped, and the report says so."""
     try:
         import open3d.core as o3c
     except ImportError as e:
@@ -165,7 +164,7 @@ def _scene(frames: int) -> Path:
 def prepare(cache: Path, model: Path | None, frames: int) -> dict[str, Any]:
     """Generate, into ``cache``, every synthetic scene the check reads (rendering them needs Open3D) and
     copy the model there, under the name a run without ``--model`` reads: the folder is all a machine
-    without Open3D needs. Returns what to carry and the model's path in it (None: none was there)."""
+    without Open3D needs. Returns the folders to copy over and the model's path in it (None: none was there)."""
     import shutil
 
     from scim_ros.core import pretrain

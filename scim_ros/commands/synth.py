@@ -20,7 +20,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="scim synth", description=__doc__)
-    ap.add_argument("--out", required=True, type=Path, help="folder that receives synth_<seed>_<kk>/")
+    ap.add_argument("-o", "--out", required=True, type=Path, help="folder that receives synth_<seed>_<kk>/")
     ap.add_argument("--seed", type=int, nargs="+", required=True, help="one or more room seeds")
     ap.add_argument("--novel", nargs="*", default=["television"],
                     help="novel classes to place: television books towel (names or ids; none for no novel object)")

@@ -73,7 +73,7 @@ class DiscoveryConfig:
     select_tolerance: float = SELECT_TOLERANCE  # beyond the paper: fewest clusters within this of the best (0 = argmax)
     min_cluster_size: tuple[int, int] = (2, 100)   # HDBSCAN search range
     min_samples: tuple[int, int] = (1, 5)          # HDBSCAN search range
-    n_neighbors: int | None = None       # candidate graph of the fast HDBSCAN path (None: clustering's default)
+    n_neighbors: int = 24                # candidate graph of the fast HDBSCAN path (0 = complete graph)
     min_total_samples: int = 20          # fewer samples than this is an error
     include_noise: bool = True           # dense assignment searches noise samples too (-> ignore)
     seed: int = 0
@@ -241,12 +241,12 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     if not confident.any():
         raise DiscoveryError(f"no sample is confident (rendered uncertainty < delta={delta:g} with a class): "
                              "the search has nothing to optimise against; check delta")
-    extra = {"n_neighbors": int(config.n_neighbors)} if config.n_neighbors is not None else {}
     search = clustering.ClusterSearch(
         n_calls=config.n_calls, min_cluster_size=tuple(config.min_cluster_size),
         min_samples=tuple(config.min_samples), seed=config.seed, select_tolerance=float(config.select_tolerance),
         trace_csv=(out_path / "trace.csv") if out_path is not None else None,
-        progress=lambda i, n, best: _emit(progress, "search", i, n, best=float(best)), **extra)
+        progress=lambda i, n, best: _emit(progress, "search", i, n, best=float(best)),
+        n_neighbors=int(config.n_neighbors or 0) or None)
     try:
         search.fit(samples.descriptors, confident, labels)
     except clustering.ClusteringInputError as exc:

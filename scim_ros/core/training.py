@@ -3,12 +3,12 @@
 The last layer is extended from ``C`` to ``C + C'`` outputs (``C'`` = novel classes kept in the
 pseudo-labels): the old rows are copied from the base model, the new rows get PyTorch's standard
 initialisation, so before training the adapted model predicts exactly like the base model on the
-old classes (the auxiliary head is extended the same way). The whole network is then fine-tuned
-with cross-entropy (pseudo-label 0 = ignore), augmentation (horizontal flip, random crop,
-brightness / hue jitter), Adam and a poly schedule sized to the real number of iterations. A
-fixed held-out split of frames (contiguous blocks spread over the trajectory, fixed before the
-first epoch and stored in the resume state, so no frame moves between the splits) selects the
-checkpoint with the best pseudo-label mIoU.
+old classes (the auxiliary head is extended the same way). The network (by default its heads
+only, see below) is then fine-tuned with cross-entropy (pseudo-label 0 = ignore), augmentation
+(horizontal flip, random crop, brightness / hue jitter), Adam and a poly schedule sized to the
+real number of iterations. A fixed held-out split of frames (contiguous blocks spread over the
+trajectory, fixed before the first epoch and stored in the resume state, so no frame moves
+between the splits) selects the checkpoint with the best pseudo-label mIoU.
 
 Inputs: a recorded rosbag2 with ``/scim/pseudolabels`` (mono16) and ``/camera/color/image_raw``
 matched by header stamp (pseudo-labels without a colour frame are counted and reported, never
@@ -17,72 +17,26 @@ guessed), plus the class table (``/scim/pseudolabels/classes`` JSON in the bag o
 
 Defaults. The paper fine-tunes with Adam, lr 1e-5, batch 10, 30 epochs, 256x256 crops
 (:data:`PAPER_CONFIG`). Our base models are small ResNet-18 DeepLabv3+ trained from scratch on
-synthetic scenes (lr 2e-3..4e-3), on CPU, and the paper's lr does not move them within a CPU
-budget. Measured with ``bench/bench_training.py`` (``--frames 20 --crop 96 --batch-size 4``, 12
-epochs = 48 iterations, "test" base model, 160x120, 2 threads, GT-derived pseudo-labels, new
-trajectory of synth_0): lr 1e-4 -> out IoU 0.0 / mIoU 20.8 (base 0.0 / 21.3); lr 1e-3 -> 76.1 / 35.9;
-lr 3e-3 -> 92.4 / 39.0; lr 3e-3 with 6 epochs (24 iterations) -> 90.9 / 36.0. Hence
-:class:`TrainConfig` defaults to lr 1e-3 (safe for the wider default model too), 8 epochs,
-batch 8, 192 px crops (capped to the image size); :data:`CPU_SMALL_CONFIG` is that setting.
+synthetic scenes, on CPU, and the paper's lr does not move them within a CPU budget (with
+``bench/bench_training.py``, lr 1e-4 leaves the novel class at out IoU 0, lr 1e-3 reaches 76).
+Hence :class:`TrainConfig` defaults to lr 1e-3, 8 epochs, batch 8, 192 px crops (capped to the
+image size); :data:`CPU_SMALL_CONFIG` is that setting.
 
-Beyond the paper: distillation where the pseudo-labels are silent (``TrainConfig.distill``,
-default 1; 0 = the paper's fine-tuning). Pixels with pseudo-label 0 (no map hit, noise, dropped
-clusters) get no cross-entropy; with lr 1e-3 the model forgets there what the base model knew,
-e.g. the floor of the books benchmark scene, whose floor pixels are uncertain and land in
-clusters that are dropped or novel. The added loss is the KL divergence of the frozen base
-model's softmax to the adapted model's softmax over the old classes (as in Learning without
-Forgetting), averaged over the unlabelled pixels of the batch; the novel outputs stay free. It
-costs one forward pass of the base model per batch (about 1.4x per iteration). Measured on SCIM's
-pseudo-labels of the three benchmark scenes (shipped base model, 40 frames per trajectory at
-320x240, 60 optimisation calls; ``/tmp`` runs of :func:`train` with these knobs, each scene's
-adapted model evaluated on its training / new trajectory; mIoU, base model in brackets):
+Beyond the paper, two changes against forgetting (both switchable back to the paper):
 
-==========================  ====================  ====================  ====================
-fine-tuning                 TV (55.1 / 44.1)      books (30.2 / 37.9)   towel (45.1 / 35.0)
-==========================  ====================  ====================  ====================
-4 epochs, no distillation   63.1 / 45.6           32.2 / **26.0**       49.4 / 42.1
-8 epochs, no distillation   73.1 / 50.6           33.1 / **28.0**       50.2 / 42.3
-8 epochs, distill 0.5       70.8 / 52.9           42.2 / 38.5           51.3 / 41.4
-8 epochs, distill 1         70.3 / 52.9           43.2 / 40.4           50.3 / 39.0
-12 epochs, distill 1        71.2 / 52.8           45.9 / 41.2           50.6 / 38.9
-==========================  ====================  ====================  ====================
-
-Out IoU of the novel object (training / new) with 8 epochs and distill 1: 86 / 82, 60 / 60,
-74 / 68 (4 epochs without: 63 / 65, 45 / 37, 75 / 76). Without distillation the books model loses
-the floor and the window on the new trajectory; with it every scene improves over the base model
-on both trajectories. With a second base model (training seed 1, whose discovery finds no TV and
-no towel) distill 1 and 8 epochs still raise mIoU over the base model on 5 of 6 trajectories
-(61.2 / 46.3 vs 56.6 / 44.9, 36.9 / 37.6 vs 34.9 / 37.8, 51.4 / 36.4 vs 45.5 / 35.5), where 4
-epochs without it lost 3 of 6.
-
-Beyond the paper (session 10): the heads only (``TrainConfig.train_backbone`` False, the default; the paper
-fine-tunes everything). With the stronger default base model of session 10 (output stride 32, pasted outliers),
-full fine-tuning on one 40-frame trajectory forgot classes that only the new trajectory shows (the towel scene's
-bed, IoU 67 -> 10) and known objects the pseudo-labels relabel (the books scene's cabinet, 63 -> 0). Measured the
-same way (SCIM's pseudo-labels of the three benchmark scenes, seg + geom + visual, 60 calls; 8 epochs, lr 1e-3,
-distill 1; ``/tmp`` probe of :func:`train`), change of mIoU against the base model on the training / new
-trajectory, out IoU in brackets:
-
-===============================  ==========================  ==========================  ====================
-fine-tuning, base model           TV                          books                       towel
-===============================  ==========================  ==========================  ====================
-everything, ``os32`` model        +21.7 / +9.7 (94 / 90)      +5.9 / **-6.1** (55 / 47)   **-5.7 / -6.3** (0 / 0)
-everything, distill 3             +19.9 / +9.6 (90 / 85)      +5.8 / **-4.8** (58 / 47)   **-0.8 / -1.7** (0 / 0)
-everything, 4 epochs              +16.5 / +8.1 (89 / 86)      +4.9 / **-4.9** (67 / 63)   **-1.4** / +0.5 (0 / 0)
-heads only, ``os32`` model        +18.1 / +11.8 (94 / 90)     +6.6 / +3.8 (55 / 52)       +0.7 / +3.5 (0 / 0)
-everything, ``os16`` model        +4.2 / +1.3 (0 / 0)         +7.2 / **-1.4** (35 / 35)   +1.5 / **-2.9** (0 / 0)
-heads only, ``os16`` model        +3.5 / +0.8 (0 / 0)         +5.8 / +1.2 (35 / 31)       +1.8 / -0.0 (0 / 0)
-===============================  ==========================  ==========================  ====================
-
-``os32`` here: the default recipe with 6000 instead of 5400 iterations (val mIoU 0.615), trained on the same
-CPU; the benchmark of the default itself is in ``docs/results/benchmark_s10.md``.
-
-Only the heads improve on every trajectory with that model; with the former default (``os16``,
-trained on the same CPU) they lose less on the new trajectories too. Two pseudo-label rules tried on the
-``os32`` model changed little (ignore the uncertain pixels of merged clusters whose class differs from the
-rendered one: TV +22.1 / +9.9, books +6.1 / -5.8, towel -1.3 / -4.4; ignore every uncertain pixel of merged
-clusters: +22.2 / +10.0, +6.0 / -5.6, -1.9 / -2.7), so the paper's rules stay. The demo with the heads only (``os32`` model):
-TV out IoU 94 / 92 (everything: 94 / 92), mIoU 74 / 57 (everything: 77 / 55).
+- Distillation where the pseudo-labels are silent (``TrainConfig.distill``, default 1; 0 = the
+  paper's fine-tuning). Pixels with pseudo-label 0 (no map hit, noise, dropped clusters) get no
+  cross-entropy, so with lr 1e-3 the model would forget there what the base model knew (e.g. an
+  uncertain floor whose pixels land in dropped or novel clusters). The added loss is the KL
+  divergence of the frozen base model's softmax to the adapted model's softmax over the old
+  classes (as in Learning without Forgetting), averaged over the unlabelled pixels of the batch;
+  the novel outputs stay free. It costs one forward pass of the base model per batch (about 1.4x
+  per iteration).
+- Heads only (``TrainConfig.train_backbone`` False, the default; the paper fine-tunes
+  everything): ASPP, decoder and classifiers are trained, the backbone keeps the base model's
+  weights and BatchNorm statistics. Full fine-tuning of the default base model on one short
+  trajectory forgets classes that only the new trajectory shows and known objects the
+  pseudo-labels relabel; the heads alone still learn the novel class.
 """
 
 from __future__ import annotations
@@ -147,9 +101,9 @@ class TrainConfig:
     device: str = "cpu"
     threads: int | None = None
     freeze_bn: bool = False         # keep BatchNorm statistics of the base model
-    # beyond the paper (session 10): fine-tune the heads only (ASPP, decoder, classifiers); the backbone keeps the
-    # base model's weights and BatchNorm statistics. With the stronger default base model, full fine-tuning on one
-    # trajectory lost classes the new trajectory shows (see the module docstring); True = the paper's
+    # beyond the paper: fine-tune the heads only (ASPP, decoder, classifiers); the backbone keeps the base
+    # model's weights and BatchNorm statistics. Full fine-tuning of the default base model on one trajectory
+    # forgets classes the new trajectory shows (see the module docstring); True = the paper's full fine-tuning
     train_backbone: bool = False
     max_iters_per_epoch: int | None = None   # cap (e.g. for smoke tests); None = one pass over the data
     # beyond the paper: weight of a distillation loss (KL of the base model's class distribution to the
