@@ -24,7 +24,11 @@ nodes:
 
   - name: segmentation
     module: scim_ros.ros.segmentation_node
-    parameters: [segmentation.yaml]
+    parameters:
+      - segmentation.yaml
+      # the features of every frame: the finalize step's dense assignment then needs no second network pass
+      # in the mapper (a short trajectory: 150 maps of 96 x 30 x 40 floats, 69 MB)
+      - feature_every: 1
 
   # one process, three rclpy nodes sharing one map (see docs/architecture.md)
   - name: mapper

@@ -52,6 +52,10 @@ def test_adapted_model_predicts_the_novel_class(tmp_path: Path) -> None:
     before = _evaluate(base, new_traj)
     after = _evaluate(res.checkpoint, new_traj)
     assert before["out_iou"] == 0.0                 # the base model has no output that may match the TV
+    # Both models are trained on this CPU, so these figures move with its rounding (the "test" recipe trained
+    # with oneDNN held to AVX and ATen's scalar kernels reached val mIoU 0.32 instead of 0.29), but far less
+    # than the bounds leave: over three base models (pretraining seeds 0 and 1, and seed 0 with those kernels)
+    # and fine-tuning seeds 0-3, out IoU 0.86-0.90 and mIoU 0.33-0.44 against the base models' 0.27-0.28.
     assert after["matching"].get(FIRST_NOVEL_ID) == TV
     assert after["out_iou"] > 0.2
     assert after["miou"] > before["miou"] - 0.1     # the known classes are not forgotten

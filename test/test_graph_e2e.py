@@ -298,4 +298,6 @@ def test_novel_object_gets_a_novel_id(run):
     print(f"\nnovel ids {novel}; IoU with the television: {ious}; model: AUROC(TV vs known) {sep:.2f}, "
           f"{100 * frac:.0f} % of TV pixels >= delta {run['delta']:.3f}")
     assert novel and min(novel) >= 41, f"no novel class discovered (classes: {table})"
+    # fixed weights, so only inference and discovery rounding differ between CPUs: measured 0.79 / 0.91 / 0.83 for
+    # discovery seeds 0 / 1 / 2, and 0.79 again for seed 0 with oneDNN held to AVX and ATen's scalar kernels
     assert best >= 0.5, f"best novel IoU with the television {best:.3f} < 0.5: {ious}"

@@ -122,6 +122,8 @@ def test_short_training_lowers_loss_resumes_and_writes_a_loadable_checkpoint(tmp
     first = t.evaluate(t.train_idx)["loss"]
     res = t.fit()
     assert len(t.val_idx) == 2 and set(t.val_idx).isdisjoint(t.train_idx)
+    # 4 Adam steps from one initialisation are too few for rounding to grow: the loss drops by 0.2-0.4 (training
+    # seeds 0-5), oneDNN held to AVX with ATen's scalar kernels moves it by 0.001
     assert t.evaluate(t.train_idx)["loss"] < first
     assert res.best_epoch == int(np.nanargmax([h["val_miou"] for h in res.history])) + 1
     # the adapted checkpoint loads with the extended class table
@@ -257,13 +259,16 @@ def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.Capture
     assert 0.0 <= res["adapted"]["miou"] <= 1.0
 
 
-def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tmp_path: Path) -> None:
-    """Class 2 never labelled in the pseudo-labels: with ``distill`` the model still predicts it there."""
-    frames = _frames(8)
+def _distillation_run(tmp_path: Path, seed: int = 1) -> dict[str, float]:
+    """A base model that learnt class 2, fine-tuned without and with ``distill`` on pseudo-labels that never
+    label class 2: on the class-2 pixels, the share whose answer among the old classes is still the base model's
+    (``plain`` / ``kept``), the mean KL divergence of the base model's class distribution to the adapted
+    model's over the old classes (``kl_plain`` / ``kl_kept``), and how often the base model itself answers 2."""
+    frames = _frames(24)
     full = PseudoLabelDataset([(r, np.where(t == 41, 0, t).astype(np.uint16)) for r, t in frames])
-    cfg = dict(lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2, train_backbone=True)
+    cfg = dict(lr=1e-2, batch_size=4, crop=32, seed=seed, val_block=2, val_every=4, threads=2)
     base_run = Trainer(_tiny_base(), full, tmp_path / "base.pt",
-                       TrainConfig(epochs=8, distill=0.0, **{**cfg, "lr": 1e-2}), progress=False, log=None)
+                       TrainConfig(epochs=8, distill=0.0, train_backbone=True, **cfg), progress=False, log=None)
     base_run.fit()
     base = (base_run.model.eval(), base_run.meta)
     silent_data = PseudoLabelDataset([(r, np.where(t == 2, 0, t).astype(np.uint16)) for r, t in frames],
@@ -271,20 +276,41 @@ def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tm
     x = seg.preprocess(np.stack([r for r, _ in frames]), base[1], torch.device("cpu"))
     silent = torch.from_numpy(np.stack([t == 2 for _, t in frames]))
     with torch.no_grad():
-        before = base[0](x)["out"].argmax(1)
-    assert float((before == 1)[silent].float().mean()) > 0.9       # class 2 (output index 1) learnt
+        base_logits = base[0](x)["out"]
+    n_old = base_logits.shape[1]
+    before = base_logits.argmax(1)
+    out = {"base": float((before == 1)[silent].float().mean())}            # class 2 is output index 1
 
-    def agreement(distill: float) -> float:
-        t = Trainer(base, silent_data, tmp_path / f"d{distill}.pt",
-                    TrainConfig(epochs=16, distill=distill, **{**cfg, "lr": 5e-3}), progress=False, log=None)
+    for key, distill in (("plain", 0.0), ("kept", 1.0)):
+        # the default fine-tuning (heads only); 24 epochs: long enough that plain fine-tuning forgets class 2
+        t = Trainer(base, silent_data, tmp_path / f"d{distill}.pt", TrainConfig(epochs=24, distill=distill, **cfg),
+                    progress=False, log=None)
         assert (t.teacher is None) == (distill == 0)
         t.fit()
         with torch.no_grad():
-            after = t.model.eval()(x)["out"].argmax(1)
-        return float((after == before)[silent].float().mean())
+            old = t.model.eval()(x)["out"][:, :n_old]
+        out[key] = float((old.argmax(1) == before)[silent].float().mean())
+        kl = torch.nn.functional.kl_div(old.log_softmax(1), base_logits.softmax(1), reduction="none").sum(1)
+        out[f"kl_{key}"] = float(kl[silent].mean())
+    return out
 
-    plain, kept = agreement(0.0), agreement(1.0)     # measured: 0.11 and 0.84
-    assert kept > 0.7 and kept > plain + 0.3, (plain, kept)
+
+def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tmp_path: Path) -> None:
+    """Class 2 never labelled in the pseudo-labels: with ``distill`` the model keeps the base model's answer there,
+    without it the model forgets it.
+
+    What is compared is what the loss distils: the answer and the distribution over the old classes (the novel
+    output is left free on unlabelled pixels by design and takes 7-19 % of them here). Why the margins hold on
+    any CPU: other float rounding makes such runs diverge as another training seed does, and over seeds 0-5
+    (and with oneDNN held to AVX or SSE4.1, or ATen's scalar kernels) the base model answered 2 on 0.96-1.00
+    of the pixels, distillation kept 0.97-0.99 of the answers against 0.004-0.15 without, and its KL divergence
+    to the base model was 0.015-0.031 against 1.3-2.2. The base model is trained until it is confident (a flat
+    distribution would leave even the distilled argmax to rounding), the fine-tuning until plain forgets.
+    """
+    r = _distillation_run(tmp_path)                 # measured: base 0.99, plain 0.01, kept 0.98, KL 1.30 / 0.017
+    assert r["base"] > 0.8, r                       # the base model learnt class 2 where it is silent later
+    assert r["kept"] > 0.9 and r["plain"] < 0.5, r
+    assert r["kl_plain"] > 10 * r["kl_kept"], r
     with pytest.raises(TrainingError, match="distill"):
         TrainConfig(distill=-1.0)
 

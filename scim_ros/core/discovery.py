@@ -28,6 +28,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,6 +77,7 @@ class DiscoveryConfig:
     n_neighbors: int = 24                # candidate graph of the fast HDBSCAN path (0 = complete graph)
     min_total_samples: int = 20          # fewer samples than this is an error
     include_noise: bool = True           # dense assignment searches noise samples too (-> ignore)
+    assign_threads: int = 2              # frames assigned in parallel (the same result; 1 = one at a time)
     seed: int = 0
     feature_stride: int = FEATURE_STRIDE
     descriptor_settings: ds.DescriptorSettings = field(default_factory=ds.DescriptorSettings)
@@ -261,13 +263,19 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     labeler = new_labeler(records, n_clusters, delta, config.iou_threshold, config.max_novel,
                           config.min_novel_pixels, config.keep_uncertain_novel)
     clusters: list[np.ndarray] = []
-    for pos, rec in enumerate(records):
-        cl = assign_frame(rec, pos, records, ctx, names, samples.descriptors, sample_clusters, search.weights_,
-                          search.alphas_, config.feature_stride, config.include_noise)
-        clusters.append(cl)
-        r = rec.rendering
-        labeler.update(r.labels, r.uncertainty, cl, pl.hit_mask(r.labels, r.uncertainty, r.voxel_ids))
-        _emit(progress, "assignment", pos + 1, len(records))
+
+    def assign(pos: int) -> np.ndarray:
+        return assign_frame(records[pos], pos, records, ctx, names, samples.descriptors, sample_clusters,
+                            search.weights_, search.alphas_, config.feature_stride, config.include_noise)
+
+    # frames are independent: threads overlap their numpy work (which releases the GIL); results in order
+    with ThreadPoolExecutor(max_workers=max(1, int(config.assign_threads))) as pool:
+        assigned = pool.map(assign, range(len(records)))
+        for pos, (rec, cl) in enumerate(zip(records, assigned)):
+            clusters.append(cl)
+            r = rec.rendering
+            labeler.update(r.labels, r.uncertainty, cl, pl.hit_mask(r.labels, r.uncertainty, r.voxel_ids))
+            _emit(progress, "assignment", pos + 1, len(records))
     timings["assignment"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -340,11 +340,13 @@ class SegmentationModel(nn.Module):
             setattr(parent, child, conv)
         self.config = ModelConfig(**{**self.config.__dict__, "num_classes": conv.out_channels})
 
-    def forward(self, x: torch.Tensor, out_size: tuple[int, int] | None = None) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, out_size: tuple[int, int] | None = None,
+                backbone_out: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Logits ("out", "aux") at ``out_size`` (default: the input's size) and the 1/8 features.
-        Training may ask for a coarser ``out_size``: the loss at half resolution costs a quarter."""
+        Training may ask for a coarser ``out_size``: the loss at half resolution costs a quarter.
+        ``backbone_out``: ``self.backbone(x)`` computed already (two models sharing one frozen backbone)."""
         size = x.shape[-2:]
-        feats = self.backbone(x)
+        feats = self.backbone(x) if backbone_out is None else backbone_out
         if self.config.arch == "deeplabv3":
             f, logits = self.classifier.forward_features(feats["out"])
         else:

@@ -541,14 +541,15 @@ class Trainer:
         lab = np.asarray(lab, np.int64)
         return self.lut[np.minimum(lab, self.lut.size - 1)]
 
-    def _distill_loss(self, x: torch.Tensor, logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def _distill_loss(self, x: torch.Tensor, logits: torch.Tensor, y: torch.Tensor,
+                      backbone_out: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """Mean KL(base || adapted over the old classes) on the unlabelled pixels (0 when there are none)."""
         assert self.teacher is not None
         mask = (y == IGNORE_INDEX).unsqueeze(1).to(logits.dtype)
         if not mask.any():   # every pixel labelled: no base-model pass needed
             return logits.new_zeros(())
         with torch.no_grad():
-            target = F.softmax(self.teacher(x)["out"].float(), 1)
+            target = F.softmax(self.teacher(x, backbone_out=backbone_out)["out"].float(), 1)
         n_old = target.shape[1]
         kl = F.kl_div(F.log_softmax(logits[:, :n_old].float(), 1), target, reduction="none").sum(1, keepdim=True)
         return (kl * mask).sum() / mask.sum().clamp_min(1.0)
@@ -582,12 +583,18 @@ class Trainer:
                 crops = [(r[:h, :w], t[:h, :w]) for r, t in crops]
             x = seg.preprocess(np.stack([r for r, _ in crops]), self.meta, self.device)
             y = torch.from_numpy(np.stack([self._target(t) for _, t in crops])).to(self.device)
-            out = self.model(x)
+            # heads only: the frozen backbone (eval BatchNorm, the base model's weights) is the teacher's too, so
+            # one pass serves both (the same numbers as two passes, in less time)
+            shared = None
+            if not c.train_backbone and self.teacher is not None:
+                with torch.no_grad():
+                    shared = self.model.backbone(x)
+            out = self.model(x, backbone_out=shared)
             loss = F.cross_entropy(out["out"], y, ignore_index=IGNORE_INDEX)
             if "aux" in out and c.aux_weight > 0:
                 loss = loss + c.aux_weight * F.cross_entropy(out["aux"], y, ignore_index=IGNORE_INDEX)
             if self.teacher is not None:
-                kd = c.distill * self._distill_loss(x, out["out"], y)
+                kd = c.distill * self._distill_loss(x, out["out"], y, shared)
                 loss = kd if (y == IGNORE_INDEX).all() else loss + kd   # all ignored: the CE is NaN
             if not torch.isfinite(loss):
                 if (y == IGNORE_INDEX).all():
