@@ -3,4 +3,4 @@
 The ROS-free algorithms live in :mod:`scim_ros.core`; :mod:`scim_ros.ros` holds the thin rclpy nodes.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

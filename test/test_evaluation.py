@@ -235,7 +235,8 @@ def test_scim_evaluate_png_and_bag_sources(tmp_path) -> None:
     Image.fromarray(np.zeros((10, 10), np.uint16)).save(bad / "0.png")
     assert scim(["evaluate", str(scene), "--pred", str(bad)]) == 1
     assert scim(["evaluate", str(scene), "--pred", str(tmp_path)]) == 1
-    assert scim(["evaluate", str(scene)]) == 2
+    assert scim(["evaluate", str(scene), "--max-frames", "1", "--json", str(tmp_path / "d.json")]) == 0  # no source:
+    assert set(json.loads((tmp_path / "d.json").read_text())["results"]) == {"base"}        # the default model
 
 
 def test_scim_evaluate_ground_truth_from_a_bag(tmp_path) -> None:

@@ -65,7 +65,9 @@ def test_two_nodes_prefixed_and_end_node(tmp_path: Path) -> None:
     res = _run(cfg)
     assert res.returncode == 0, res.stdout + res.stderr
     out = res.stdout
-    assert "[alpha ] hello from alpha domain=77 range=LOCALHOST profile=fastdds_shm.xml" in out
+    # SHM only: the nodes get SYSTEM_DEFAULT, which leaves the profile's socket-free transport in force
+    assert "[alpha ] hello from alpha domain=77 range=SYSTEM_DEFAULT profile=fastdds_shm.xml" in out
+    assert "to see the graph from another shell: export ROS_DOMAIN_ID=77 ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT" in out
     assert "[b     ] hello from b domain=77" in out
     assert "b finished: end of the launch" in out
     assert (tmp_path / "alpha.stop").read_text() == "SIGINT"  # the other node was stopped with SIGINT

@@ -425,7 +425,7 @@ def test_launch_file_starts_the_launcher_graph(graph: str, monkeypatch: pytest.M
     cfg = launcher.load_config(path)
     assert_same_graph(launched, cfg, tmp_path, BASE_ENV)
     env = launched.context.environment
-    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"   # LOCALHOST over the SHM-only profile
     profile = REPO / "config" / "fastdds_shm.xml"
     assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == env["FASTDDS_DEFAULT_PROFILES_FILE"] == str(profile.resolve())
     assert env["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp" and env["ROS_DOMAIN_ID"] == "42"

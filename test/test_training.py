@@ -246,8 +246,14 @@ def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.Capture
     assert "novel classes ['41=c1']" in capsys.readouterr().out
     adapted = seg.load_checkpoint(out)
     assert adapted.class_names[-1] == "c1" and adapted.meta["train"]["config"]["distill"] == 0.5
-    assert scim(["train", str(tmp_path / "nothing"), "--model", str(base), "-o", str(out)]) == 1
+    assert scim(["train", str(tmp_path / "nothing"), "--model", str(base), "-o", str(tmp_path / "x.pt")]) == 1
     assert "does not exist" in capsys.readouterr().err
+    # never over an existing checkpoint unasked, never over the base model
+    before = out.read_bytes()
+    assert scim(["train", str(bag), "--model", str(base), "-o", str(out)]) == 1
+    assert "exists; pass --overwrite" in capsys.readouterr().err and out.read_bytes() == before
+    assert scim(["train", str(bag), "--model", str(base), "-o", str(base), "--overwrite"]) == 1
+    assert "is the base model itself" in capsys.readouterr().err
     # evaluate the base and the adapted model on a tiny synthetic scene
     scene = cached_scene(0, n_frames=20, width=160, height=120)[0]
     js = tmp_path / "ev.json"
