@@ -132,9 +132,9 @@ def test_calibrate_delta_separates() -> None:
     assert only["delta"] == pytest.approx(only["percentile_delta"])
 
 
-# minimum AUROC (novel vs known pixels, held-out evaluation scenes) per base-model config. The
-# "test" model (~1 CPU-minute of training) measured 0.72-0.73; the 0.8 goal is for the full model.
-MIN_AUROC = {"default": 0.8, "test": 0.65}
+# minimum AUROC (novel vs known pixels, held-out evaluation scenes) of the shipped base model: it measures
+# 0.914, the same with torch's and oneDNN's kernels restricted to older instruction sets
+MIN_AUROC = {"default": 0.8}
 
 
 def test_uncertainty_separates_novel_objects_with_base_model() -> None:
