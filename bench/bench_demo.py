@@ -87,7 +87,7 @@ def main() -> int:
         print(f"demo ({tag}): {r['wall_s']:.0f} s on an empty cache = {r['wall_s'] / base:.1f} segmentation passes"
               + (f"; goal {GOAL_S:.0f} s: {'met' if r['wall_s'] <= GOAL_S else 'NOT met'}" if tag == "native" else ""))
     names = list(nat["figures"])
-    print("\n| figure (%) | " + " | ".join(runs) + (" | difference |" if len(runs) > 1 else ""))
+    print("\n| figure (%) | " + " | ".join(runs) + (" | difference |" if len(runs) > 1 else " |"))
     print("|---|" + "---|" * (len(runs) + (len(runs) > 1)))
     worst = 0.0
     for n in names:
