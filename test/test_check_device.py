@@ -23,6 +23,7 @@ def _tool():
     return mod
 
 
+@pytest.mark.slow
 def test_cpu_self_check_passes_every_comparison(capsys: pytest.CaptureFixture[str]) -> None:
     rc = _tool().main(["--device", "cpu", "--frames", "4", "--model", str(REPO / "no-such-model.pt")])
     report = json.loads(capsys.readouterr().out)
@@ -42,6 +43,7 @@ def test_absent_device_is_refused_with_a_reason(capsys: pytest.CaptureFixture[st
     assert "sees no CUDA device" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_prepared_cache_runs_without_open3d(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     """The lent machines have no Open3D (its wheel is far over what a call may carry): ``--prepare`` puts the

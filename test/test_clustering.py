@@ -181,6 +181,7 @@ def test_matched_miou_noise_convention():
 
 
 # ---------------------------------------------------------------------------------------- search
+@pytest.mark.slow
 def test_search_beats_defaults_writes_trace(tmp_path, planted):
     d = planted
     csv_path = tmp_path / "trace.csv"

@@ -179,6 +179,7 @@ def test_node_param_files_match_params_tables() -> None:
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
     """The real graph pieces under the launcher with the shared-memory transport profile."""
     from scim_ros.core import bag

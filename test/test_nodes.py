@@ -451,6 +451,7 @@ def oracle_semantics(fr: Any) -> tuple[np.ndarray, np.ndarray]:
     return labels, unc
 
 
+@pytest.mark.slow
 def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tiny_scene):
     from geometry_msgs.msg import PoseStamped
     from std_srvs.srv import Trigger

@@ -112,6 +112,7 @@ def stop(p: subprocess.Popen) -> None:
         p.wait()
 
 
+@pytest.mark.slow
 def test_lossless_feeds_a_slow_node_every_frame(small_bag: Path, tmp_path: Path) -> None:
     # the node keeps only 1 message of history and needs 40 ms per frame: without pacing it would lose frames
     echo, log = start_echo(tmp_path, delay=0.04, republish=True, depth=1)
@@ -138,6 +139,7 @@ def test_lossless_counts_timeouts_when_nothing_answers(small_bag: Path) -> None:
     assert time.monotonic() - t0 < 30
 
 
+@pytest.mark.slow
 def test_realtime_holds_rate(small_bag: Path, tmp_path: Path) -> None:
     echo, log = start_echo(tmp_path, delay=0.0, republish=False, depth=100)
     try:
@@ -151,6 +153,7 @@ def test_realtime_holds_rate(small_bag: Path, tmp_path: Path) -> None:
     assert abs(rate - 30.0) / 30.0 < 0.10, f"received at {rate:.2f} Hz, expected 30 Hz +-10%"
 
 
+@pytest.mark.slow
 def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -> None:
     """A late subscriber still gets the transient-local done flag while the player stays up."""
     listener = tmp_path / "done.py"
@@ -186,6 +189,7 @@ def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -
     assert res.returncode == 1 and "mode" in res.stdout + res.stderr
 
 
+@pytest.mark.slow
 def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
     """A node with ``use_sim_time`` takes its time from the player's ``/clock`` (the bag's stamps), not the wall."""
     import threading

@@ -82,6 +82,7 @@ def images(path: Path, allow_incomplete: bool = False) -> list[tuple[int, np.nda
             bag.read_messages(path, ["/camera/color/image_raw"] if not allow_incomplete else None, allow_incomplete)]
 
 
+@pytest.mark.slow
 def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     env = own_domain()
@@ -111,6 +112,7 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     assert not bag.partial_path(out).exists()
 
 
+@pytest.mark.slow
 def test_stop_after_n_messages_and_sigint(small_bag: Path, tmp_path: Path) -> None:
     rec = recorder(tmp_path / "n", f"topics:=['{IMG}']", "stop_after:=['/camera/color/image_raw:10']",
                    "stop_delay_s:=0.0", "stop_on_topic:=''", "storage:=sqlite3")
@@ -132,6 +134,7 @@ def test_stop_after_n_messages_and_sigint(small_bag: Path, tmp_path: Path) -> No
     assert len(got) > 0 and [s for s, _ in got] == sorted(s for s, _ in got)
 
 
+@pytest.mark.slow
 def test_sigkill_mid_recording_is_marked_incomplete_and_recoverable(small_bag: Path, tmp_path: Path) -> None:
     out = tmp_path / "k"
     rec = recorder(out, f"topics:=['{IMG}']", "flush_period_s:=0.2", "stop_on_topic:=''")

@@ -49,6 +49,7 @@ def test_all_novel_classes_appear_and_labels_are_valid(all_novel):
     assert {1, 2} <= seen  # walls and floor
 
 
+@pytest.mark.slow
 def test_novel_objects_visible_often(tmp_path):
     for novel in ("television", "books", "towel"):
         folders = cached_scene(7, novel=(novel,), n_frames=40, width=96, height=72)
@@ -149,6 +150,7 @@ def test_trajectory_rotation_is_smooth_at_full_length():
             assert np.mean([_free(room, p, margin=0.0) for p in P[:, :3, 3]]) > 0.9
 
 
+@pytest.mark.slow
 def test_parallel_workers_give_the_same_files(tmp_path):
     a = generate_scene(tmp_path / "a", 21, novel=("towel",), n_frames=4, width=64, height=48, workers=1)
     b = generate_scene(tmp_path / "b", 21, novel=("towel",), n_frames=4, width=64, height=48, workers=2, threads=1)

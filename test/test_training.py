@@ -301,6 +301,7 @@ def _distillation_run(tmp_path: Path, seed: int = 1) -> dict[str, float]:
     return out
 
 
+@pytest.mark.slow
 def test_distillation_keeps_the_base_answer_where_the_pseudolabels_are_silent(tmp_path: Path) -> None:
     """Class 2 never labelled in the pseudo-labels: with ``distill`` the model keeps the base model's answer there,
     without it the model forgets it.

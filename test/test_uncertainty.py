@@ -137,6 +137,7 @@ def test_calibrate_delta_separates() -> None:
 MIN_AUROC = {"default": 0.8}
 
 
+@pytest.mark.slow
 def test_uncertainty_separates_novel_objects_with_base_model() -> None:
     """SML uncertainty of the shipped base model flags novel objects (TV, books, towel).
 
