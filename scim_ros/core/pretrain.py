@@ -261,6 +261,13 @@ def _scene_frames(seed: int, n_frames: int, width: int, height: int, novel: Sequ
     return rgb, lab, info
 
 
+def validation_frames(cfg: PretrainConfig, progress: bool = False) -> FrameSet:
+    """The recipe's validation split. Every validation scene contains all novel classes: the calibration of
+    delta and the AUROC need them."""
+    return load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
+                       novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress, workers=cfg.num_threads)
+
+
 def load_frames(seeds: Sequence[int], frames_per_scene: int, width: int, height: int,
                 novel: Callable[[int], Sequence[int]] = novel_for_seed, progress: bool = False,
                 workers: int = 1) -> FrameSet:
@@ -625,9 +632,7 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     train_set = load_frames(cfg.train_seeds, cfg.frames_per_scene, cfg.width, cfg.height,
                             novel=lambda s: novel_for_seed(s, cfg.novel_share), progress=progress,
                             workers=cfg.num_threads)
-    # validation scenes all contain the novel classes: calibration of delta and AUROC need them
-    val_set = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
-                          novel=lambda s: classes.NOVEL_CLASS_IDS, progress=progress, workers=cfg.num_threads)
+    val_set = validation_frames(cfg, progress)
     t_data, c_data = time.perf_counter() - t_data, time.process_time() - c_data
     train_targets = labels_to_targets(train_set.labels)
     weights = class_weights(train_targets, classes.NUM_CLASSES, cfg.class_weighting)
@@ -834,8 +839,7 @@ def check_checkpoint(path: str | os.PathLike[str], config: str | PretrainConfig 
     ``manifest_miou`` / ``manifest_auroc`` (None without one). Why: a shipped file must still give the
     figures it was shipped with (a changed renderer, model code or loader would show here first)."""
     cfg = get_config(config)
-    val = load_frames(cfg.val_seeds, cfg.val_frames_per_scene, cfg.width, cfg.height,
-                      novel=lambda s: classes.NOVEL_CLASS_IDS, workers=cfg.num_threads)
+    val = validation_frames(cfg)
     r = evaluate(seg.load_checkpoint(path, device=device), val)
     m = manifest.read(path) or {}
     return {"miou": r["miou"], "auroc": r.get("auroc_sml"), "frames": len(val),
