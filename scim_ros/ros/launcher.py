@@ -26,6 +26,8 @@ the launch then exits non-zero.
 from __future__ import annotations
 
 import argparse
+import difflib
+import importlib
 import os
 import random
 import shutil
@@ -106,8 +108,6 @@ def _remaps(raw: Any, where: str) -> list[tuple[str, str]]:
 def known_parameters(module: str | None, ros_nodes: list[str]) -> dict[str, set[str]] | None:
     """Parameter names of the rclpy nodes a scim_ros process runs (node name -> names), from each node
     module's ``PARAMS`` table; None for other packages' executables (nothing to check against)."""
-    import importlib
-
     if not module or not module.startswith("scim_ros.ros."):
         return None
     names = ros_nodes or [module.rsplit(".", 1)[1].removesuffix("_node")]
@@ -133,8 +133,6 @@ def _check_overrides(extra: dict[str, dict[str, Any]], name: str, module: str | 
     for node, names in known.items():
         bad = sorted(set(extra.get(node, {})) - names)
         if bad:
-            import difflib
-
             hints = [m for b in bad for m in difflib.get_close_matches(b, names, n=1)]
             raise LaunchError(f"override {node}.{bad[0]}: node {node!r} has no parameter {bad[0]!r}"
                               + (f" (did you mean {hints[0]!r}?)" if hints else "")
