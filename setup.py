@@ -34,7 +34,7 @@ setup(
     description="SCIM: simultaneous clustering, inference and mapping for open-world semantic scene understanding",
     license="BSD-3-Clause",
     entry_points={
-        "console_scripts": ["scim = scim_ros.cli:main"]
-        + [f"{n}_node = scim_ros.ros.{n}_node:main" for n in NODES],
+        "console_scripts": ["scim = scim_ros.cli.main:main"]
+        + [f"{n}_node = scim_ros.ros.nodes.{n}_node:main" for n in NODES],
     },
 )

@@ -28,7 +28,7 @@ def _worker(args: argparse.Namespace) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from scim_ros.core.clustering import ClusterSearch, planted_descriptors
+    from scim_ros.discovery.clustering import ClusterSearch, planted_descriptors
 
     d = planted_descriptors(args.n, seed=args.seed)
     cs = ClusterSearch(n_calls=args.calls, seed=args.seed, fast=args.mode == "fast", n_neighbors=args.k,
@@ -65,7 +65,7 @@ def _gp_overhead(calls: int, seed: int) -> None:
     from skopt import gp_minimize
     from skopt.space import Integer, Real
 
-    from scim_ros.core.clustering import ClusterSearch, planted_descriptors
+    from scim_ros.discovery.clustering import ClusterSearch, planted_descriptors
 
     warnings.simplefilter("ignore")
     dims = [Integer(2, 100), Integer(1, 5), Real(0, 1), Real(0, 1)]
@@ -93,7 +93,7 @@ def _agreement(n: int, settings: int, a: argparse.Namespace) -> None:
     from sklearn.metrics import adjusted_rand_score
 
     torch.set_num_threads(a.threads)
-    from scim_ros.core.clustering import (
+    from scim_ros.discovery.clustering import (
         FusedDistance,
         FusedGraph,
         _plain_hdbscan,

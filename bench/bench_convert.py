@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from scim_ros import conversions as cv
-from scim_ros.core import bag
-from scim_ros.core.scene import Frame
+from scim_ros.data import bag
+from scim_ros.data import conversions as cv
+from scim_ros.data.scene import Frame
 
 
 class MemScene:

@@ -41,7 +41,7 @@ def run_demo(work: Path, tag: str, extra_env: dict[str, str]) -> dict:
     env = {**os.environ, "SCIM_CACHE": str(cache), **extra_env}
     env.pop("SCIM_MODEL", None)
     t = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "scim_ros.cli", "demo", "--out", str(out)], env=env, cwd=REPO,
+    res = subprocess.run([sys.executable, "-m", "scim_ros.cli.main", "demo", "--out", str(out)], env=env, cwd=REPO,
                          capture_output=True, text=True)
     wall = time.perf_counter() - t
     if res.returncode != 0:
@@ -57,7 +57,9 @@ def segmentation_pass() -> float:
     """Seconds for the shipped model over the demo's training trajectory (150 frames at 320x240)."""
     import numpy as np
 
-    from scim_ros.core import scene, segmentation, synth
+    from scim_ros.data import scene
+    from scim_ros.perception import segmentation
+    from scim_ros.synth import generator as synth
 
     traj = synth.cached_scene(0, novel=(25,), n_frames=150, width=320, height=240)[0]
     rgb = np.stack([f.color for f in scene.Scene.open(traj).frames()])

@@ -32,7 +32,7 @@ TV = 25
 
 def gt_predict_fn(F: int = 32, seed: int = 0, confuse: int = 1):
     """The television predicted as wall, uncertain (see experiment.oracle_predict_fn)."""
-    from scim_ros.core.experiment import oracle_predict_fn
+    from scim_ros.experiments.reporting import oracle_predict_fn
 
     return oracle_predict_fn(TV, F, seed, confuse)
 
@@ -65,10 +65,10 @@ def main() -> int:
 
     import torch
 
-    from scim_ros.core import discovery as dc
-    from scim_ros.core import synth
-    from scim_ros.core.mapping import SemanticMap
-    from scim_ros.core.scene import Scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.discovery import pipeline as dc
+    from scim_ros.mapping.semantic_map import SemanticMap
+    from scim_ros.synth import generator as synth
 
     torch.set_num_threads(args.threads)
     path = synth.cached_scene(seed=args.seed, novel=("television",), n_frames=args.frames, width=args.width,
@@ -78,11 +78,11 @@ def main() -> int:
     if args.predict == "gt":
         predict_fn = gt_predict_fn()
     else:
-        from scim_ros.core import segmentation as seg
+        from scim_ros.perception import segmentation as seg
 
         ckpt = args.predict
         if ckpt == "test":
-            from scim_ros.core.pretrain import cached_base_model
+            from scim_ros.adaptation.pretrain import cached_base_model
 
             ckpt = str(cached_base_model("test"))
         segmenter = seg.load_checkpoint(ckpt)

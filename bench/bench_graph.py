@@ -31,9 +31,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def offline(scene_path: Path, model: Path, threads: int, voxel_size: float, n: int) -> dict:
-    from scim_ros.core import segmentation as seg
-    from scim_ros.core.mapping import SemanticMap
-    from scim_ros.core.scene import Scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.mapping.semantic_map import SemanticMap
+    from scim_ros.perception import segmentation as seg
 
     seg.set_threads(threads)
     segmenter = seg.load_checkpoint(model)
@@ -85,7 +85,7 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     def start(name: str, args: list[str]) -> subprocess.Popen:
         log = open(tmp / f"{name}.log", "w")  # noqa: SIM115
         logs.append(log)
-        p = subprocess.Popen([sys.executable, "-m", f"scim_ros.ros.{name}_node", "--ros-args", *args],
+        p = subprocess.Popen([sys.executable, "-m", f"scim_ros.ros.nodes.{name}_node", "--ros-args", *args],
                              cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
         procs.append(p)
         return p
@@ -155,13 +155,13 @@ def main() -> int:
     ap.add_argument("--subscribe-voxels", action="store_true", help="subscribe to /scim/map/voxels (as RViz would)")
     a = ap.parse_args()
 
-    from scim_ros.core import bag as bagmod
-    from scim_ros.core import segmentation as seg
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.data import bag as bagmod
+    from scim_ros.perception import segmentation as seg
+    from scim_ros.synth.generator import cached_scene
 
     model = Path(a.model) if a.model else seg.default_checkpoint_path()
     if not model.is_file():
-        from scim_ros.core.pretrain import cached_base_model
+        from scim_ros.adaptation.pretrain import cached_base_model
 
         model = cached_base_model("test")
     scene = cached_scene(a.seed, n_frames=a.frames, width=a.width, height=a.height)[0]

@@ -7,11 +7,13 @@ import time
 
 import torch
 
-from scim_ros.core import experiment, pretrain, segmentation
-from scim_ros.core.discovery import DiscoveryConfig, build_records, run_discovery, segmenter_features_fn
-from scim_ros.core.mapping import SemanticMap
-from scim_ros.core.scene import Scene
-from scim_ros.core.synth import cached_scene
+from scim_ros.adaptation import pretrain
+from scim_ros.data.scene import Scene
+from scim_ros.discovery.pipeline import DiscoveryConfig, build_records, run_discovery, segmenter_features_fn
+from scim_ros.experiments import reporting as experiment
+from scim_ros.mapping.semantic_map import SemanticMap
+from scim_ros.perception import segmentation
+from scim_ros.synth.generator import cached_scene
 
 torch.set_num_threads(1)
 t0 = time.time()

@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_convert import MemScene  # noqa: E402
 
-from scim_ros.core import bag  # noqa: E402
+from scim_ros.data import bag  # noqa: E402
 
 ECHO = """
 import json, os, sys, time
@@ -58,7 +58,7 @@ def run(bag_path: Path, tmp: Path, env: dict, *params: str) -> tuple[float, int]
     echo = subprocess.Popen([sys.executable, str(script), str(log)], stdout=subprocess.PIPE, text=True, env=env)
     line = echo.stdout.readline().strip()
     assert line == "ready", line
-    args = [sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args", "-p", f"bag:={bag_path}",
+    args = [sys.executable, "-m", "scim_ros.ros.nodes.player_node", "--ros-args", "-p", f"bag:={bag_path}",
             "-p", "done_linger_s:=0.2"]
     for p in params:
         args += ["-p", p]

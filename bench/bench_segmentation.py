@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from scim_ros.core import segmentation as seg
-from scim_ros.core import uncertainty as unc
+from scim_ros.perception import segmentation as seg
+from scim_ros.perception import uncertainty as unc
 
 
 def time_model(model: torch.nn.Module, x: torch.Tensor, repeats: int, channels_last: bool) -> float:

@@ -1,4 +1,4 @@
-"""Benchmark of the synthetic scene generator (``scim_ros.core.synth``).
+"""Benchmark of the synthetic scene generator (``scim_ros.synth.generator``).
 
 Goal: one 300-frame 320x240 scene (both trajectories, 600 frames) in under a minute on 2 cores.
 Runs the default configuration (trajectories in 2 processes, background writer, ray casting on
@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from scim_ros.core.synth import generate_scene
+from scim_ros.synth.generator import generate_scene
 
 base_cpu: list[float] = [0.0]
 

@@ -36,13 +36,13 @@ def main() -> None:
 
     import torch
 
-    from scim_ros.core.classes import FIRST_NOVEL_ID
-    from scim_ros.core.evaluation import Evaluator
-    from scim_ros.core.pretrain import cached_base_model
-    from scim_ros.core.scene import Scene
-    from scim_ros.core.segmentation import load_checkpoint
-    from scim_ros.core.synth import cached_scene
-    from scim_ros.core.training import PseudoLabelDataset, TrainConfig, parse_classes, train
+    from scim_ros.adaptation.pretrain import cached_base_model
+    from scim_ros.adaptation.training import PseudoLabelDataset, TrainConfig, parse_classes, train
+    from scim_ros.data.classes import FIRST_NOVEL_ID
+    from scim_ros.data.scene import Scene
+    from scim_ros.evaluation.metrics import Evaluator
+    from scim_ros.perception.segmentation import load_checkpoint
+    from scim_ros.synth.generator import cached_scene
 
     torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.split("x"))

@@ -1,4 +1,4 @@
-# discovery node (scim_ros.ros.discovery_node): defaults mirror its PARAMS (test_common checks both ways).
+# discovery node (scim_ros.ros.nodes.discovery_node): defaults mirror its PARAMS (test_common checks both ways).
 # ros__parameters layout keyed by the node name: `--ros-args --params-file` and `ros2 launch` alike.
 # The discovery process also runs the mapping and rendering nodes: pass config/mapping.yaml and
 # config/rendering.yaml as further --params-file arguments (each is keyed by its own node name).

@@ -10,7 +10,7 @@ launch:
 
 nodes:
   - name: player
-    module: scim_ros.ros.player_node
+    module: scim_ros.ros.nodes.player_node
     parameters:
       - player.yaml
       - mode: lossless
@@ -23,7 +23,7 @@ nodes:
         call_finalize: true
 
   - name: segmentation
-    module: scim_ros.ros.segmentation_node
+    module: scim_ros.ros.nodes.segmentation_node
     parameters:
       - segmentation.yaml
       # the features of every frame: the finalize step's dense assignment then needs no second network pass
@@ -32,12 +32,12 @@ nodes:
 
   # one process, three rclpy nodes sharing one map (see docs/architecture.md)
   - name: mapper
-    module: scim_ros.ros.discovery_node
+    module: scim_ros.ros.nodes.discovery_node
     ros_nodes: [mapping, rendering, discovery]
     parameters: [mapping.yaml, rendering.yaml, discovery.yaml]
 
   - name: recorder
-    module: scim_ros.ros.recorder_node
+    module: scim_ros.ros.nodes.recorder_node
     parameters:
       - recorder.yaml
       - bag: runs/demo/pseudolabels_bag

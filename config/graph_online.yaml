@@ -10,7 +10,7 @@ launch:
 
 nodes:
   - name: player
-    module: scim_ros.ros.player_node
+    module: scim_ros.ros.nodes.player_node
     parameters:
       - player.yaml
       - mode: lossless
@@ -22,18 +22,18 @@ nodes:
         call_finalize: true
 
   - name: segmentation
-    module: scim_ros.ros.segmentation_node
+    module: scim_ros.ros.nodes.segmentation_node
     parameters: [segmentation.yaml]
 
   # The mapper process: three rclpy nodes (mapping, rendering, discovery) around one map; it is not
   # renamed and its parameters are keyed by those node names (docs/architecture.md).
   - name: mapper
-    module: scim_ros.ros.discovery_node
+    module: scim_ros.ros.nodes.discovery_node
     ros_nodes: [mapping, rendering, discovery]
     parameters: [mapping.yaml, rendering.yaml, discovery.yaml]
 
   - name: recorder
-    module: scim_ros.ros.recorder_node
+    module: scim_ros.ros.nodes.recorder_node
     parameters:
       - recorder.yaml
       - bag: runs/online/outputs

@@ -1,4 +1,4 @@
-# mapping node (scim_ros.ros.mapping_node): defaults mirror its PARAMS (test_common checks both ways).
+# mapping node (scim_ros.ros.nodes.mapping_node): defaults mirror its PARAMS (test_common checks both ways).
 # ros__parameters layout keyed by the node name: `--ros-args --params-file` and `ros2 launch` alike.
 mapping:
   ros__parameters:

@@ -1,4 +1,4 @@
-# Defaults of scim_ros.ros.player_node (PARAMS). Same layout for `scim launch` and `ros2 launch`.
+# Defaults of scim_ros.ros.nodes.player_node (PARAMS). Same layout for `scim launch` and `ros2 launch`.
 player:
   ros__parameters:
     # rosbag2 folder to play

@@ -1,4 +1,4 @@
-# Defaults of scim_ros.ros.recorder_node (PARAMS). Same layout for `scim launch` and `ros2 launch`.
+# Defaults of scim_ros.ros.nodes.recorder_node (PARAMS). Same layout for `scim launch` and `ros2 launch`.
 recorder:
   ros__parameters:
     # rosbag2 folder to create

@@ -1,4 +1,4 @@
-# rendering node (scim_ros.ros.rendering_node): defaults mirror its PARAMS (test_common checks both ways).
+# rendering node (scim_ros.ros.nodes.rendering_node): defaults mirror its PARAMS (test_common checks both ways).
 # ros__parameters layout keyed by the node name: `--ros-args --params-file` and `ros2 launch` alike.
 rendering:
   ros__parameters:

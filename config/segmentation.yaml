@@ -1,4 +1,4 @@
-# segmentation node (scim_ros.ros.segmentation_node): defaults mirror its PARAMS (test_common checks both ways).
+# segmentation node (scim_ros.ros.nodes.segmentation_node): defaults mirror its PARAMS (test_common checks both ways).
 # ros__parameters layout keyed by the node name: `--ros-args --params-file` and `ros2 launch` alike.
 segmentation:
   ros__parameters:

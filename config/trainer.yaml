@@ -1,4 +1,4 @@
-# trainer node (scim_ros.ros.trainer_node): defaults mirror its PARAMS (test_common checks both ways).
+# trainer node (scim_ros.ros.nodes.trainer_node): defaults mirror its PARAMS (test_common checks both ways).
 # ros__parameters layout keyed by the node name: `--ros-args --params-file` and `ros2 launch` alike.
 # Offline: set bag and out (e.g. --ros-args --params-file config/trainer.yaml -p bag:=... -p out:=...).
 trainer:

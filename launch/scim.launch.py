@@ -86,7 +86,7 @@ def split_overrides(text: str) -> list[str]:
 
 
 def _executable(raw: dict) -> str:
-    """Console script of a config entry: ``module: scim_ros.ros.player_node`` -> ``player_node``."""
+    """Console script of a config entry: ``module: scim_ros.ros.nodes.player_node`` -> ``player_node``."""
     if raw.get("executable"):
         return os.path.basename(str(raw["executable"]))
     return str(raw["module"]).rsplit(".", 1)[-1]

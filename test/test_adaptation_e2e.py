@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scim_ros.core.classes import FIRST_NOVEL_ID
-from scim_ros.core.evaluation import Evaluator
-from scim_ros.core.scene import Scene
-from scim_ros.core.segmentation import load_checkpoint
-from scim_ros.core.training import PseudoLabelDataset, TrainConfig, parse_classes, train
+from scim_ros.adaptation.training import PseudoLabelDataset, TrainConfig, parse_classes, train
+from scim_ros.data.classes import FIRST_NOVEL_ID
+from scim_ros.data.scene import Scene
+from scim_ros.evaluation.metrics import Evaluator
+from scim_ros.perception.segmentation import load_checkpoint
 
 TV = 25
 
@@ -35,8 +35,8 @@ def _evaluate(ckpt: Path, scene: Path) -> dict:
 
 @pytest.mark.slow
 def test_adapted_model_predicts_the_novel_class(tmp_path: Path) -> None:
-    from scim_ros.core.pretrain import cached_base_model
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.adaptation.pretrain import cached_base_model
+    from scim_ros.synth.generator import cached_scene
 
     train_traj, new_traj = cached_scene(0, n_frames=20, width=160, height=120)
     base = cached_base_model("test")

@@ -1,4 +1,4 @@
-"""scim_ros.core.bag: scene -> bag conversion, rosbag2 metadata, atomic writes, crash-safe recording."""
+"""scim_ros.data.bag: scene -> bag conversion, rosbag2 metadata, atomic writes, crash-safe recording."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import pytest
 import yaml
 from conftest import shared_path
 
-from scim_ros import conversions as cv
-from scim_ros.core import bag
-from scim_ros.core.scene import Frame, Scene, write_export, write_sens
+from scim_ros.data import bag
+from scim_ros.data import conversions as cv
+from scim_ros.data.scene import Frame, Scene, write_export, write_sens
 
 H, W, N = 48, 64, 12
 K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
@@ -172,7 +172,7 @@ def test_convert_skips_bad_frames_and_refuses_existing(tmp_path: Path) -> None:
 
 
 def test_cli_convert(tmp_path: Path) -> None:
-    from scim_ros.cli import main
+    from scim_ros.cli.main import main
 
     folder = write_export(tmp_path / "scene", _frames(4), K, identity_label_map=True)
     assert main(["convert", str(folder), "-o", str(tmp_path / "b"), "--storage", "sqlite3"]) == 0
@@ -209,8 +209,8 @@ def test_corrupt_bags_give_clear_errors(tmp_path: Path, storage: str) -> None:
 
 _KILL_WRITER = textwrap.dedent("""
     import sys, numpy as np
-    from scim_ros.core import bag
-    from scim_ros import conversions as cv
+    from scim_ros.data import bag
+    from scim_ros.data import conversions as cv
     w = bag.RecordingWriter(sys.argv[1], storage=sys.argv[2], flush_every_s=0).open()
     for i in range(100000):
         img = cv.numpy_to_image(np.full((30, 40), i % 256, np.uint8), "mono8",

@@ -7,7 +7,7 @@ import pytest
 from scipy import sparse
 from sklearn.metrics import adjusted_rand_score
 
-from scim_ros.core.baselines import (
+from scim_ros.evaluation.baselines import (
     BaselineError,
     NakajimaClustering,
     label_segments,
@@ -202,7 +202,7 @@ TV = 25
 
 
 def _gt_predict_fn(frames):
-    from scim_ros.core.segmentation import SegmentationResult
+    from scim_ros.perception.segmentation import SegmentationResult
 
     rng = np.random.default_rng(0)
     out = {k: [] for k in ("features", "labels", "uncertainty", "entropy")}
@@ -223,10 +223,10 @@ def _gt_predict_fn(frames):
 
 @pytest.fixture(scope="module")
 def trajectory():
-    from scim_ros.core.discovery import build_records
-    from scim_ros.core.mapping import SemanticMap
-    from scim_ros.core.scene import Scene
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.discovery.pipeline import build_records
+    from scim_ros.mapping.semantic_map import SemanticMap
+    from scim_ros.synth.generator import cached_scene
 
     frames = list(Scene.open(cached_scene(0, n_frames=20, width=160, height=120)[0]).frames())
     smap = SemanticMap(voxel_size=0.05)
@@ -235,8 +235,8 @@ def trajectory():
 
 
 def test_baselines_on_a_mapped_trajectory(trajectory) -> None:
-    from scim_ros.core.baselines import nakajima_discover, uhlemeyer_from_records
-    from scim_ros.core.evaluation import Evaluator
+    from scim_ros.evaluation.baselines import nakajima_discover, uhlemeyer_from_records
+    from scim_ros.evaluation.metrics import Evaluator
 
     frames, records, smap = trajectory
     # Uhlemeyer + map: the television's uncertain segments become novel class 41 (eps opened up: the
@@ -268,7 +268,7 @@ def test_baselines_on_a_mapped_trajectory(trajectory) -> None:
 def test_nakajima_sample_positions() -> None:
     from types import SimpleNamespace
 
-    from scim_ros.core.baselines import sample_positions
+    from scim_ros.evaluation.baselines import sample_positions
 
     recs = [SimpleNamespace(features=np.zeros(1) if i % 5 == 0 else None) for i in range(45)]
     assert sample_positions(recs, 20) == [0, 20, 40]            # every 20th although features every 5th

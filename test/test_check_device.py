@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from scim_ros.core import segmentation as seg
+from scim_ros.perception import segmentation as seg
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import v_measure_score
 
-from scim_ros.core.clustering import (
+from scim_ros.discovery.clustering import (
     ClusteringInputError,
     ClusterSearch,
     FusedDistance,

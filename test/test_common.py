@@ -218,7 +218,7 @@ def test_make_qos_profile():
 @pytest.mark.parametrize("name", NODES)
 def test_params_mirror_config_yaml(name):
     """Every PARAMS entry of a node is in config/<node>.yaml with the same default, and vice versa."""
-    mod = importlib.import_module(f"scim_ros.ros.{name}_node")
+    mod = importlib.import_module(f"scim_ros.ros.nodes.{name}_node")
     doc = yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text())
     node_name = mod.NODE_NAME
     assert list(doc) == [node_name], f"config/{name}.yaml must be keyed by the node name {node_name}"

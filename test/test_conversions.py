@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scim_ros import conversions as cv
+from scim_ros.data import conversions as cv
 
 BACKENDS = ["rosbags", "rclpy"]
 ENCODINGS = [

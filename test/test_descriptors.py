@@ -9,8 +9,8 @@ import pytest
 import torch
 from test_samples import make_record
 
-from scim_ros.core import descriptors as ds
-from scim_ros.core import samples as sm
+from scim_ros.discovery import descriptors as ds
+from scim_ros.discovery import samples as sm
 
 
 def _plane_and_sphere(seed: int = 0) -> SimpleNamespace:

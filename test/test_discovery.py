@@ -9,8 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from scim_ros.core import discovery as dc
-from scim_ros.core import samples as sm
+from scim_ros.discovery import pipeline as dc
+from scim_ros.discovery import samples as sm
 
 TV = 25
 
@@ -154,16 +154,16 @@ def test_config_round_trip():
 
 def gt_predict_fn(F: int = 32, seed: int = 0, confuse: int = 1):
     """The television predicted as wall, uncertain (see experiment.oracle_predict_fn)."""
-    from scim_ros.core.experiment import oracle_predict_fn
+    from scim_ros.experiments.reporting import oracle_predict_fn
 
     return oracle_predict_fn(TV, F, seed, confuse)
 
 
 @pytest.fixture(scope="module")
 def synth_scene():
-    from scim_ros.core import synth
-    from scim_ros.core.mapping import SemanticMap
-    from scim_ros.core.scene import Scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.mapping.semantic_map import SemanticMap
+    from scim_ros.synth import generator as synth
 
     path = synth.cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
     frames = list(Scene.open(path).frames())
@@ -219,11 +219,11 @@ def test_synthetic_scene_without_uncertainty_has_no_novel_class(synth_scene):
 def test_discover_command_on_a_bag(tmp_path):
     import torch
 
-    from scim_ros import conversions as cv
-    from scim_ros.commands import discover
-    from scim_ros.core import segmentation as seg
-    from scim_ros.core import synth
-    from scim_ros.core.bag import bag_info, convert_scene, read_messages
+    from scim_ros.cli import discover
+    from scim_ros.data import conversions as cv
+    from scim_ros.data.bag import bag_info, convert_scene, read_messages
+    from scim_ros.perception import segmentation as seg
+    from scim_ros.synth import generator as synth
 
     scene = synth.cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
     bag = tmp_path / "bag"
@@ -262,9 +262,9 @@ def test_discover_command_on_a_bag(tmp_path):
 
 def test_select_tolerance_defaults_agree():
     """One value behind every entry point: core, the discovery node, ``scim discover``, ``scim benchmark``."""
-    from scim_ros.commands import benchmark, discover
-    from scim_ros.core.discovery import SELECT_TOLERANCE, DiscoveryConfig
-    from scim_ros.ros import discovery_node
+    from scim_ros.cli import benchmark, discover
+    from scim_ros.discovery.pipeline import SELECT_TOLERANCE, DiscoveryConfig
+    from scim_ros.ros.nodes import discovery_node
 
     node = {p.name: p.default for p in discovery_node.PARAMS}["select_tolerance"]
     cli = discover.build_parser().parse_args(["bag", "-o", "out"]).select_tolerance

@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 from sklearn.metrics import v_measure_score
 
-from scim_ros.core.evaluation import (
+from scim_ros.evaluation.metrics import (
     EvaluationError,
     Evaluator,
     confusion_matrix,
@@ -188,7 +188,7 @@ def test_bad_input_is_rejected() -> None:
 # ---------------------------------------------------------------------------------------------
 # scim evaluate on a tiny synthetic scene
 def _scene():
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.synth.generator import cached_scene
 
     return cached_scene(0, n_frames=20, width=160, height=120)[0]
 
@@ -198,10 +198,10 @@ def test_scim_evaluate_png_and_bag_sources(tmp_path) -> None:
 
     from PIL import Image
 
-    from scim_ros import conversions as cv
-    from scim_ros.cli import main as scim
-    from scim_ros.core import bag as bagio
-    from scim_ros.core.scene import Scene
+    from scim_ros.cli.main import main as scim
+    from scim_ros.data import bag as bagio
+    from scim_ros.data import conversions as cv
+    from scim_ros.data.scene import Scene
 
     scene = _scene()
     frames = list(Scene.open(scene).frames())
@@ -242,8 +242,8 @@ def test_scim_evaluate_png_and_bag_sources(tmp_path) -> None:
 def test_scim_evaluate_ground_truth_from_a_bag(tmp_path) -> None:
     import json
 
-    from scim_ros.cli import main as scim
-    from scim_ros.core.bag import convert_scene
+    from scim_ros.cli.main import main as scim
+    from scim_ros.data.bag import convert_scene
 
     bag = convert_scene(_scene(), tmp_path / "gt", max_frames=4).path
     out = tmp_path / "r.json"

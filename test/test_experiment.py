@@ -9,9 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from scim_ros.commands import benchmark as bm
-from scim_ros.core import experiment as ex
-from scim_ros.core.classes import FIRST_NOVEL_ID
+from scim_ros.cli import benchmark as bm
+from scim_ros.data.classes import FIRST_NOVEL_ID
+from scim_ros.experiments import reporting as ex
 
 TV = 25
 
@@ -155,8 +155,8 @@ def test_records_to_eval_pairs_sources_and_errors() -> None:
 
 
 def test_predict_labels_matches_segmenter_predict() -> None:
-    from scim_ros.core.pretrain import cached_base_model
-    from scim_ros.core.segmentation import load_checkpoint
+    from scim_ros.adaptation.pretrain import cached_base_model
+    from scim_ros.perception.segmentation import load_checkpoint
 
     seg = load_checkpoint(cached_base_model("test"))
     rgb = np.random.default_rng(0).integers(0, 255, (3, 48, 64, 3), dtype=np.uint8)
@@ -248,7 +248,7 @@ def test_uncertain_cluster_rule_recompiles_the_clusters_of_a_discovery_run() -> 
 
     Without the rule the recompilation is run_discovery's own pseudo-labels; with it the object is novel.
     """
-    from scim_ros.core import discovery as dc
+    from scim_ros.discovery import pipeline as dc
 
     recs = _rule_records()
     res = dc.run_discovery(recs, None, dc.DiscoveryConfig(
@@ -348,7 +348,7 @@ def test_keep_uncertain_novel_option_and_cache_key() -> None:
 
 
 def test_distill_option_defaults_to_the_trainer_and_changes_the_cache_key() -> None:
-    from scim_ros.core.training import TrainConfig
+    from scim_ros.adaptation.training import TrainConfig
 
     ap = bm.build_parser()
     cfg, _ = bm.config_from_args(ap.parse_args([]))
@@ -363,7 +363,7 @@ def test_distill_option_defaults_to_the_trainer_and_changes_the_cache_key() -> N
 @pytest.mark.slow
 def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
     """One tiny scene end to end (test model): both tables, goals and every picture exist."""
-    from scim_ros.core.pretrain import cached_base_model
+    from scim_ros.adaptation.pretrain import cached_base_model
 
     model = cached_base_model("test")
     out = tmp_path / "report.md"

@@ -35,7 +35,7 @@ import yaml
 
 rclpy = pytest.importorskip("rclpy")
 
-from scim_ros import conversions as cv  # noqa: E402
+from scim_ros.data import conversions as cv  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[1]
@@ -163,7 +163,7 @@ class Probe:
 def shipped_model() -> Path:
     """The default base model shipped in the package (its weights are fixed, so what the graph finds with it
     depends on the CPU only through float32 rounding)."""
-    from scim_ros.core import manifest
+    from scim_ros.perception import manifest
 
     return manifest.shipped_model_path()
 
@@ -171,9 +171,9 @@ def shipped_model() -> Path:
 @pytest.fixture(scope="module", params=sorted(MODELS))
 def run(request, tmp_path_factory):
     """Run the whole graph once per model; the tests below check what it produced."""
-    from scim_ros.core import bag as bagmod
-    from scim_ros.core.pretrain import cached_base_model
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.adaptation.pretrain import cached_base_model
+    from scim_ros.data import bag as bagmod
+    from scim_ros.synth.generator import cached_scene
 
     t_start = time.monotonic()
     W, H = MODELS[request.param]
@@ -188,15 +188,15 @@ def run(request, tmp_path_factory):
     params = {n: write_params(tmp / f"{n}.yaml", n, model) for n in OVERRIDES}
     graph = Graph(tmp)
     probe = Probe()
-    from scim_ros.core import segmentation as seg
+    from scim_ros.perception import segmentation as seg
 
     result: dict[str, Any] = {"src": src, "out": out_bag, "probe": probe, "graph": graph,
                               "delta": seg.load_checkpoint(model).delta}
     try:
-        graph.start("mapper", "scim_ros.ros.discovery_node",
+        graph.start("mapper", "scim_ros.ros.nodes.discovery_node",
                     ["--params-file", str(params["mapping"]), "--params-file", str(params["rendering"]),
                      "--params-file", str(params["discovery"])])
-        graph.start("segmentation", "scim_ros.ros.segmentation_node", ["--params-file", str(params["segmentation"])])
+        graph.start("segmentation", "scim_ros.ros.nodes.segmentation_node", ["--params-file", str(params["segmentation"])])
         # the classes come last (completion marker): the recorder ends itself after them
         rec_params = tmp / "recorder.yaml"
         rec_params.write_text(yaml.safe_dump({"recorder": {"ros__parameters": {
@@ -205,12 +205,12 @@ def run(request, tmp_path_factory):
                                             "/scim/pseudolabels/classes:std_msgs/msg/String",
                                             "/camera/color/image_raw:sensor_msgs/msg/Image",
                                             "/scim/semantics/uncertainty:sensor_msgs/msg/Image"]}}}))
-        graph.start("recorder", "scim_ros.ros.recorder_node", ["--params-file", str(rec_params)])
+        graph.start("recorder", "scim_ros.ros.nodes.recorder_node", ["--params-file", str(rec_params)])
         assert probe.spin_until(lambda: any(d.get("stage") == "ready" for d in probe.of("discovery"))
                                 and any(d.get("stage") == "ready" for d in probe.of("segmentation")), 120, graph), \
             "nodes did not come up"
         result["early_finalize"] = probe.finalize()  # before any frame
-        graph.start("player", "scim_ros.ros.player_node",
+        graph.start("player", "scim_ros.ros.nodes.player_node",
                     ["-p", f"bag:={src}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=3",
                      "-p", "wait_for_topics:=[/scim/map/keyframes]",
                      "-p", "frame_timeout_s:=60.0"])
@@ -248,7 +248,7 @@ def test_finalize_twice(run):
 
 
 def test_every_frame_gets_exactly_one_pseudolabel(run):
-    from scim_ros.core import bag as bagmod
+    from scim_ros.data import bag as bagmod
 
     assert run["recorder_rc"] == 0, run["logs"]["recorder"][-2000:]
     src_stamps = sorted(s for _t, _ty, s, m in bagmod.read_messages(run["src"], ["/camera/color/image_raw"]))
@@ -276,7 +276,7 @@ def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
 # the default model only: the test model's uncertainty does not single out the TV (see the module docstring)
 @pytest.mark.parametrize("run", ["default_model"], indirect=True)
 def test_novel_object_gets_a_novel_id(run):
-    from scim_ros.core import bag as bagmod
+    from scim_ros.data import bag as bagmod
 
     gt = {s: cv.image_to_numpy(m, "mono16") for _t, _ty, s, m in bagmod.read_messages(run["src"], ["/scim/gt/labels"])}
     pl = {cv.stamp_to_ns(m.header.stamp): cv.image_to_numpy(m, "mono16")

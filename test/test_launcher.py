@@ -53,7 +53,7 @@ def _config(tmp: Path, nodes: list[dict], **launch: object) -> Path:
 
 
 def _run(cfg: Path, *extra: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "scim_ros.cli", "launch", str(cfg), *extra], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "scim_ros.cli.main", "launch", str(cfg), *extra], capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -94,7 +94,7 @@ def test_sigint_stops_all_and_escalates(tmp_path: Path) -> None:
         {"name": "n1", "arguments": ["n1", "wait", str(tmp_path / "n1.stop")]},
         {"name": "stubborn", "arguments": ["stubborn", "ignore-sigint", str(tmp_path / "n2.stop")]},
     ])
-    p = subprocess.Popen([sys.executable, "-m", "scim_ros.cli", "launch", str(cfg)], stdout=subprocess.PIPE,
+    p = subprocess.Popen([sys.executable, "-m", "scim_ros.cli.main", "launch", str(cfg)], stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
     seen = []
     while sum("hello from" in s for s in seen) < 2:
@@ -124,7 +124,7 @@ def test_config_errors_and_overrides(tmp_path: Path) -> None:
     player = next(n for n in cfg.nodes if n.name == "player")
     assert player.params[-1] == {"bag": "bags/x", "rate": 2.0}
     cmd = launcher.node_command(player, tmp_path)
-    assert cmd[1:3] == ["-m", "scim_ros.ros.player_node"] and "__node:=player" in cmd
+    assert cmd[1:3] == ["-m", "scim_ros.ros.nodes.player_node"] and "__node:=player" in cmd
     with pytest.raises(launcher.LaunchError, match="unknown nodes"):
         launcher.load_config(REPO / "config" / "graph_online.yaml", ["nobody.x=1"])
     assert _run(bad).returncode == 2
@@ -134,7 +134,7 @@ def test_config_errors_and_overrides(tmp_path: Path) -> None:
 def test_shipped_graphs_record_what_the_trainer_reads(graph: str) -> None:
     """The README trains on either graph's recording: it must hold the colour frames, the pseudo-labels and
     their class table on the topics `scim train` reads by default."""
-    from scim_ros.core import training
+    from scim_ros.adaptation import training
 
     cfg = launcher.load_config(REPO / "config" / graph, ["player.bag=bags/x"])
     rec = next(n for n in cfg.nodes if n.name == "recorder")
@@ -160,7 +160,7 @@ def test_ros2_launch_file_matches_yaml() -> None:
     enabled = [n for n in cfg.nodes if n.enabled]
     assert [s["name"] for s in specs] == [n.name for n in enabled]
     for s, n in zip(specs, enabled):
-        assert n.cmd_prefix[-1].endswith(s["executable"])  # scim_ros.ros.player_node -> player_node
+        assert n.cmd_prefix[-1].endswith(s["executable"])  # scim_ros.ros.nodes.player_node -> player_node
         files = [p for p in s["parameters"] if isinstance(p, str)]
         assert files == [str(p) for p in n.params if isinstance(p, Path)]
         assert all(Path(f).exists() for f in files)
@@ -171,7 +171,7 @@ def test_ros2_launch_file_matches_yaml() -> None:
 
 
 def test_node_param_files_match_params_tables() -> None:
-    from scim_ros.ros import player_node, recorder_node
+    from scim_ros.ros.nodes import player_node, recorder_node
 
     for mod, name in ((player_node, "player"), (recorder_node, "recorder")):
         data = yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text())
@@ -182,8 +182,8 @@ def test_node_param_files_match_params_tables() -> None:
 @pytest.mark.slow
 def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
     """The real graph pieces under the launcher with the shared-memory transport profile."""
-    from scim_ros.core import bag
-    from scim_ros.core.scene import Frame
+    from scim_ros.data import bag
+    from scim_ros.data.scene import Frame
 
     class S:
         name, skipped_invalid_pose = "l", 0
@@ -200,10 +200,10 @@ def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
     cfg.write_text(yaml.safe_dump({
         "launch": {"transport": "shm", "grace_period_s": 3.0},
         "nodes": [
-            {"name": "player", "module": "scim_ros.ros.player_node",
+            {"name": "player", "module": "scim_ros.ros.nodes.player_node",
              "parameters": ["player.yaml", {"bag": str(tmp_path / "in"), "mode": "realtime", "rate": 2.0,
                                             "done_linger_s": 0.5}]},
-            {"name": "recorder", "module": "scim_ros.ros.recorder_node", "end": True,
+            {"name": "recorder", "module": "scim_ros.ros.nodes.recorder_node", "end": True,
              "parameters": ["recorder.yaml", {"bag": str(tmp_path / "out"), "stop_delay_s": 0.5,
                                               "topics": ["/camera/color/image_raw:sensor_msgs/msg/Image"]}]},
         ]}))

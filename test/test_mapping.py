@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 from conftest import shared_path
 
-from scim_ros.core.mapping import MAX_VOXEL_ID, MapFullError, MapInputError, SemanticMap, o3d_device
+from scim_ros.mapping.semantic_map import MAX_VOXEL_ID, MapFullError, MapInputError, SemanticMap, o3d_device
 
 # ----------------------------------------------------------------------------------------------
 # a tiny exact test scene: box room with a table-sized box, rendered with Open3D's ray caster
@@ -161,8 +161,8 @@ def _corrupt(lab: np.ndarray, rng: np.random.Generator, flip: float = 0.3, blobs
 
 
 def test_map_voting_beats_single_frames_on_synthetic_scene():
-    from scim_ros.core.scene import Scene
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.synth.generator import cached_scene
 
     path = cached_scene(0, n_frames=30, width=160, height=120)[0]
     sc = Scene.open(path)

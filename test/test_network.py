@@ -75,7 +75,7 @@ def _launch_and_watch(tmp: Path, transport: str) -> tuple[set[str], int]:
     cfg.write_text(yaml.safe_dump({"launch": {"grace_period_s": 2.0, "transport": transport}, "nodes": nodes}))
     env = {k: v for k, v in os.environ.items() if k != "ROS_AUTOMATIC_DISCOVERY_RANGE"}
     env["ROS_DOMAIN_ID"] = str(150 + os.getpid() % 50)
-    proc = subprocess.Popen([sys.executable, "-m", "scim_ros.cli", "launch", str(cfg)], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "scim_ros.cli.main", "launch", str(cfg)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     seen: set[str] = set()
     t = time.time()

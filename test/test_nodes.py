@@ -20,7 +20,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from scim_ros import conversions as cv  # noqa: E402
+from scim_ros.data import conversions as cv  # noqa: E402
 from scim_ros.ros import common  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -96,7 +96,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     """A randomly initialised light model: enough to check shapes, headers, ids and drops."""
     import torch
 
-    from scim_ros.core import segmentation as seg
+    from scim_ros.perception import segmentation as seg
 
     torch.manual_seed(0)
     model = seg.build_model("deeplabv3plus", "resnet18", num_classes=42, output_stride=16,
@@ -115,7 +115,7 @@ def color_msg(stamp_ns: int, enc: str = "rgb8", w: int = W, h: int = H) -> Image
 
 
 def test_segmentation_publishes_three_outputs_with_the_colour_header(h, tiny_checkpoint):
-    from scim_ros.ros.segmentation_node import SegmentationNode
+    from scim_ros.ros.nodes.segmentation_node import SegmentationNode
 
     node = h.add(SegmentationNode(context=h.ctx, parameter_overrides=overrides(
         model_path=str(tiny_checkpoint), feature_every=2, queue_size=8, threads=1, status_period_s=0.2)))
@@ -151,7 +151,7 @@ def test_segmentation_publishes_three_outputs_with_the_colour_header(h, tiny_che
 
 
 def test_segmentation_bounded_queue_drops_oldest(h, tiny_checkpoint):
-    from scim_ros.ros.segmentation_node import SegmentationNode
+    from scim_ros.ros.nodes.segmentation_node import SegmentationNode
 
     node = h.add(SegmentationNode(context=h.ctx, parameter_overrides=overrides(
         model_path=str(tiny_checkpoint), queue_size=1, threads=1, feature_every=0, qos_depth=50)))
@@ -200,8 +200,8 @@ MAP_OVERRIDES = dict(voxel_size=0.05, block_count=2000, publish_period_s=0.2, st
 def start_mapping(h: Harness, **kw: Any):
     from geometry_msgs.msg import PoseStamped
 
-    from scim_ros.ros.mapping_node import MappingNode, MapStore
-    from scim_ros.ros.rendering_node import RenderingNode
+    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.nodes.rendering_node import RenderingNode
 
     store = MapStore()
     mapping = h.add(MappingNode(store, context=h.ctx, parameter_overrides=overrides(**{**MAP_OVERRIDES, **kw})))
@@ -297,7 +297,7 @@ def test_mapping_integrates_while_the_voxel_surface_is_extracted(h, monkeypatch)
     stalled) surface extraction for /scim/map/voxels runs on the copy."""
     from geometry_msgs.msg import PoseStamped
 
-    from scim_ros.core import mapping as core_mapping
+    from scim_ros.mapping import semantic_map as core_mapping
 
     store, mapping, _rendering, pubs = start_mapping(h, publish_period_s=0.0)
     keyframes = h.listen("/scim/map/keyframes", PoseStamped)
@@ -431,8 +431,8 @@ def test_render_keyframes_service_publishes_with_source_header(h):
 # ------------------------------------------------------------------ discovery (mapper composition)
 @pytest.fixture(scope="module")
 def tiny_scene():
-    from scim_ros.core.scene import Scene
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.synth.generator import cached_scene
 
     path = cached_scene(0, novel=("television",), n_frames=20, width=160, height=120)[0]
     return list(Scene.open(path).frames())[:12]
@@ -456,10 +456,10 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     from geometry_msgs.msg import PoseStamped
     from std_srvs.srv import Trigger
 
-    from scim_ros.core import segmentation as seg
-    from scim_ros.ros.discovery_node import DiscoveryNode
-    from scim_ros.ros.mapping_node import MappingNode, MapStore
-    from scim_ros.ros.rendering_node import RenderingNode
+    from scim_ros.perception import segmentation as seg
+    from scim_ros.ros.nodes.discovery_node import DiscoveryNode
+    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.nodes.rendering_node import RenderingNode
 
     segmenter = seg.load_checkpoint(tiny_checkpoint)
     store = MapStore()
@@ -540,7 +540,7 @@ def test_mapping_accepts_odometry_poses_auto_typed(h):
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry
 
-    from scim_ros.ros.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
 
     store = MapStore()
     odom = h.pub("/camera/pose", Odometry)  # advertised first: pose_type auto finds Odometry in the graph
@@ -564,7 +564,7 @@ def test_mapping_accepts_odometry_poses_auto_typed(h):
 
 def test_pose_source_tf_without_tf2_fails_clearly(h):
     from scim_ros.ros.common import tf2_available
-    from scim_ros.ros.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
 
     if tf2_available():
         pytest.skip("tf2_ros is installed here")
@@ -573,7 +573,7 @@ def test_pose_source_tf_without_tf2_fails_clearly(h):
 
 
 def test_topics_are_remappable(h, tiny_checkpoint):
-    from scim_ros.ros.segmentation_node import SegmentationNode
+    from scim_ros.ros.nodes.segmentation_node import SegmentationNode
 
     h.add(SegmentationNode(context=h.ctx, cli_args=["--ros-args", "-r", "/camera/color/image_raw:=/cam/rgb",
                                                     "-r", "/scim/semantics/labels:=/seg/labels"],
@@ -588,9 +588,9 @@ def test_topics_are_remappable(h, tiny_checkpoint):
 
 # ------------------------------------------------------------------ trainer
 def test_trainer_node_trains_on_a_bag_and_exits(h, tiny_checkpoint, tmp_path):
-    from scim_ros.core import bag as bagmod
-    from scim_ros.core import segmentation as seg
-    from scim_ros.ros.trainer_node import TrainerNode
+    from scim_ros.data import bag as bagmod
+    from scim_ros.perception import segmentation as seg
+    from scim_ros.ros.nodes.trainer_node import TrainerNode
 
     bag = tmp_path / "pl"
     rng = np.random.default_rng(0)
@@ -623,7 +623,7 @@ def test_trainer_node_trains_on_a_bag_and_exits(h, tiny_checkpoint, tmp_path):
 
 
 def test_trainer_node_needs_bag_and_out(h):
-    from scim_ros.ros.trainer_node import TrainerNode
+    from scim_ros.ros.nodes.trainer_node import TrainerNode
 
     with pytest.raises(ValueError, match="'bag' is required"):
         TrainerNode(context=h.ctx)

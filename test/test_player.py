@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scim_ros.core import bag
-from scim_ros.core.scene import Frame
+from scim_ros.data import bag
+from scim_ros.data.scene import Frame
 
 pytestmark = pytest.mark.ros
 N_FRAMES, H, W = 60, 48, 64
@@ -97,7 +97,7 @@ def start_echo(tmp: Path, delay: float, republish: bool, depth: int) -> tuple[su
 
 
 def run_player(*params: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    args = [sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args"]
+    args = [sys.executable, "-m", "scim_ros.ros.nodes.player_node", "--ros-args"]
     for prm in params:
         args += ["-p", prm]
     return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=dict(os.environ))
@@ -173,7 +173,7 @@ def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -
             rclpy.spin_once(node, timeout_sec=0.1)
         print(json.dumps(got))
     """))
-    player = subprocess.Popen([sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args", "-p", f"bag:={small_bag}",
+    player = subprocess.Popen([sys.executable, "-m", "scim_ros.ros.nodes.player_node", "--ros-args", "-p", f"bag:={small_bag}",
                                "-p", "mode:=lossless", "-p", "wait_for_subscribers:=0", "-p", "exit_on_done:=false",
                                "-p", "max_frames:=5"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

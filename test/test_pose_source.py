@@ -24,7 +24,7 @@ rclpy = pytest.importorskip("rclpy")
 from geometry_msgs.msg import TransformStamped  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from scim_ros import conversions as cv  # noqa: E402
+from scim_ros.data import conversions as cv  # noqa: E402
 from scim_ros.ros import common  # noqa: E402
 from scim_ros.ros.common import POSE_PARAMS, Counters, PoseSource, StampSynchronizer  # noqa: E402
 
@@ -405,7 +405,7 @@ def test_topic_pose_stamped_and_odometry_agree_with_tf(fake_tf2, node):
 
 # ------------------------------------------------------------------ the mapping node on TF poses
 def _mapping_frame(stamp: int, frame: str = "camera") -> dict:
-    from scim_ros.ros import mapping_node as mn
+    from scim_ros.ros.nodes import mapping_node as mn
 
     mw, mh = 64, 48
     K = np.array([[50.0, 0, mw / 2], [0, 50.0, mh / 2], [0, 0, 1.0]])
@@ -424,7 +424,7 @@ def _run_mapping_on_tf(camera_frame: str) -> None:
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import CameraInfo, Image
 
-    from scim_ros.ros import mapping_node as mn
+    from scim_ros.ros.nodes import mapping_node as mn
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)

@@ -7,7 +7,7 @@ import warnings
 import pytest
 import torch
 
-from scim_ros.core import precision
+from scim_ros.perception import precision
 
 
 def _cpu(monkeypatch: pytest.MonkeyPatch, amx: bool, avx512_bf16: bool) -> None:

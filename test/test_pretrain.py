@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from scim_ros.core import classes, pretrain
-from scim_ros.core import segmentation as seg
+from scim_ros.adaptation import pretrain
+from scim_ros.data import classes
+from scim_ros.perception import segmentation as seg
 
 TINY = pretrain.CONFIGS["smoke"]
 
@@ -300,7 +301,7 @@ def test_class_weights_sqrt_inverse_frequency() -> None:
 
 
 def test_pretrain_command_refuses_a_share_out_of_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from scim_ros.commands import pretrain as cmd
+    from scim_ros.cli import pretrain as cmd
 
     assert cmd.main(["--config", "test", "--novel-share", "2", "--out", str(tmp_path / "m.pt"), "--no-progress"]) == 1
     assert "novel_share=2.0" in capsys.readouterr().err and not list(tmp_path.iterdir())

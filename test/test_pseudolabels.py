@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from scim_ros.core import pseudolabels as pl
+from scim_ros.discovery import pseudolabels as pl
 
 NAN = np.nan
 
@@ -163,7 +163,7 @@ def test_second_round_ids_continue_after_existing_novel_classes():
 def test_keep_uncertain_novel_stops_the_merge_of_an_uncertain_cluster() -> None:
     """A novel object rendered as an absent known class (IoU > 0.5) merges under the paper's rule;
     with ``keep_uncertain_novel`` its mostly-uncertain cluster stays a novel class."""
-    from scim_ros.core.pseudolabels import PseudoLabeler
+    from scim_ros.discovery.pseudolabels import PseudoLabeler
 
     labels = np.full((4, 8), 1, np.uint16)
     labels[:, 4:] = 10                      # the map says "bookshelf" on the object

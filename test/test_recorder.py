@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scim_ros import conversions as cv
-from scim_ros.core import bag
-from scim_ros.core.scene import Frame
+from scim_ros.data import bag
+from scim_ros.data import conversions as cv
+from scim_ros.data.scene import Frame
 
 pytestmark = pytest.mark.ros
 N, H, W = 60, 48, 64
@@ -49,7 +49,7 @@ def own_domain() -> dict[str, str]:
 
 
 def recorder(out: Path, *params: str, env: dict[str, str] | None = None) -> subprocess.Popen:
-    args = [sys.executable, "-m", "scim_ros.ros.recorder_node", "--ros-args", "-p", f"bag:={out}"]
+    args = [sys.executable, "-m", "scim_ros.ros.nodes.recorder_node", "--ros-args", "-p", f"bag:={out}"]
     for prm in params:
         args += ["-p", prm]
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -69,7 +69,7 @@ def wait_line(p: subprocess.Popen, text: str, timeout: float = 30.0) -> list[str
 
 
 def player(bag_path: Path, *params: str, env: dict[str, str] | None = None) -> subprocess.Popen:
-    args = [sys.executable, "-m", "scim_ros.ros.player_node", "--ros-args", "-p", f"bag:={bag_path}",
+    args = [sys.executable, "-m", "scim_ros.ros.nodes.player_node", "--ros-args", "-p", f"bag:={bag_path}",
             "-p", "done_linger_s:=0.5"]
     for prm in params:
         args += ["-p", prm]
@@ -171,7 +171,7 @@ def test_sigkill_mid_recording_is_marked_incomplete_and_recoverable(small_bag: P
 
 def test_done_flags_on_the_stop_topic() -> None:
     """A Bool, any node's status JSON (``stage``, or the older ``state``) or the plain word."""
-    from scim_ros.ros.recorder_node import is_done
+    from scim_ros.ros.nodes.recorder_node import is_done
 
     assert is_done(True) and not is_done(False)
     assert is_done('{"node": "discovery", "stage": "done"}') and is_done('{"node": "player", "state": "done"}')

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from test_mapping import K_SMALL, LABEL_BOX, BoxScene, H, W, box_map, look_at, orbit_poses, same_render
 
-from scim_ros.core.mapping import MAX_VOXEL_ID, MapInputError, SemanticMap
-from scim_ros.core.rendering import Rendering, frustum_blocks, render, render_many
+from scim_ros.mapping.rendering import Rendering, frustum_blocks, render, render_many
+from scim_ros.mapping.semantic_map import MAX_VOXEL_ID, MapInputError, SemanticMap
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ def _reference_values(m: SemanticMap, depth: np.ndarray, K: np.ndarray, pose: np
 
 
 def _raw_depth(m: SemanticMap, T: np.ndarray, w: int = W, h: int = H, method: str = "raycast") -> np.ndarray:
-    from scim_ros.core.rendering import _mesh_cast, _raycast
+    from scim_ros.mapping.rendering import _mesh_cast, _raycast
 
     if method == "mesh":
         return _mesh_cast(m, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"].numpy().copy()
@@ -227,7 +227,7 @@ def test_fast_path_equals_reference_with_unobserved_voxels():
     m, _, poses = _few_frames_map(2, 0.04)
     import torch
 
-    from scim_ros.core.rendering import _fast_values, _ViewBlocks
+    from scim_ros.mapping.rendering import _fast_values, _ViewBlocks
 
     invalid = 0
     for T in (poses[1], poses[3], look_at((2.9, 1.5, 1.4), (0.0, 1.5, 1.4))):
@@ -245,7 +245,7 @@ def test_float32_cells_decide_like_float64(boxmap):
     every pixel gets the float64 cell's voxel (undecided ones go the float64 way)."""
     import torch
 
-    from scim_ros.core.rendering import _pixel_values
+    from scim_ros.mapping.rendering import _pixel_values
 
     m, _, poses = boxmap
     rng = np.random.default_rng(0)
@@ -266,7 +266,7 @@ def test_float32_cells_decide_like_float64(boxmap):
             d = np.where(snap, ((face - T[2, 3]) / ray_z).astype(np.float32), d)
         d = np.where(hit, d, 0).astype(np.float32)
         if trial >= 2:
-            from scim_ros.core.rendering import _fast_values, _ViewBlocks
+            from scim_ros.mapping.rendering import _fast_values, _ViewBlocks
 
             lab, _, _ = _fast_values(m, _ViewBlocks(m, blocks), torch.from_numpy(d), K_SMALL, T)
             assert int((lab < 0).sum()) > 0.3 * snap.sum()  # points on a face are left to float64
@@ -361,7 +361,7 @@ def test_mesh_follows_the_map_and_its_copies(tmp_path):
 
 
 def test_mesh_rays_use_integer_pixel_centres():
-    from scim_ros.core.rendering import _pixel_rays
+    from scim_ros.mapping.rendering import _pixel_rays
 
     T = look_at((0.3, -0.2, 1.0), (1.0, 2.0, 0.5))
     rays = _pixel_rays(K_SMALL, T, W, H).numpy()

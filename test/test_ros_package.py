@@ -87,7 +87,7 @@ def test_data_files_cover_share_tree() -> None:
                     if p.suffix in (".yaml", ".yml", ".xml"))
     assert launch_config_names() <= {Path(c).name for c in config}
     assert data[f"share/{PKG}/config"] == config, "every file in config/ must be installed to share/scim_ros/config"
-    assert "scim_ros.ros" in kw["packages"] and "scim_ros.core" in kw["packages"]
+    assert {"scim_ros.ros", "scim_ros.ros.nodes", "scim_ros.data", "scim_ros.discovery", "scim_ros.cli"} <= set(kw["packages"])
 
 
 def launch_config_names() -> set[str]:
@@ -127,7 +127,7 @@ def test_every_node_console_script_has_a_main() -> None:
     scripts = console_scripts()
     nodes = {p.stem for p in (REPO / "scim_ros" / "ros").glob("*_node.py")}
     assert nodes <= set(scripts), f"node modules without a console script: {sorted(nodes - set(scripts))}"
-    assert scripts["scim"] == "scim_ros.cli:main"
+    assert scripts["scim"] == "scim_ros.cli.main:main"
     for name, target in scripts.items():
         module, _, func = target.partition(":")
         spec = importlib.util.find_spec(module)
@@ -136,7 +136,7 @@ def test_every_node_console_script_has_a_main() -> None:
         assert any(isinstance(n, ast.FunctionDef) and n.name == func for n in tree.body), \
             f"console script {name}: {module} has no top-level {func}()"
         if name.endswith("_node"):
-            assert module == f"scim_ros.ros.{name}", f"{name} points at {module}"
+            assert module == f"scim_ros.ros.nodes.{name}", f"{name} points at {module}"
 
 
 def _ros_packages() -> set[str]:
@@ -464,9 +464,9 @@ def test_exit_handlers_follow_required_and_end(monkeypatch: pytest.MonkeyPatch, 
     cfg.write_text(yaml.safe_dump({"launch": {"transport": "shm"}, "nodes": [
         {"name": "player", "executable": "player_node", "parameters": ["player.yaml"], "required": False,
          "remappings": ["/a:=/b"], "arguments": ["--extra"], "env": {"OMP_NUM_THREADS": 1}},
-        {"name": "segmentation", "module": "scim_ros.ros.segmentation_node", "parameters": ["segmentation.yaml"]},
-        {"name": "trainer", "module": "scim_ros.ros.trainer_node", "enabled": False},
-        {"name": "recorder", "module": "scim_ros.ros.recorder_node", "parameters": ["recorder.yaml"], "end": True}]}))
+        {"name": "segmentation", "module": "scim_ros.ros.nodes.segmentation_node", "parameters": ["segmentation.yaml"]},
+        {"name": "trainer", "module": "scim_ros.ros.nodes.trainer_node", "enabled": False},
+        {"name": "recorder", "module": "scim_ros.ros.nodes.recorder_node", "parameters": ["recorder.yaml"], "end": True}]}))
     shutil.copy(REPO / "config" / "fastdds_shm.xml", tmp_path / "elsewhere.xml")  # the profile comes from config/
     mod = load_launch_file(monkeypatch, tmp_path)
     launched = run_launch(mod, {"config": str(cfg)}, BASE_ENV)
@@ -484,7 +484,7 @@ def test_exit_handlers_follow_required_and_end(monkeypatch: pytest.MonkeyPatch, 
 def test_bad_launch_input_names_the_problem(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     mod = load_launch_file(monkeypatch, tmp_path)
     bad = tmp_path / "bad.yaml"
-    bad.write_text("nodes:\n  - {name: x, module: scim_ros.ros.player_node, parameters: [missing.yaml]}\n")
+    bad.write_text("nodes:\n  - {name: x, module: scim_ros.ros.nodes.player_node, parameters: [missing.yaml]}\n")
     with pytest.raises(launcher.LaunchError, match="missing.yaml"):
         run_launch(mod, {"config": str(bad)})
     with pytest.raises(launcher.LaunchError, match="unknown nodes"):

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from scim_ros.core import samples as sm
+from scim_ros.discovery import samples as sm
 
 
 def make_record(index: int, H: int = 48, W: int = 64, F: int = 4, hole: bool = True, features: bool = True,

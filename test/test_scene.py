@@ -10,7 +10,7 @@ import pytest
 from conftest import shared_path
 from PIL import Image
 
-from scim_ros.core.scene import (
+from scim_ros.data.scene import (
     LABEL_MAP_NAME,
     Frame,
     Scene,
@@ -20,7 +20,7 @@ from scim_ros.core.scene import (
     write_export,
     write_sens,
 )
-from scim_ros.core.synth import cached_scene
+from scim_ros.synth.generator import cached_scene
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +80,7 @@ def test_label_map_keeps_last_duplicate_and_missing_tsv_is_an_error(synth_scene,
     raw = np.asarray(Image.open(scene / "label-filt" / "0.png"))
     np.testing.assert_array_equal(f.labels, np.where(raw == 1, 1, np.where(raw == 5, 7, 0)))
     # the commands take it too (ScanNet keeps the tsv at the dataset root, not beside each scene)
-    from scim_ros.commands import convert, evaluate
+    from scim_ros.cli import convert, evaluate
 
     assert convert.main([str(scene), "-o", str(tmp_path / "nomap"), "--max-frames", "2"]) == 1
     assert not (tmp_path / "nomap").exists()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from scim_ros.core import segmentation as seg
+from scim_ros.perception import segmentation as seg
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -176,7 +176,7 @@ def test_mismatch_lists_differences(tmp_path: Path) -> None:
 def test_missing_default_model_says_how_to_make_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A missing shipped model (a broken install) says how to get it back, not only that a file is missing;
     a missing $SCIM_MODEL says that the variable names it."""
-    from scim_ros.core import manifest
+    from scim_ros.perception import manifest
 
     monkeypatch.delenv("SCIM_MODEL", raising=False)
     monkeypatch.setattr(manifest, "shipped_model_path", lambda: tmp_path / "base.pt")

@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from scim_ros.commands import pretrain as pretrain_cmd
-from scim_ros.core import manifest, pretrain
-from scim_ros.core import segmentation as seg
+from scim_ros.adaptation import pretrain
+from scim_ros.cli import pretrain as pretrain_cmd
+from scim_ros.perception import manifest
+from scim_ros.perception import segmentation as seg
 
 SHIPPED = manifest.shipped_model_path()
 FIELDS = ("file", "sha256", "bytes", "recipe", "config", "seed", "code_commit", "cpu", "precision", "torch",

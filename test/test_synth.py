@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from scim_ros.core.classes import NOVEL_CLASS_IDS
-from scim_ros.core.scene import Scene
-from scim_ros.core.synth import cached_scene, generate_scene, parse_novel
+from scim_ros.data.classes import NOVEL_CLASS_IDS
+from scim_ros.data.scene import Scene
+from scim_ros.synth.generator import cached_scene, generate_scene, parse_novel
 
 
 def _load(folder):
@@ -136,7 +136,7 @@ def test_bad_novel_name_is_an_error(tmp_path):
 
 def test_trajectory_rotation_is_smooth_at_full_length():
     """300-frame trajectories (poses only, no rendering): small per-frame turns and moves, free space."""
-    from scim_ros.core.synth import _free, build_room, make_trajectory
+    from scim_ros.synth.generator import _free, build_room, make_trajectory
 
     for seed in (0, 3):
         room = build_room(seed, [23, 25, 27])

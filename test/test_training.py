@@ -9,10 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from scim_ros import conversions as cv
-from scim_ros.core import bag as bagio
-from scim_ros.core import segmentation as seg
-from scim_ros.core.training import (
+from scim_ros.adaptation.training import (
     PseudoLabelDataset,
     TrainConfig,
     Trainer,
@@ -26,6 +23,9 @@ from scim_ros.core.training import (
     state_path,
     train,
 )
+from scim_ros.data import bag as bagio
+from scim_ros.data import conversions as cv
+from scim_ros.perception import segmentation as seg
 
 TINY = dict(arch="deeplabv3plus", backbone="resnet18", num_classes=40, output_stride=16, aspp_channels=16,
             decoder_channels=16, base_width=8)
@@ -232,8 +232,8 @@ def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
 
 
 def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from scim_ros.cli import main as scim
-    from scim_ros.core.synth import cached_scene
+    from scim_ros.cli.main import main as scim
+    from scim_ros.synth.generator import cached_scene
 
     fr = _frames(6, 32, 40)
     bag = _write_bag(tmp_path / "pl", fr, classes={"41": {"name": "c1", "kind": "novel"}})

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from scim_ros.core import uncertainty as unc
+from scim_ros.perception import uncertainty as unc
 
 
 @pytest.mark.parametrize("r", [1, 2, 3, 4])
@@ -145,8 +145,9 @@ def test_uncertainty_separates_novel_objects_with_base_model() -> None:
     shipped file), and float32 inference differs between CPUs only in the last bits, so the margin over
     the bound does not depend on the CPU.
     """
-    from scim_ros.core import classes, pretrain
-    from scim_ros.core import segmentation as seg
+    from scim_ros.adaptation import pretrain
+    from scim_ros.data import classes
+    from scim_ros.perception import segmentation as seg
 
     name = "default"
     s = seg.load_checkpoint(pretrain.cached_base_model(name))

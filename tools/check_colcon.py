@@ -39,7 +39,7 @@ SKIP_DIRS = {".venv", "cache", "runs", "bags", "build", "install", "log", "__pyc
 results: list[tuple[bool | None, str]] = []
 # run in the installed package: the default base model resolves inside it and loads with its manifest checked
 MODEL_CODE = ("import os\nos.environ.pop('SCIM_MODEL', None)\ntry:\n"
-              "    from scim_ros.core import segmentation as _s\n    _p = _s.default_checkpoint_path()\n"
+              "    from scim_ros.perception import segmentation as _s\n    _p = _s.default_checkpoint_path()\n"
               "    _s.load_checkpoint(_p)\n    out['model'] = 'OK ' + str(_p)\n"
               "except Exception as exc:\n    out['model'] = 'ERROR ' + repr(exc)\n")
 

@@ -41,7 +41,7 @@ sys.path.insert(0, str(REPO))
 
 
 def _model(path: str | None) -> tuple[Any, dict[str, Any]]:
-    from scim_ros.core import segmentation as seg
+    from scim_ros.perception import segmentation as seg
 
     if path and Path(path).is_file():
         return seg.load_model(path)
@@ -53,7 +53,7 @@ def _model(path: str | None) -> tuple[Any, dict[str, Any]]:
 
 
 def check_segmentation(model: Any, meta: dict[str, Any], rgb: np.ndarray, device: str) -> dict[str, Any]:
-    from scim_ros.core import segmentation as seg
+    from scim_ros.perception import segmentation as seg
 
     ref = seg.Segmenter(copy.deepcopy(model), meta).predict(rgb, batch_size=4)
     t = time.perf_counter()
@@ -69,7 +69,7 @@ def check_segmentation(model: Any, meta: dict[str, Any], rgb: np.ndarray, device
 def check_mapping(frames: list[Any], labels: list[np.ndarray], device: str) -> dict[str, Any]:
     """Integration on each device, then both renderers: the mesh one (surface pulled to the CPU) and
     Open3D's own ray cast on the grid's device, the path only a GPU run exercises."""
-    from scim_ros.core.mapping import RENDER_METHODS, SemanticMap
+    from scim_ros.mapping.semantic_map import RENDER_METHODS, SemanticMap
 
     out: dict[str, Any] = {}
     maps = {}
@@ -99,8 +99,8 @@ def check_mapping(frames: list[Any], labels: list[np.ndarray], device: str) -> d
 def check_pretrain_resume(device: str) -> dict[str, Any]:
     """A tiny base-model training (weight average, bf16 autocast, pasted outliers) run whole and run
     stopped after iteration 2 then resumed, on the device: the resume must restore every state there."""
-    from scim_ros.core import pretrain
-    from scim_ros.core import segmentation as seg
+    from scim_ros.adaptation import pretrain
+    from scim_ros.perception import segmentation as seg
 
     cfg = pretrain.get_config("smoke", ema=0.9, amp="bf16", outlier_paste=0.5)
     with tempfile.TemporaryDirectory() as tmp:
@@ -122,7 +122,7 @@ def check_pretrain_resume(device: str) -> dict[str, Any]:
 
 def check_training(model: Any, meta: dict[str, Any], rgb: np.ndarray, labels: list[np.ndarray],
                    device: str) -> dict[str, Any]:
-    from scim_ros.core import training
+    from scim_ros.adaptation import training
 
     data = [(r, lab) for r, lab in zip(rgb, labels)]
     out: dict[str, Any] = {}
@@ -156,7 +156,7 @@ def _open3d_missing(device: torch.device) -> str | None:
 
 def _scene(frames: int) -> Path:
     """The check's scene: evaluation scene 0 with its television, at least 8 frames (one cache entry)."""
-    from scim_ros.core import synth
+    from scim_ros.synth import generator as synth
 
     return synth.cached_scene(0, novel=("television",), n_frames=max(8, frames), width=320, height=240)[0]
 
@@ -167,12 +167,12 @@ def prepare(cache: Path, model: Path | None, frames: int) -> dict[str, Any]:
     without Open3D needs. Returns the folders to copy over and the model's path in it (None: none was there)."""
     import shutil
 
-    from scim_ros.core import pretrain
+    from scim_ros.adaptation import pretrain
 
     _scene(frames)
     with tempfile.TemporaryDirectory() as tmp:  # the smoke training on the CPU reads (so caches) its scenes
         pretrain.train("smoke", Path(tmp) / "smoke.pt", progress=False, log=None)
-    from scim_ros.core import segmentation as seg
+    from scim_ros.perception import segmentation as seg
 
     dest = cache / "models" / seg.DEFAULT_MODEL_FILE
     if model is not None and model.is_file():
@@ -193,9 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cache:
         os.environ["SCIM_CACHE"] = str(Path(args.cache).resolve())
-    from scim_ros.core import segmentation as seg
-    from scim_ros.core import synth
-    from scim_ros.core.scene import Scene
+    from scim_ros.data.scene import Scene
+    from scim_ros.perception import segmentation as seg
+    from scim_ros.synth import generator as synth
 
     cache = synth.cache_root()
     model_path = args.model or str(cache / "models" / seg.DEFAULT_MODEL_FILE)

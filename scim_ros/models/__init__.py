@@ -1,5 +1,5 @@
 """Checkpoints shipped inside the package: the default base model and its manifest.
 
 Found through :mod:`importlib.resources`, so they work from a source checkout, a wheel or a colcon
-install alike; :func:`scim_ros.core.manifest.shipped_model_path` names the file.
+install alike; :func:`scim_ros.perception.manifest.shipped_model_path` names the file.
 """

@@ -1,1 +1,1 @@
-"""Thin rclpy shells around :mod:`scim_ros.core` (import rclpy only here)."""
+"""Thin rclpy shells around the ROS-free core (import rclpy only here)."""

@@ -510,7 +510,7 @@ class PoseSource:
                 return
 
     def _on_msg(self, msg: Any) -> None:
-        from scim_ros import conversions as cv
+        from scim_ros.data import conversions as cv
 
         stamp = cv.stamp_to_ns(msg.header.stamp)
         try:
@@ -547,7 +547,7 @@ class PoseSource:
         from rclpy.duration import Duration
         from rclpy.time import Time
 
-        from scim_ros import conversions as cv
+        from scim_ros.data import conversions as cv
 
         s = int(stamp_ns)
         bad = self.buffer.lookup(s, tolerance_ns=0)  # BAD_POSE once a stamp's transform was rejected

@@ -9,7 +9,7 @@ A launch config (the same file drives ``launch/scim.launch.py`` under a full ROS
       grace_period_s: 5.0
     nodes:
       - name: player
-        module: scim_ros.ros.player_node      # or  executable: player_node
+        module: scim_ros.ros.nodes.player_node      # or  executable: player_node
         parameters: [player.yaml, {bag: bags/x}]   # files (relative to the config) or dicts
         remappings: {/camera/color/image_raw: /cam/image}  # or ["from:=to", ...]
         env: {OMP_NUM_THREADS: "2"}
@@ -108,13 +108,13 @@ def _remaps(raw: Any, where: str) -> list[tuple[str, str]]:
 def known_parameters(module: str | None, ros_nodes: list[str]) -> dict[str, set[str]] | None:
     """Parameter names of the rclpy nodes a scim_ros process runs (node name -> names), from each node
     module's ``PARAMS`` table; None for other packages' executables (nothing to check against)."""
-    if not module or not module.startswith("scim_ros.ros."):
+    if not module or not module.startswith("scim_ros.ros.nodes."):
         return None
     names = ros_nodes or [module.rsplit(".", 1)[1].removesuffix("_node")]
     known = {}
     for n in names:
         try:
-            mod = importlib.import_module(f"scim_ros.ros.{n}_node" if ros_nodes else module)
+            mod = importlib.import_module(f"scim_ros.ros.nodes.{n}_node" if ros_nodes else module)
         except ImportError:   # e.g. no rclpy in the launching environment: the node itself will say so
             return None
         known[n] = {p.name for p in getattr(mod, "PARAMS", [])} | {"use_sim_time"}
@@ -172,7 +172,7 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
             exe = str(n["executable"])
             found = shutil.which(exe)
             if found is None and exe.endswith("_node"):
-                prefix = [sys.executable, "-m", f"scim_ros.ros.{exe}"]  # works without console scripts
+                prefix = [sys.executable, "-m", f"scim_ros.ros.nodes.{exe}"]  # works without console scripts
             elif found is None:
                 raise LaunchError(f"{where}: executable {exe!r} is not on PATH")
             else:

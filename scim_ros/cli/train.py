@@ -1,0 +1,99 @@
+"""``scim train BAG [--model BASE_CKPT] -o OUT_CKPT``: fine-tune on recorded pseudo-labels.
+
+BAG holds ``/scim/pseudolabels`` (mono16) and ``/camera/color/image_raw`` (matched by header
+stamp) and the class table on ``/scim/pseudolabels/classes`` (or a ``classes.json`` beside it).
+The last layer is extended by the novel classes (c1, c2, ...); the checkpoint best on a fixed
+held-out split is written atomically to OUT_CKPT, the resume state to ``OUT_CKPT.state``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str]) -> int:
+    from scim_ros.adaptation.training import CLASSES_TOPIC, COLOR_TOPIC, LABEL_TOPIC, PAPER_CONFIG, TrainConfig
+
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="scim train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bag", help="rosbag2 with pseudo-labels and colour frames")
+    ap.add_argument("--model", default=None, help="base checkpoint (default: $SCIM_MODEL, else the shipped base model)")
+    ap.add_argument("-o", "--out", required=True, type=Path, help="adapted checkpoint to write")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out (never --model)")
+    ap.add_argument("--epochs", type=int, default=None, help=f"default {d.epochs} (paper: {PAPER_CONFIG['epochs']})")
+    ap.add_argument("--lr", type=float, default=None, help=f"Adam learning rate, default {d.lr} (paper: 1e-5)")
+    ap.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size} (paper: 10)")
+    ap.add_argument("--crop", type=int, default=None, help=f"random square crop, default {d.crop} (paper: 256)")
+    ap.add_argument("--paper-defaults", action="store_true", help="Adam lr 1e-5, batch 10, 30 epochs, 256 crops, no distillation, the backbone fine-tuned")
+    bb = ap.add_mutually_exclusive_group()
+    bb.add_argument("--train-backbone", dest="train_backbone", action="store_true", default=None,
+                    help="fine-tune the backbone too, as the paper (--paper-defaults sets it)")
+    bb.add_argument("--heads-only", dest="train_backbone", action="store_false",
+                    help="freeze the backbone: the default (beyond the paper; it forgot less, see core.training)")
+    ap.add_argument("--freeze-bn", action="store_true", help="keep the base model's BatchNorm statistics")
+    ap.add_argument("--distill", type=float, default=None,
+                    help=f"beyond the paper: weight of the loss that keeps the base model's answer on unlabelled "
+                         f"pixels, default {d.distill} (0 = off, as the paper; --paper-defaults sets 0)")
+    ap.add_argument("--val-block", type=int, default=d.val_block, help="held-out split: block length (frames)")
+    ap.add_argument("--val-every", type=int, default=d.val_every, help="held-out split: every N-th block")
+    ap.add_argument("--max-iters-per-epoch", type=int, default=None)
+    ap.add_argument("--max-frames", type=int, default=None, help="use only the first N matched frames")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true", help="continue from OUT.state if it exists")
+    ap.add_argument("--classes", type=Path, default=None, help="classes.json when the bag has no class table")
+    ap.add_argument("--label-topic", default=LABEL_TOPIC)
+    ap.add_argument("--color-topic", default=COLOR_TOPIC)
+    ap.add_argument("--classes-topic", default=CLASSES_TOPIC)
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+
+    from scim_ros.adaptation.training import Trainer, TrainingError, load_pseudolabel_bag
+    from scim_ros.perception.segmentation import default_checkpoint_path
+
+    model = Path(args.model) if args.model else default_checkpoint_path()
+    if args.out.exists() and model.exists() and args.out.resolve() == model.resolve():
+        print(f"scim train: -o {args.out} is the base model itself; write the adapted model elsewhere", file=sys.stderr)
+        return 1
+    if args.out.exists() and not (args.overwrite or args.resume):
+        print(f"scim train: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 1
+
+    base = dict(PAPER_CONFIG) if args.paper_defaults else {}
+    for key in ("epochs", "lr", "batch_size", "crop", "distill", "train_backbone"):
+        v = getattr(args, key)
+        if v is not None:
+            base[key] = v
+    try:
+        cfg = TrainConfig(**base, val_block=args.val_block, val_every=args.val_every, device=args.device,
+                          threads=args.threads, seed=args.seed,
+                          freeze_bn=args.freeze_bn, max_iters_per_epoch=args.max_iters_per_epoch)
+        ds = load_pseudolabel_bag(args.bag, args.label_topic, args.color_topic, args.classes_topic, args.classes,
+                                  args.max_frames)
+        rep = ds.report
+        print(f"{args.bag}: {rep['matched']} frames with pseudo-labels and colour "
+              f"({rep['labels']} pseudo-labels, {rep['colour_frames']} colour frames, class table: "
+              f"{rep['classes_source']})")
+        if rep["colour_without_label"]:
+            print(f"  {rep['colour_without_label']} colour frames have no pseudo-label (not used)")
+        if rep["unmatched_labels"]:
+            u = rep["unmatched_labels"]
+            print(f"  {len(u)} pseudo-labels have no colour frame with the same stamp and are left out "
+                  f"(first stamps: {u[:5]})")
+        trainer = Trainer(model, ds, args.out, cfg, progress=not args.no_progress)
+        if args.resume:
+            trainer.resume()
+        res = trainer.fit()
+    except (TrainingError, ValueError, FileNotFoundError) as e:
+        print(f"scim train: {e}", file=sys.stderr)
+        return 1
+    novel = [f"{i}={n}" for i, n in zip(res.meta["class_ids"], res.meta["class_names"]) if i > 40]
+    print(f"wrote {res.checkpoint}: best epoch {res.best_epoch} (held-out pseudo-label mIoU "
+          f"{res.best_score:.3f}), {res.meta['num_classes']} outputs, novel classes {novel}, {res.seconds:.0f} s")
+    print(json.dumps({"history": res.history}, default=float))
+    return 0

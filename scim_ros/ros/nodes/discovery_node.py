@@ -1,0 +1,359 @@
+"""Discovery node (paper steps 4-5) and the mapper process (mapping + rendering + discovery).
+
+``python -m scim_ros.ros.nodes.discovery_node`` runs ONE process with three nodes that share one
+semantic map (:class:`~scim_ros.ros.nodes.mapping_node.MapStore`): ``mapping`` (integrates frames,
+publishes ``/scim/map/voxels``), ``rendering`` (``/scim/render/*``) and ``discovery``. Keeping them
+together means the map, the renderings and the surface are never serialised between processes;
+the topic contract is still served by each node. Parameters: pass one params file per node
+(``--params-file config/mapping.yaml --params-file config/rendering.yaml --params-file
+config/discovery.yaml``; each is keyed by its node name); a node without a file uses its defaults.
+
+The discovery node keeps, per stamp, what the finalize step needs from the stream: colour
+(``/camera/color/image_raw``), single-frame labels (``/scim/semantics/labels``) and the features
+the segmentation node publishes every k-th frame (``/scim/semantics/features``); at most
+``max_frames`` frames (oldest dropped, counted). Frames without features get them recomputed with
+the checkpoint (``model_path``) during discovery.
+
+``/scim/finalize`` (std_srvs/Trigger) answers at once -- ``success=True "started ..."``; ``False``
+while a run is going on ("already running") or before any frame was integrated -- and a worker
+thread then renders every keyframe (published on ``/scim/render/*``), builds the frame records,
+clusters and compiles pseudo-labels (``core.discovery.run_discovery``), with progress on
+``/scim/status``. Only when the whole run succeeded it publishes one ``/scim/pseudolabels``
+(mono16) and one ``/scim/clusters`` (32SC1) image per frame (header of the colour frame), then
+``/scim/pseudolabels/classes`` (std_msgs/String JSON, transient-local) and the status ``done``
+with counts. A failed run publishes no pseudo-label and the status ``failed`` with the reason.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.duration import Duration
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from scim_ros.data import conversions as cv
+from scim_ros.discovery.pipeline import DiscoveryConfig
+from scim_ros.ros import common
+from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+from scim_ros.ros.nodes.rendering_node import RenderingNode
+from scim_ros.ros.params import Param, declare
+
+NODE_NAME = "discovery"
+COLOR_TOPIC = "/camera/color/image_raw"
+LABELS_TOPIC = "/scim/semantics/labels"
+FEATURES_TOPIC = "/scim/semantics/features"
+PSEUDO_TOPIC = "/scim/pseudolabels"
+CLASSES_TOPIC = "/scim/pseudolabels/classes"
+CLUSTERS_TOPIC = "/scim/clusters"
+FINALIZE_SERVICE = "/scim/finalize"
+
+# the discovery settings' defaults are the core's (one place): the graph, `scim discover` and the benchmark
+# run the same discovery unless told otherwise
+_D = DiscoveryConfig()
+
+PARAMS: list[Param] = [
+    Param("model_path", "", "checkpoint for features of frames that came without them, and its delta; "
+                            "empty = core.segmentation.default_checkpoint_path()", read_only=True),
+    Param("device", "cpu", "torch device of that model"),
+    Param("threads", 2, "torch threads (0 = torch's default)"),
+    Param("delta", "checkpoint", "confidence threshold on the rendered uncertainty: 'checkpoint' (the checkpoint's "
+                                 "calibrated meta['uncertainty']['delta']), 'percentile' (its "
+                                 "meta['uncertainty']['percentile_delta']) or a number, e.g. '-5.5'"),
+    Param("frame_step", _D.frame_step, "sample every k-th frame (paper: 5)"),
+    Param("samples_per_frame", _D.samples_per_frame, "random feature cells per sampled frame (paper: 100)"),
+    Param("descriptors", list(_D.descriptors), "descriptors fused in the clustering"),
+    Param("n_calls", _D.n_calls, "GP optimisation calls of the clustering parameters (paper: 200)"),
+    Param("max_novel", _D.max_novel, "at most this many novel classes (ids 41..)"),
+    Param("min_novel_pixels", _D.min_novel_pixels, "pseudo-labelled pixels a novel class needs"),
+    Param("iou_threshold", _D.iou_threshold, "a cluster merges into a known class above this IoU (paper: 0.5)"),
+    Param("keep_uncertain_novel", float(_D.keep_uncertain_novel or 0.0), "beyond the paper: a cluster with at least this share of uncertain pixels "
+          "never merges into a known class (0 = off, the paper's rule)"),
+    Param("select_tolerance", _D.select_tolerance, "beyond the paper: keep the search call with the fewest clusters among those "
+          "within this of the best objective (0 = the paper's argmax)"),
+    Param("min_cluster_size", list(_D.min_cluster_size), "HDBSCAN min_cluster_size search range"),
+    Param("min_samples", list(_D.min_samples), "HDBSCAN min_samples search range"),
+    Param("n_neighbors", _D.n_neighbors, "candidate graph of the fast HDBSCAN path (0 = complete graph)"),
+    Param("min_total_samples", _D.min_total_samples, "fewer samples than this is an error"),
+    Param("seed", _D.seed, "seed of sampling and optimisation"),
+    Param("max_frames", 5000, "frames kept for the finalize step (oldest dropped first, counted)"),
+    Param("out_dir", "", "write trace.csv, trace.png and discovery.json of each run here (empty = nowhere)", read_only=True),
+    Param("drain_timeout_s", 60.0, "finalize first waits this long for the mapping node to integrate queued frames"),
+    Param("publish_clusters", True, "also publish /scim/clusters"),
+    Param("ack_timeout_s", 2.0, "after each published result image wait up to this long for subscribers to "
+                                "acknowledge it (so a reliable recorder loses none; 0 = no wait)"),
+    *common.QOS_PARAMS,
+]
+
+
+def resolve_delta(spec: str, segmenter: Any) -> float | None:
+    """The ``delta`` parameter: 'checkpoint', 'percentile' or a number (None when the checkpoint has none)."""
+    spec = spec.strip().lower()
+    unc = dict(getattr(segmenter, "meta", {}).get("uncertainty", {}) or {})
+    if spec in ("checkpoint", ""):
+        d = segmenter.delta
+    elif spec == "percentile":
+        d = unc.get("percentile_delta")
+    else:
+        try:
+            d = float(spec)
+        except ValueError:
+            raise ValueError(f"parameter delta must be 'checkpoint', 'percentile' or a number, not {spec!r}") from None
+    return None if d is None else float(d)
+
+
+def discovery_config(v: dict[str, Any], delta: float) -> Any:
+    """``core.discovery.DiscoveryConfig`` from the node parameters."""
+    return DiscoveryConfig(
+        frame_step=int(v["frame_step"]), samples_per_frame=int(v["samples_per_frame"]),
+        descriptors=tuple(v["descriptors"]), n_calls=int(v["n_calls"]), delta=float(delta),
+        max_novel=int(v["max_novel"]), min_novel_pixels=int(v["min_novel_pixels"]),
+        iou_threshold=float(v["iou_threshold"]), min_cluster_size=tuple(int(x) for x in v["min_cluster_size"]),
+        min_samples=tuple(int(x) for x in v["min_samples"]), n_neighbors=int(v["n_neighbors"]),
+        min_total_samples=int(v["min_total_samples"]), seed=int(v["seed"]),
+        keep_uncertain_novel=float(v["keep_uncertain_novel"]) if float(v["keep_uncertain_novel"]) > 0 else None,
+        select_tolerance=float(v["select_tolerance"]))
+
+
+@dataclass
+class _Frame:
+    color: np.ndarray | None = None
+    frame_id: str = ""
+    labels: np.ndarray | None = None
+    features: np.ndarray | None = None
+
+
+class FrameBuffer:
+    """Per-stamp colour / labels / features of the stream, bounded (oldest stamp dropped first)."""
+
+    def __init__(self, max_frames: int, counters: common.Counters) -> None:
+        self.max_frames = int(max_frames)
+        self.counters = counters
+        self._frames: collections.OrderedDict[int, _Frame] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def put(self, stamp_ns: int, **parts: Any) -> None:
+        with self._lock:
+            f = self._frames.get(stamp_ns)
+            if f is None:
+                f = self._frames[stamp_ns] = _Frame()
+            for k, val in parts.items():
+                setattr(f, k, val)
+            while len(self._frames) > self.max_frames:
+                self._frames.popitem(last=False)
+                self.counters.inc("drop_frame_buffer_full")
+
+    def get(self, stamp_ns: int) -> _Frame | None:
+        with self._lock:
+            return self._frames.get(stamp_ns)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._frames)
+
+
+class DiscoveryNode(Node):
+    """Thin shell around ``core.discovery.run_discovery`` on the map of its process."""
+
+    def __init__(self, store: MapStore, renderer: RenderingNode, mapping: MappingNode | None = None,
+                 segmenter: Any = None, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.values = v = declare(self, PARAMS)
+        self.store, self.renderer, self.mapping = store, renderer, mapping
+        self.counters = common.Counters()
+        discovery_config(v, 1.0).validate()  # bad parameters fail at start, not at finalize
+        if segmenter is None:
+            from scim_ros.perception import segmentation as seg
+
+            seg.set_threads(int(v["threads"]) or None)
+            path = v["model_path"] or str(seg.default_checkpoint_path())
+            segmenter = seg.load_checkpoint(path, device=str(v["device"]))
+        self.segmenter = segmenter
+        self.delta = resolve_delta(str(v["delta"]), segmenter)
+        self.frames = FrameBuffer(int(v["max_frames"]), self.counters)
+        cbg = ReentrantCallbackGroup()
+        qos = common.qos_from_params(v)
+        g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+        self.create_subscription(Image, COLOR_TOPIC, g("color_in", self._on_color), qos, callback_group=cbg)
+        self.create_subscription(Image, LABELS_TOPIC, g("labels_in", self._on_labels), qos, callback_group=cbg)
+        self.create_subscription(Image, FEATURES_TOPIC, g("features_in", self._on_features), qos, callback_group=cbg)
+        out_qos = common.make_qos("reliable", 100)
+        self.pub_pseudo = self.create_publisher(Image, PSEUDO_TOPIC, out_qos)
+        self.pub_clusters = self.create_publisher(Image, CLUSTERS_TOPIC, out_qos)
+        self.pub_classes = self.create_publisher(String, CLASSES_TOPIC, common.latched_qos())
+        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.create_service(Trigger, FINALIZE_SERVICE, g("finalize", self._on_finalize),
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self._run_lock = threading.Lock()
+        self._job: threading.Thread | None = None
+        self.last_result: Any = None
+        self.runs = 0
+        self.status.publish("ready", delta=self.delta)
+
+    # ------------------------------------------------------------------ stream (executor threads)
+    def _on_color(self, msg: Any) -> None:
+        try:
+            img = cv.image_to_numpy(msg, expect=("rgb8", "bgr8"))
+        except cv.ConversionError as e:
+            self.counters.inc("drop_bad_color")
+            self.get_logger().warn(f"bad colour frame: {e}", throttle_duration_sec=5.0)
+            return
+        if str(msg.encoding) == "bgr8":
+            img = np.ascontiguousarray(img[..., ::-1])
+        self.frames.put(cv.stamp_to_ns(msg.header.stamp), color=img, frame_id=str(msg.header.frame_id))
+        self.counters.inc("color_in")
+
+    def _on_labels(self, msg: Any) -> None:
+        try:
+            lab = cv.image_to_numpy(msg, expect=("mono16", "16UC1"))
+        except cv.ConversionError:
+            self.counters.inc("drop_bad_labels")
+            return
+        self.frames.put(cv.stamp_to_ns(msg.header.stamp), labels=lab)
+
+    def _on_features(self, msg: Any) -> None:
+        try:
+            f = cv.image_to_numpy(msg)
+            if f.dtype != np.float32:
+                raise cv.ConversionError(f"features must be 32FC(n), got {msg.encoding}")
+        except cv.ConversionError:
+            self.counters.inc("drop_bad_features")
+            return
+        f = f[..., None] if f.ndim == 2 else f
+        self.frames.put(cv.stamp_to_ns(msg.header.stamp), features=np.ascontiguousarray(np.transpose(f, (2, 0, 1))))
+        self.counters.inc("features_in")
+
+    # ------------------------------------------------------------------ finalize
+    def _on_finalize(self, request: Any, response: Any) -> Any:
+        with self._run_lock:
+            if self._job is not None and self._job.is_alive():
+                response.success, response.message = False, "already running: wait for status 'done' or 'failed'"
+                return response
+            n = len(self.store.snapshot_keyframes())
+            queued = 0 if self.mapping is None else self.mapping._unfinished
+            if n == 0 and queued == 0:
+                response.success = False
+                response.message = ("no frame has been integrated into the map yet: play the trajectory "
+                                    "(colour, depth, pose, camera info + segmentation) before /scim/finalize")
+                return response
+            if self.delta is None or not math.isfinite(self.delta):
+                response.success = False
+                response.message = "no delta: set parameter delta or use a checkpoint with a calibrated delta"
+                return response
+            self.runs += 1
+            self._job = threading.Thread(target=self._run, name="discovery", daemon=True)
+            self._job.start()
+        response.success, response.message = True, f"started discovery on {n + queued} frames"
+        return response
+
+    def _progress(self, d: dict[str, Any]) -> None:
+        total = max(int(d.get("total", 0)), 0)
+        prog = d["done"] / total if total else None
+        extra = {k: val for k, val in d.items() if k not in ("stage", "done", "total")}
+        self.status.publish(str(d["stage"]), prog, done=d.get("done"), total=total, **extra)
+
+    def _run(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            result, records = self.discover()
+        except Exception as e:
+            self.counters.inc("runs_failed")
+            self.get_logger().error(f"discovery failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
+            self.status.publish("failed", None, error=f"{type(e).__name__}: {e}")
+            return
+        self.publish_result(result, records)
+        self.counters.inc("runs_done")
+        self.status.publish("done", 1.0, frames=len(records), novel=int(result.n_novel),
+                            classes={str(k): c for k, c in result.classes.items()},
+                            seconds=round(time.perf_counter() - t0, 2), timings=result.timings)
+
+    def _has_color(self, stamp_ns: int) -> bool:
+        fr = self.frames.get(stamp_ns)
+        return fr is not None and fr.color is not None
+
+    def discover(self) -> tuple[Any, list[Any]]:
+        """Render every keyframe, build the records, run discovery (no publishing of results)."""
+        from scim_ros.discovery.pipeline import run_discovery, segmenter_features_fn
+        from scim_ros.discovery.samples import FrameRecord
+
+        v = self.values
+        if self.mapping is not None:
+            self.status.publish("draining")
+            if not self.mapping.drain(float(v["drain_timeout_s"])):
+                self.get_logger().warn("mapping queue did not drain in time; using the frames integrated so far")
+        kfs = self.store.snapshot_keyframes()
+        # the colour of the last frames may still be in this node's subscription queue
+        end = time.monotonic() + float(v["drain_timeout_s"])
+        while time.monotonic() < end and not all(self._has_color(k.stamp_ns) for k in kfs[-5:]):
+            time.sleep(0.05)
+        records: list[Any] = []
+        for i, kf in enumerate(kfs):
+            fr = self.frames.get(kf.stamp_ns)
+            if fr is None or fr.color is None:
+                self.counters.inc("skipped_no_color")
+                continue
+            if fr.color.shape[:2] != (kf.height, kf.width):
+                self.counters.inc("skipped_size_mismatch")
+                continue
+            rendering = self.renderer.render_keyframe(kf, publish=True)
+            records.append(FrameRecord(index=len(records), stamp_ns=kf.stamp_ns, color=fr.color, pose=kf.pose,
+                                       K=kf.K, rendering=rendering, pred_labels=fr.labels, features=fr.features,
+                                       frame_id=fr.frame_id or kf.frame_id))
+            self.status.publish("rendering", (i + 1) / len(kfs), done=i + 1, total=len(kfs))
+        if not records:
+            raise RuntimeError(f"none of the {len(kfs)} keyframes has its colour frame (received "
+                               f"{self.counters.get('color_in')} colour frames)")
+        with self.store.lock:
+            surface = self.store.map.surface()
+        out_dir = Path(v["out_dir"]) / f"run_{self.runs:03d}" if v["out_dir"] else None
+        result = run_discovery(records, surface, discovery_config(v, self.delta), progress=self._progress,
+                               out_dir=out_dir, features_fn=segmenter_features_fn(self.segmenter))
+        self.last_result = result
+        return result, records
+
+    def publish_result(self, result: Any, records: list[Any]) -> None:
+        """Pseudo-labels (+ clusters) per frame, then the classes (the 'complete' marker)."""
+        ack = Duration(seconds=float(self.values["ack_timeout_s"]))
+        for rec, pseudo, clusters in zip(records, result.pseudolabels, result.clusters):
+            header = cv.make_header(rec.stamp_ns, rec.frame_id, "rclpy")
+            self.pub_pseudo.publish(cv.numpy_to_image(pseudo.astype(np.uint16), "mono16", header, "rclpy"))
+            if self.values["publish_clusters"]:
+                self.pub_clusters.publish(cv.numpy_to_image(clusters.astype(np.int32), "32SC1", header, "rclpy"))
+            if ack.nanoseconds > 0:
+                self.pub_pseudo.wait_for_all_acked(ack)
+                self.pub_clusters.wait_for_all_acked(ack)
+            self.counters.inc("pseudolabels_out")
+        self.pub_classes.publish(String(data=result.classes_json()))
+
+    def close(self) -> None:
+        if self._job is not None:
+            self._job.join(timeout=5.0)
+
+
+def make_mapper(**node_kwargs: Any) -> list[Node]:
+    """The mapper composition: mapping + rendering + discovery nodes sharing one map."""
+    store = MapStore()
+    mapping = MappingNode(store, **node_kwargs)
+    rendering = RenderingNode(store, **node_kwargs)
+    return [mapping, rendering, DiscoveryNode(store, rendering, mapping, **node_kwargs)]
+
+
+def main(args: list[str] | None = None) -> int:
+    return common.run_node(make_mapper, args, threads=4)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

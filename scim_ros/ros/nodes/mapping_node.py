@@ -1,0 +1,461 @@
+"""Mapping node (paper step 2): fuse depth + labels + uncertainty into the semantic TSDF map.
+
+Synchronises, by header stamp, ``/camera/depth/image_raw`` (16UC1 mm or 32FC1 m),
+``/scim/semantics/labels`` (mono16), ``/scim/semantics/uncertainty`` (32FC1), the camera pose
+(``/camera/pose`` PoseStamped / Odometry, or TF; see ``common.POSE_PARAMS``) and
+``/camera/color/camera_info`` (exact stamp, or the latest one with ``camera_info_sync: latest``),
+with a bounded wait; every dropped item is counted per reason on ``/scim/status``. Synchronised
+frames go through a bounded queue to a worker thread that calls ``SemanticMap.integrate``; bad
+frames (encodings, sizes, NaN poses, ``MapInputError``) and ``MapFullError`` are counted, never
+fatal, and never touch the map (the core validates before it writes).
+
+Publishes ``/scim/map/voxels`` (PointCloud2 x, y, z, label, uncertainty, weight) every
+``publish_period_s`` when the map changed and somebody subscribes (at most ``voxels_max_duty`` of the
+time; the map lock is held only to copy the grid's arrays, the surface is extracted from the copy),
+and ``/scim/map/keyframes`` (PoseStamped, header of the frame) once per integrated frame -- the list
+of keyframes the finalize step renders, and the per-frame acknowledgement a lossless player can wait for.
+
+Services (std_srvs/Trigger): ``/scim/map/save`` and ``/scim/map/load`` write / read the map at the
+``map_path`` parameter (read-only: fixed at launch, so nobody on the graph can point the save at another
+file); the keyframe list travels in ``<map_path>.keyframes.json`` beside it.
+
+The map lives in a :class:`MapStore` that the rendering and discovery nodes of the same process
+share (``discovery_node`` runs mapping + rendering + discovery in one process, so the map is never
+shipped between processes).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_srvs.srv import Trigger
+
+from scim_ros.data import conversions as cv
+from scim_ros.ros import common
+from scim_ros.ros.params import Param, declare
+
+NODE_NAME = "mapping"
+DEPTH_TOPIC = "/camera/depth/image_raw"
+LABELS_TOPIC = "/scim/semantics/labels"
+UNCERTAINTY_TOPIC = "/scim/semantics/uncertainty"
+INFO_TOPIC = "/camera/color/camera_info"
+COLOR_TOPIC = "/camera/color/image_raw"
+VOXELS_TOPIC = "/scim/map/voxels"
+KEYFRAMES_TOPIC = "/scim/map/keyframes"
+SAVE_SERVICE = "/scim/map/save"
+LOAD_SERVICE = "/scim/map/load"
+
+PARAMS: list[Param] = [
+    # the map (core.mapping.SemanticMap)
+    Param("voxel_size", 0.03, "voxel edge in metres (paper: 3 cm)"),
+    Param("trunc_voxels", 3.0, "TSDF truncation in voxels"),
+    Param("depth_min", 0.1, "closest valid depth in metres"),
+    Param("depth_max", 5.0, "farthest integrated depth in metres"),
+    Param("block_resolution", 8, "voxels per block edge (4, 8 or 16)"),
+    Param("block_count", 50000, "most voxel blocks (bounds memory; a frame needing more is dropped as map_full)"),
+    Param("num_classes", 40, "class-count slots per voxel; label ids above it do not vote (counted)"),
+    Param("map_device", "CPU:0", "device of the map ('CPU:0', 'CUDA:0'; torch's 'cpu', 'cuda' too)"),
+    Param("clear_radius", 0.0, "drop blocks farther than this (m) from the camera before each frame; 0 = never"),
+    Param("threads", 2, "Open3D / torch threads of the map (0 = library default)"),
+    Param("integrate_color", False, "also synchronise /camera/color/image_raw and integrate colour"),
+    # synchronisation
+    Param("sync_timeout_s", 10.0, "seconds (wall clock) a frame waits for its other parts before it is dropped"),
+    Param("sync_max_pending", 60, "most frames waiting for their other parts (oldest dropped first)"),
+    Param("camera_info_sync", "exact", "'exact': camera info of the same stamp; 'latest': the latest camera info"),
+    Param("integrate_queue", 30, "synchronised frames waiting for integration (oldest dropped first)"),
+    # outputs
+    Param("publish_period_s", 1.0, "seconds between /scim/map/voxels messages (0 = never)"),
+    Param("voxels_weight_threshold", 1.0, "TSDF weight a voxel needs to be published"),
+    Param("voxels_max_duty", 0.1, "most share of the time spent on /scim/map/voxels (the extraction takes CPU "
+                                  "from integration): after a message that took t s the next waits at least "
+                                  "t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit"),
+    Param("render_method", "mesh", "how renders find the surface: 'mesh' (marching cubes once per map state + "
+                                   "Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)"),
+    Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure", read_only=True),
+    Param("frame_id", "map", "frame of /scim/map/voxels"),
+    Param("status_period_s", 2.0, "seconds between /scim/status messages"),
+    *common.POSE_PARAMS,
+    *common.QOS_PARAMS,
+]
+
+
+@dataclass
+class Keyframe:
+    """A frame that went into the map: what the finalize step needs to render it again."""
+
+    stamp_ns: int
+    frame_id: str
+    pose: np.ndarray  # 4x4 camera-to-world
+    K: np.ndarray     # 3x3
+    width: int
+    height: int
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["pose"] = self.pose.tolist()
+        d["K"] = self.K.tolist()
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> Keyframe:
+        return cls(int(d["stamp_ns"]), str(d["frame_id"]), np.asarray(d["pose"], np.float64),
+                   np.asarray(d["K"], np.float64), int(d["width"]), int(d["height"]))
+
+
+class MapStore:
+    """The semantic map of a process and its keyframes, shared by the mapping, rendering and
+    discovery nodes; every access holds :attr:`lock` (integration, rendering and the voxel
+    publisher run in different threads)."""
+
+    def __init__(self, semantic_map: Any = None) -> None:
+        self.map = semantic_map
+        self.keyframes: list[Keyframe] = []
+        self.lock = threading.RLock()
+        self.version = 0  # bumped on every change (voxel publisher publishes only changed maps)
+
+    def add_keyframe(self, kf: Keyframe) -> None:
+        with self.lock:
+            self.keyframes.append(kf)
+            self.version += 1
+
+    def snapshot_keyframes(self) -> list[Keyframe]:
+        with self.lock:
+            return list(self.keyframes)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Map to ``path`` and keyframes to ``<path>.keyframes.json`` (each atomically)."""
+        path = Path(path)
+        with self.lock:
+            if self.map is None:
+                raise RuntimeError("there is no map to save")
+            self.map.save(path)
+            doc = {"keyframes": [k.to_json() for k in self.keyframes]}
+        kf_path = Path(str(path) + ".keyframes.json")
+        fd, tmp = tempfile.mkstemp(prefix=f".{kf_path.name}.", suffix=".tmp", dir=kf_path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(doc, f)
+            os.replace(tmp, kf_path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    def load(self, path: str | os.PathLike, device: str = "CPU:0") -> int:
+        """Replace map and keyframes by the saved ones; returns the number of keyframes."""
+        from scim_ros.mapping.semantic_map import SemanticMap
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"map file {path} does not exist")
+        new_map = SemanticMap.load(path, device=device)
+        kf_path = Path(str(path) + ".keyframes.json")
+        kfs = []
+        if kf_path.is_file():
+            kfs = [Keyframe.from_json(d) for d in json.loads(kf_path.read_text())["keyframes"]]
+        with self.lock:
+            self.map = new_map
+            self.keyframes = kfs
+            self.version += 1
+        return len(kfs)
+
+
+def map_kwargs(v: dict[str, Any]) -> dict[str, Any]:
+    """``SemanticMap`` constructor arguments from the node parameters."""
+    threads = int(v["threads"]) or None
+    return dict(voxel_size=float(v["voxel_size"]), trunc_voxels=float(v["trunc_voxels"]),
+                depth_min=float(v["depth_min"]), depth_max=float(v["depth_max"]),
+                block_resolution=int(v["block_resolution"]), block_count=int(v["block_count"]),
+                num_classes=int(v["num_classes"]), device=str(v["map_device"]),
+                clear_radius=float(v["clear_radius"]) or None, o3d_threads=threads, torch_threads=threads,
+                render_method=str(v["render_method"]))
+
+
+def depth_to_metres(msg: Any) -> np.ndarray:
+    """Depth message (16UC1 mm / 32FC1 m) -> float32 metres, invalid (0, NaN, inf, 65535 mm) -> 0."""
+    d = cv.image_to_numpy(msg, expect=("16UC1", "mono16", "32FC1"))
+    if d.dtype == np.uint16:
+        out = d.astype(np.float32) / 1000.0
+        out[d == 65535] = 0.0
+        return out
+    out = d.astype(np.float32, copy=True)
+    out[~np.isfinite(out)] = 0.0
+    return out
+
+
+class MappingNode(Node):
+    """Thin shell around :class:`scim_ros.mapping.semantic_map.SemanticMap`."""
+
+    def __init__(self, store: MapStore | None = None, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.values = v = declare(self, PARAMS)
+        if v["camera_info_sync"] not in ("exact", "latest"):
+            raise ValueError(f"camera_info_sync must be 'exact' or 'latest', not {v['camera_info_sync']!r}")
+        self.counters = common.Counters()
+        self.store = store if store is not None else MapStore()
+        if self.store.map is None:
+            from scim_ros.mapping.semantic_map import SemanticMap
+
+            self.store.map = SemanticMap(**map_kwargs(v))
+        self.num_classes = int(v["num_classes"])
+        self.cbg = ReentrantCallbackGroup()  # every shared structure below is locked
+        qos = common.qos_from_params(v)
+        topics = ["depth", "labels", "uncertainty"] + (["color"] if v["integrate_color"] else [])
+        # one mutually exclusive group per synchronised stream and per lookup (pose, camera info): the
+        # synchroniser assumes each arrives in stamp order (FIFO); in the reentrant group two executor
+        # threads could hand it two messages of one topic out of order (the older dropped as superseded /
+        # late, or frames completed out of stamp order)
+        self.stream_groups = {t: MutuallyExclusiveCallbackGroup() for t in [*topics, "pose", "camera_info"]}
+        self.pose_source = common.PoseSource(self, v, qos, self.counters, on_pose=self._poll,
+                                             callback_group=self.stream_groups["pose"])
+        self._infos: dict[int, tuple[np.ndarray, int, int]] = {}
+        self._latest_info: tuple[np.ndarray, int, int] | None = None
+        self._info_lock = threading.Lock()
+        self.sync = common.StampSynchronizer(
+            topics, lookups={"pose": self.pose_source.lookup, "camera_info": self._info_lookup},
+            timeout_s=float(v["sync_timeout_s"]), max_pending=int(v["sync_max_pending"]),
+            callback=self._on_synced, counters=self.counters)
+        self.queue = common.BoundedQueue(int(v["integrate_queue"]), self.counters, "drop_integrate_queue_full")
+        self._work_lock = threading.Lock()
+        self._unfinished = 0  # synchronised frames not integrated (or dropped) yet
+        sub = self.create_subscription
+        g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+        sub(Image, DEPTH_TOPIC, g("depth_in", lambda m: self._add("depth", m)), qos,
+            callback_group=self.stream_groups["depth"])
+        sub(Image, LABELS_TOPIC, g("labels_in", lambda m: self._add("labels", m)), qos,
+            callback_group=self.stream_groups["labels"])
+        sub(Image, UNCERTAINTY_TOPIC, g("uncertainty_in", lambda m: self._add("uncertainty", m)), qos,
+            callback_group=self.stream_groups["uncertainty"])
+        if v["integrate_color"]:
+            sub(Image, COLOR_TOPIC, g("color_in", lambda m: self._add("color", m)), qos,
+                callback_group=self.stream_groups["color"])
+        sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
+            callback_group=self.stream_groups["camera_info"])
+        self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, common.make_qos("reliable", 1))
+        self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, common.make_qos("reliable", 100))
+        self.status = common.StatusPublisher(self, counters=self.counters)
+        self._svc_cbg = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=self._svc_cbg)
+        self.create_service(Trigger, LOAD_SERVICE, self._on_load, callback_group=self._svc_cbg)
+        self._published_version = -1
+        self._voxels_not_before = 0.0  # perf_counter time before which no voxel message is built (duty limit)
+        self._voxel_cbg = MutuallyExclusiveCallbackGroup()
+        if float(v["publish_period_s"]) > 0:
+            self.create_timer(float(v["publish_period_s"]), g("voxels", self.publish_voxels),
+                              callback_group=self._voxel_cbg)
+        self.create_timer(0.5, g("sync", self._poll), callback_group=self.cbg)  # expire waiting frames
+        self.create_timer(float(v["status_period_s"]), g("status", self.publish_status), callback_group=self.cbg)
+        self._stop = threading.Event()
+        self.worker = threading.Thread(target=self._work, name="mapping-worker", daemon=True)
+        self.worker.start()
+        self.status.publish("ready")
+
+    # ------------------------------------------------------------------ inputs (executor threads)
+    def _add(self, name: str, msg: Any) -> None:
+        self.counters.inc(f"{name}_in")
+        stamp = cv.stamp_to_ns(msg.header.stamp)
+        self.pose_source.note_frame(stamp, msg.header.frame_id)  # TF mode: the image's frame is the camera's
+        self.sync.add(name, stamp, msg)
+
+    def _on_info(self, msg: Any) -> None:
+        try:
+            info = cv.camera_info_to_intrinsics(msg)
+        except cv.ConversionError as e:
+            self.counters.inc("bad_camera_info_msgs")
+            self.get_logger().warn(f"bad camera info: {e}", throttle_duration_sec=5.0)
+            return
+        with self._info_lock:
+            self._infos[cv.stamp_to_ns(msg.header.stamp)] = info
+            while len(self._infos) > 2 * int(self.values["sync_max_pending"]) + 10:
+                del self._infos[min(self._infos)]
+            self._latest_info = info
+        self._poll()
+
+    def _info_lookup(self, stamp_ns: int) -> tuple[np.ndarray, int, int] | None:
+        with self._info_lock:
+            if self.values["camera_info_sync"] == "latest":
+                return self._latest_info
+            return self._infos.get(stamp_ns)
+
+    def _poll(self) -> None:
+        self.sync.poll()
+
+    def _on_synced(self, group: common.SyncGroup) -> None:
+        with self._work_lock:
+            self._unfinished += 1
+        if self.queue.put(group) is not None:  # the oldest waiting frame was dropped
+            self._finished()
+
+    def _finished(self) -> None:
+        with self._work_lock:
+            self._unfinished -= 1
+
+    # ------------------------------------------------------------------ integration (worker thread)
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            group = self.queue.get(timeout=0.2)
+            if group is not None:
+                try:
+                    self.integrate_group(group)
+                except Exception as e:  # never kill the worker
+                    self.counters.inc("error_integrate")
+                    self.get_logger().error(f"integration failed: {type(e).__name__}: {e}")
+                finally:
+                    self._finished()
+
+    def integrate_group(self, g: common.SyncGroup) -> bool:
+        """Convert one synchronised frame and integrate it; False (and counted) when it was dropped."""
+        from scim_ros.mapping.semantic_map import MapError, MapFullError
+
+        header = g["depth"].header
+        try:
+            depth = depth_to_metres(g["depth"])
+            labels = cv.image_to_numpy(g["labels"], expect=("mono16", "16UC1"))
+            unc = cv.image_to_numpy(g["uncertainty"], expect="32FC1")
+            color = cv.image_to_numpy(g["color"], expect="rgb8") if "color" in g.items else None
+            K, w, h = g["camera_info"]
+            pose = cv.check_pose_matrix(g["pose"], "pose")
+            for name, arr in (("labels", labels), ("uncertainty", unc), ("color", color)):
+                if arr is not None and arr.shape[:2] != depth.shape:
+                    raise cv.ConversionError(f"{name} is {arr.shape[1]}x{arr.shape[0]}, depth is "
+                                             f"{depth.shape[1]}x{depth.shape[0]}")
+            if (w, h) != (depth.shape[1], depth.shape[0]):
+                raise cv.ConversionError(f"camera info is {w}x{h}, depth is {depth.shape[1]}x{depth.shape[0]}")
+        except cv.ConversionError as e:
+            reason = "bad_pose" if "pose" in str(e) else "bad_frame"
+            self.counters.inc(f"drop_{reason}")
+            self.get_logger().warn(f"dropped frame {g.stamp_ns}: {e}", throttle_duration_sec=5.0)
+            return False
+        over = labels > self.num_classes
+        if over.any():  # e.g. novel ids 41.. of an adapted model in a 40-class map: they do not vote
+            self.counters.inc("label_pixels_out_of_range", int(over.sum()))
+            labels = np.where(over, 0, labels).astype(np.uint16)
+        try:
+            t0 = time.perf_counter()
+            with self.store.lock:
+                self.store.map.integrate(depth, K, pose, labels, unc, color)
+                self.store.add_keyframe(Keyframe(g.stamp_ns, str(header.frame_id), pose, K, w, h))
+            self.counters.inc("integrate_ms", int(round(1000 * (time.perf_counter() - t0))))
+        except MapFullError as e:
+            self.counters.inc("drop_map_full")
+            self.get_logger().error(f"dropped frame {g.stamp_ns}: {e}", throttle_duration_sec=10.0)
+            return False
+        except (MapError, ValueError) as e:
+            self.counters.inc("drop_bad_frame")
+            self.get_logger().warn(f"dropped frame {g.stamp_ns}: {e}", throttle_duration_sec=5.0)
+            return False
+        self.counters.inc("integrated")
+        self.pub_keyframes.publish(cv.matrix_to_pose_stamped(pose, header, "rclpy"))
+        return True
+
+    # ------------------------------------------------------------------ outputs
+    def publish_voxels(self, force: bool = False) -> int:
+        """Publish the map's surface voxels when the map changed and someone subscribes; returns the
+        number of points (-1: nothing sent). Only the copy of the grid's arrays holds the map lock
+        (``SemanticMap.surface_snapshot``: 22 of 83 ms per message in ``bench/bench_graph.py``); the
+        extraction works on the copy while frames integrate. It still takes CPU from them, so
+        ``voxels_max_duty`` caps the share of time spent here."""
+        t0 = time.perf_counter()
+        if not force:
+            if self.pub_voxels.get_subscription_count() == 0 or self.store.version == self._published_version:
+                return -1
+            if t0 < self._voxels_not_before:  # a change to send, but not yet: counted
+                self.counters.inc("voxel_msgs_deferred")
+                return -1
+        with self.store.lock:
+            version = self.store.version
+            snapshot = self.store.map.surface_snapshot(float(self.values["voxels_weight_threshold"]))
+        t_lock = time.perf_counter()
+        surface = snapshot.surface()
+        del snapshot
+        t1 = time.perf_counter()
+        header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
+        self.pub_voxels.publish(cv.arrays_to_pointcloud2(surface.pointcloud_fields(), header, "rclpy"))
+        t2 = time.perf_counter()
+        self._published_version = version
+        self.counters.inc("voxel_msgs")
+        self.counters.inc("voxels_lock_ms", int(round(1000 * (t_lock - t0))))  # map locked for this long
+        self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # copy + extraction
+        self.counters.inc("voxels_publish_ms", int(round(1000 * (t2 - t1))))
+        duty = min(max(float(self.values["voxels_max_duty"]), 1e-3), 1.0)
+        self._voxels_not_before = t2 + (t2 - t0) * (1.0 / duty - 1.0)
+        return len(surface)
+
+    def publish_status(self) -> None:
+        with self.store.lock:
+            stats = self.store.map.stats()
+            n_kf = len(self.store.keyframes)
+        self.status.publish("mapping", keyframes=n_kf, pending=self.sync.pending, queue=len(self.queue),
+                            map={k: stats[k] for k in ("blocks_used", "block_count", "bytes_used",
+                                                       "frames_integrated", "frames_rejected")})
+
+    # ------------------------------------------------------------------ services
+    def _on_save(self, request: Any, response: Any) -> Any:
+        path = str(self.get_parameter("map_path").value)
+        if not path:
+            response.success, response.message = False, "parameter map_path is empty: set it to a .npz file first"
+            return response
+        try:
+            self.store.save(path)
+            response.success, response.message = True, f"saved {len(self.store.keyframes)} keyframes to {path}"
+        except Exception as e:
+            response.success, response.message = False, f"saving {path} failed: {type(e).__name__}: {e}"
+        return response
+
+    def _on_load(self, request: Any, response: Any) -> Any:
+        path = str(self.get_parameter("map_path").value)
+        if not path:
+            response.success, response.message = False, "parameter map_path is empty: set it to a saved map first"
+            return response
+        try:
+            n = self.store.load(path, device=str(self.values["map_device"]))
+            response.success, response.message = True, f"loaded {path} ({n} keyframes)"
+        except Exception as e:
+            response.success, response.message = False, f"loading {path} failed: {type(e).__name__}: {e}"
+        return response
+
+    def close(self) -> None:
+        self._stop.set()
+        self.queue.close()
+        if self.worker.is_alive():
+            self.worker.join(timeout=10.0)
+
+    def drain(self, timeout: float = 30.0) -> bool:
+        """Wait until every queued frame is integrated (finalize calls this first)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self._work_lock:
+                if self._unfinished == 0:
+                    return True
+            time.sleep(0.01)
+        return False
+
+
+def main(args: list[str] | None = None) -> int:
+    """Mapping + rendering in one process (the rendering node shares the map)."""
+    from scim_ros.ros.nodes.rendering_node import RenderingNode
+
+    def make() -> list[Node]:
+        store = MapStore()
+        mapping = MappingNode(store)
+        return [mapping, RenderingNode(store)]
+
+    return common.run_node(make, args)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

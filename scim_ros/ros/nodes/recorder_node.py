@@ -1,0 +1,303 @@
+"""Bag recorder: raw subscriptions to chosen topics, written crash-safe to a rosbag2.
+
+Messages go through a bounded queue to a writer thread (:class:`scim_ros.data.bag.RecordingWriter`),
+which flushes every ``flush_period_s``: a recorder killed with SIGKILL leaves ``<bag>.partial``,
+recoverable up to the last flush. SIGINT/SIGTERM, shutdown, ``stop_on_topic`` (the player's done
+flag), ``stop_after`` (``topic:N`` message counts) or ``max_duration_s`` end the recording cleanly:
+the queue is drained, the bag finalised and the node exits 0, so a launch marked with this node as
+its end ends there.
+
+Bag timestamps: the header stamp for messages that start with a ``std_msgs/Header``
+(``timestamp: header``), else the node's clock (sim time when ``use_sim_time`` is set and the
+player publishes ``/clock``).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from scim_ros.ros import common
+from scim_ros.ros.nodes.player_node import message_class, split_topic_spec
+from scim_ros.ros.params import Param, declare
+
+PARAMS: list[Param] = [
+    Param("bag", "", "rosbag2 folder to create", read_only=True),
+    Param("storage", "mcap", "'mcap' or 'sqlite3'"),
+    Param("topics", [], "topics to record: 'name' (type from the graph) or 'name:pkg/msg/Type'"),
+    Param("all_topics", False, "record every topic discovered (except ROS internals) when 'topics' is empty"),
+    Param("force", False, "replace an existing bag (only once the new one is complete)"),
+    Param("qos_depth", 100, "subscription history depth (reliable)"),
+    Param("queue_size", 500, "bounded queue between subscriptions and the writer"),
+    Param("queue_block_s", 0.5, "how long a full queue may block a callback before the message is dropped"),
+    Param("flush_period_s", 1.0, "make recorded messages durable at this period"),
+    Param("timestamp", "header", "'header' (header stamp where the type has one) or 'receive' (node clock)"),
+    Param("discovery_period_s", 0.5, "how often to look for topics whose type is not known yet"),
+    Param("stop_on_topic", "/scim/player/done", "stop after True (Bool) / a 'done' JSON state (String) here; '' = off"),
+    Param("stop_on_type", "std_msgs/msg/Bool", "type of stop_on_topic: std_msgs/msg/Bool or std_msgs/msg/String"),
+    Param("stop_delay_s", 1.0, "keep recording this long after a stop condition (trailing outputs)"),
+    Param("stop_after", [], "stop after N messages on a topic: 'topic:N' entries"),
+    Param("max_duration_s", 0.0, "stop after this long (0: no limit)"),
+    Param("status_topic", "/scim/status", "std_msgs/String JSON progress"),
+    Param("status_period_s", 2.0, "progress report period"),
+]
+
+_INTERNAL = {"/rosout", "/parameter_events"}
+
+
+def is_done(data: Any) -> bool:
+    """Whether a ``stop_on_topic`` message says done: a Bool true, a status JSON whose ``stage`` (every
+    node's /scim/status) or ``state`` (older player / recorder reports) is ``done``, or the word itself."""
+    if isinstance(data, bool):
+        return data
+    try:
+        obj = json.loads(data)
+    except (TypeError, ValueError):
+        return str(data).strip().lower() == "done"
+    return isinstance(obj, dict) and "done" in (obj.get("stage"), obj.get("state"))
+
+
+class Recorder:
+    def __init__(self, node: Any, cfg: dict[str, Any]) -> None:
+        from std_msgs.msg import String
+
+        from scim_ros.data.bag import RecordingWriter
+
+        self.node, self.cfg, self.log = node, cfg, node.get_logger()
+        if not cfg["bag"]:
+            raise ValueError("parameter 'bag' is empty: where should the recording go?")
+        if cfg["timestamp"] not in ("header", "receive"):
+            raise ValueError(f"parameter 'timestamp' must be 'header' or 'receive', not {cfg['timestamp']!r}")
+        self.wanted: dict[str, str | None] = dict(split_topic_spec(s) for s in cfg["topics"])
+        if not self.wanted and not cfg["all_topics"]:
+            raise ValueError("no topics to record: set 'topics' (or all_topics: true)")
+        self.stop_after: dict[str, int] = {}
+        for spec in cfg["stop_after"]:
+            name, _, n = str(spec).rpartition(":")
+            if not name or not n.isdigit():
+                raise ValueError(f"stop_after entry {spec!r} is not 'topic:N'")
+            self.stop_after[name] = int(n)
+        # the writer lives in its own thread (sqlite3 connections must stay in the thread that made them)
+        self.writer = RecordingWriter(cfg["bag"], storage=cfg["storage"], force=bool(cfg["force"]), flush_every_s=0)
+        self._opened = threading.Event()
+        self.qos = common.make_qos("reliable", int(cfg["qos_depth"]))
+        self.q: queue.Queue = queue.Queue(maxsize=max(1, int(cfg["queue_size"])))
+        self.subs: dict[str, Any] = {}
+        self.types: dict[str, str] = {}
+        self.counts: dict[str, int] = {}
+        self.dropped = 0
+        self.stop = threading.Event()
+        self.stop_reason = ""
+        self.error: BaseException | None = None
+        self.t0 = time.monotonic()
+        self._stop_at: float | None = None
+        self._String = String
+        # transient-local as the other /scim/status publishers: a subscriber asking for the last stages
+        # (transient-local) would not match a volatile publisher and would never hear the recorder
+        self.status_pub = node.create_publisher(String, cfg["status_topic"], common.status_qos())
+        self._subscribe_known()
+        self._disc_timer = node.create_timer(max(0.05, float(cfg["discovery_period_s"])), self._discover)
+        self._status_timer = node.create_timer(max(0.1, float(cfg["status_period_s"])), self._report)
+        self._stop_timer = node.create_timer(0.05, self._check_stop)
+        self._stop_sub = None
+        if cfg["stop_on_topic"]:
+            latched = common.make_qos("reliable", 10, "transient_local" if cfg["stop_on_type"].endswith("Bool")
+                                      else "volatile")
+            self._stop_sub = node.create_subscription(message_class(cfg["stop_on_type"]), cfg["stop_on_topic"],
+                                                      self._on_stop_msg, latched)
+        self.thread = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
+        self.thread.start()
+        self._opened.wait()
+        if self.error is not None:
+            raise self.error
+
+    # -- subscriptions
+    def _subscribe(self, topic: str, typ: str) -> None:
+        from scim_ros.data.bag import has_header
+
+        cls = message_class(typ)
+        self.types[topic] = typ
+        self.counts.setdefault(topic, 0)
+        header = self.cfg["timestamp"] == "header" and has_header(typ)
+        self.q.put(("add", topic, typ, 0, b""))
+        self.subs[topic] = self.node.create_subscription(
+            cls, topic, lambda raw, t=topic, h=header: self._on_msg(t, h, raw), self.qos, raw=True)
+        self.log.info(f"recording {topic} [{typ}]")
+
+    def _subscribe_known(self) -> None:
+        for topic, typ in self.wanted.items():
+            if typ and topic not in self.subs:
+                self._subscribe(topic, typ)
+
+    def _discover(self) -> None:
+        if self.stop.is_set():
+            return
+        graph = dict(self.node.get_topic_names_and_types())
+        names = list(self.wanted) if self.wanted else [t for t in graph if t not in _INTERNAL
+                                                         and t != self.cfg["status_topic"]]
+        for topic in names:
+            if topic in self.subs or topic not in graph:
+                continue
+            self._subscribe(topic, self.wanted.get(topic) or graph[topic][0])
+        if self.wanted and all(t in self.subs for t in self.wanted):
+            self._disc_timer.cancel()
+
+    def _on_msg(self, topic: str, header: bool, raw: bytes) -> None:
+        from scim_ros.data.bag import BagError, header_stamp_ns
+
+        if self.stop.is_set() and self._stop_at is None:
+            return
+        stamp = None
+        if header:
+            try:
+                stamp = header_stamp_ns(raw)
+            except BagError:
+                stamp = None
+        if stamp is None:
+            stamp = self.node.get_clock().now().nanoseconds
+        try:
+            self.q.put(("msg", topic, self.types[topic], stamp, raw), timeout=float(self.cfg["queue_block_s"]))
+        except queue.Full:
+            self.dropped += 1
+            if self.dropped in (1, 10, 100) or self.dropped % 1000 == 0:
+                self.log.warning(f"queue full: {self.dropped} messages dropped so far")
+            return
+        self.counts[topic] += 1
+        n = self.stop_after.get(topic)
+        if n is not None and self.counts[topic] >= n:
+            self.request_stop(f"{n} messages on {topic}")
+
+    def _on_stop_msg(self, msg: Any) -> None:
+        if is_done(msg.data):
+            self.request_stop(f"done on {self.cfg['stop_on_topic']}")
+
+    def request_stop(self, reason: str, delay: float | None = None) -> None:
+        if self._stop_at is None and not self.stop.is_set():
+            self.stop_reason = reason
+            d = float(self.cfg["stop_delay_s"]) if delay is None else delay
+            self._stop_at = time.monotonic() + d
+            self.log.info(f"stopping in {d:.1f} s: {reason}")
+
+    def _check_stop(self) -> None:
+        now = time.monotonic()
+        if float(self.cfg["max_duration_s"]) > 0 and now - self.t0 > float(self.cfg["max_duration_s"]):
+            self.request_stop("max_duration_s", delay=0.0)
+        if self._stop_at is not None and now >= self._stop_at:
+            self.stop.set()
+
+    # -- writing
+    def _write_loop(self) -> None:
+        period = float(self.cfg["flush_period_s"])
+        last = time.monotonic()
+        try:
+            self.writer.open()
+        except BaseException as exc:
+            self.error = exc
+            self._opened.set()
+            return
+        self._opened.set()
+        try:
+            while True:
+                try:
+                    item = self.q.get(timeout=0.1)
+                except queue.Empty:
+                    item = None
+                if item is not None:
+                    if item[0] == "end":
+                        break
+                    kind, topic, typ, stamp, raw = item
+                    if kind == "add":
+                        self.writer.add_topic(topic, typ)
+                    else:
+                        self.writer.write_raw(topic, stamp, raw, typ)
+                if period > 0 and time.monotonic() - last >= period:
+                    self.writer.flush()
+                    last = time.monotonic()
+            self.writer.close()  # in this thread: sqlite3 objects may not change threads
+        except BaseException as exc:  # a writer failure ends the recording, visibly; flushed data stays
+            self.error = exc
+            self.stop.set()
+            try:
+                self.writer.abort()
+            except Exception:  # noqa: S110 - best effort, the partial folder is kept
+                pass
+
+    def _report(self) -> None:
+        try:
+            self.status_pub.publish(self._String(data=json.dumps(self.status("recording"))))
+        except Exception:  # noqa: S110 - shutting down
+            pass
+
+    def status(self, state: str) -> dict[str, Any]:
+        return {"node": self.node.get_name(), "stage": state, "state": state, "bag": str(self.cfg["bag"]),
+                "messages": sum(self.counts.values()), "dropped": self.dropped, "topics": dict(self.counts),
+                "seconds": round(time.monotonic() - self.t0, 3)}
+
+    def close(self) -> None:
+        """Stop receiving, drain the queue, finish the bag."""
+        for sub in list(self.subs.values()):
+            self.node.destroy_subscription(sub)
+        self.subs.clear()
+        if self.thread.is_alive():
+            self.q.put(("end", "", "", 0, b""))
+            self.thread.join()
+        if self.error is not None:
+            raise RuntimeError(f"recording {self.cfg['bag']} failed: {self.error}") from self.error
+        path = self.writer.path
+        self.log.info(f"wrote {path}: {self.writer.message_count} messages ({self.dropped} dropped)"
+                      + (f", stopped: {self.stop_reason}" if self.stop_reason else ""))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    args = sys.argv if argv is None else argv
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("recorder")
+    stop = threading.Event()
+    rec: Recorder | None = None
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+        if rec is not None:
+            rec.stop_reason = rec.stop_reason or signal.Signals(signum).name
+            rec.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    code = 0
+    try:
+        cfg = declare(node, PARAMS)
+        rec = Recorder(node, cfg)
+        spin.start()
+        while not stop.is_set() and not rec.stop.is_set():
+            rec.stop.wait(0.1)
+        rec.close()
+    except Exception as exc:
+        node.get_logger().error(f"recorder failed: {exc}")
+        if rec is not None and rec.thread.is_alive():
+            rec.error = rec.error or exc
+            rec.q.put(("end", "", "", 0, b""))
+            rec.thread.join(timeout=10.0)
+        code = 1
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        if spin.is_alive():
+            spin.join(timeout=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

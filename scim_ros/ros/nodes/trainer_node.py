@@ -1,0 +1,121 @@
+"""Trainer node (paper step 6, offline): fine-tune the network on a recorded pseudo-label bag.
+
+Reads a rosbag2 (``bag``) with ``/scim/pseudolabels`` + ``/camera/color/image_raw`` (matched by
+header stamp) and the class table (``/scim/pseudolabels/classes`` in the bag, or ``classes_file``),
+extends the base model's last layer by the novel classes and fine-tunes it
+(``core.training.Trainer``), writing the adapted checkpoint to ``out`` (atomically, best held-out
+epoch). Progress (epoch by epoch) goes to ``/scim/status``; the node exits when done (exit code 0,
+status ``done``) or failed (exit code 1, status ``failed`` with the reason).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from typing import Any
+
+from rclpy.node import Node
+
+from scim_ros.ros import common
+from scim_ros.ros.params import Param, declare
+
+NODE_NAME = "trainer"
+
+PARAMS: list[Param] = [
+    Param("bag", "", "recorded rosbag2 with /scim/pseudolabels and /camera/color/image_raw (required)", read_only=True),
+    Param("base_model", "", "checkpoint to extend; empty = core.segmentation.default_checkpoint_path()", read_only=True),
+    Param("out", "", "adapted checkpoint to write (.pt, required)", read_only=True),
+    Param("classes_file", "", "class table JSON when the bag has no /scim/pseudolabels/classes (empty = the bag's)", read_only=True),
+    Param("max_frames", 0, "use at most this many frames of the bag (0 = all)"),
+    Param("epochs", 8, "fine-tuning epochs"),
+    Param("lr", 1e-3, "learning rate (Adam); 1e-3 for the small CPU model (1e-4 did not learn the novel class, see core.training)"),
+    Param("batch_size", 8, "frames per batch"),
+    Param("crop", 192, "square random crop in pixels (capped to the image size)"),
+    Param("max_iters_per_epoch", 0, "cap iterations per epoch (0 = one pass over the data)"),
+    Param("freeze_bn", False, "keep the BatchNorm statistics of the base model"),
+    Param("train_backbone", False, "fine-tune the backbone too, as the paper (beyond the paper: false, the heads only, forgot less)"),
+    Param("distill", 1.0, "beyond the paper: weight of the loss that keeps the base model's answer where the pseudo-labels are silent (0 = off, the paper)"),
+    Param("device", "cpu", "torch device"),
+    Param("threads", 2, "torch threads (0 = torch's default)"),
+    Param("seed", 0, "seed of the new layer, augmentation and batch order"),
+    Param("resume", False, "continue from <out>.state when it exists"),
+]
+
+
+class TrainerNode(Node):
+    """Thin shell around ``core.training``: runs once in a worker thread, then sets :attr:`done`."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.values = v = declare(self, PARAMS)
+        for name in ("bag", "out"):
+            if not v[name]:
+                raise ValueError(f"parameter {name!r} is required (trainer_node --ros-args -p {name}:=...)")
+        self.counters = common.Counters()
+        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.done = threading.Event()
+        self.exit_code = 0
+        self.result: Any = None
+        self.worker = threading.Thread(target=self._run, name="trainer", daemon=True)
+        self.worker.start()
+
+    def _config(self) -> Any:
+        from scim_ros.adaptation.training import TrainConfig
+
+        v = self.values
+        return TrainConfig(epochs=int(v["epochs"]), lr=float(v["lr"]), batch_size=int(v["batch_size"]),
+                           crop=int(v["crop"]), seed=int(v["seed"]), device=str(v["device"]),
+                           threads=int(v["threads"]) or None, freeze_bn=bool(v["freeze_bn"]),
+                           distill=float(v["distill"]), train_backbone=bool(v["train_backbone"]),
+                           max_iters_per_epoch=int(v["max_iters_per_epoch"]) or None)
+
+    def _log(self, text: str) -> None:
+        self.get_logger().info(text)
+
+    def _run(self) -> None:
+        from scim_ros.adaptation import training
+        from scim_ros.perception import segmentation as seg
+
+        v = self.values
+        t0 = time.perf_counter()
+        try:
+            config = self._config()
+            self.status.publish("loading", 0.0, bag=v["bag"])
+            ds = training.load_pseudolabel_bag(v["bag"], classes_file=v["classes_file"] or None,
+                                               max_frames=int(v["max_frames"]) or None)
+            base = v["base_model"] or str(seg.default_checkpoint_path())
+            trainer = training.Trainer(base, ds, v["out"], config, progress=False, log=self._log)
+            if v["resume"]:
+                trainer.resume()
+            while trainer.epoch < config.epochs:
+                self.result = trainer.fit(max_epochs=1)
+                last = trainer.history[-1] if trainer.history else {}
+                self.status.publish("training", trainer.epoch / config.epochs, epoch=trainer.epoch,
+                                    epochs=config.epochs, **{k: float(x) for k, x in last.items() if k != "epoch"})
+            if self.result is None:  # resumed after the last epoch
+                self.result = trainer.fit(max_epochs=0)
+            r = self.result
+            self.status.publish("done", 1.0, checkpoint=str(r.checkpoint), best_epoch=r.best_epoch,
+                                best_score=float(r.best_score), frames=len(ds), novel_ids=list(trainer.novel_ids),
+                                seconds=round(time.perf_counter() - t0, 1))
+        except Exception as e:
+            self.exit_code = 1
+            self.get_logger().error(f"training failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
+            self.status.publish("failed", None, error=f"{type(e).__name__}: {e}")
+        finally:
+            time.sleep(0.5)  # let the last status go out before the process exits
+            self.done.set()
+
+    def close(self) -> None:
+        self.worker.join(timeout=1.0)
+
+
+def main(args: list[str] | None = None) -> int:
+    return common.run_node(TrainerNode, args)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
