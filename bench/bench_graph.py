@@ -60,8 +60,8 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     import rclpy
     from std_msgs.msg import String
 
-    from scim_ros.ros import common
     from scim_ros.ros.launcher import LaunchConfig, graph_env
+    from scim_ros.ros.qos import make_qos
 
     # the environment `scim launch` gives its nodes (LOCALHOST discovery, the transport, passive OpenMP
     # waiting), so the figure is the one users get; --transport default measures without shared memory
@@ -101,11 +101,11 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
         if d.get("state") == "done":
             done.append(d)
 
-    node.create_subscription(String, "/scim/status", on_status, common.make_qos("reliable", 50, "transient_local"))
+    node.create_subscription(String, "/scim/status", on_status, make_qos("reliable", 50, "transient_local"))
     if subscribe_voxels:  # as RViz would: the mapping node only extracts the surface for a subscriber
         from sensor_msgs.msg import PointCloud2
 
-        node.create_subscription(PointCloud2, "/scim/map/voxels", lambda m: None, common.make_qos("reliable", 1))
+        node.create_subscription(PointCloud2, "/scim/map/voxels", lambda m: None, make_qos("reliable", 1))
     try:
         start("mapping", ["--params-file", str(map_p)])
         start("segmentation", ["--params-file", str(seg_p)])

@@ -1,4 +1,4 @@
-"""scim_ros.ros.common: synchroniser, pose buffer, queues, QoS parameters (pure Python parts first)."""
+"""scim_ros.ros.runtime: synchroniser, pose buffer, queues, QoS parameters (pure Python parts first)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,10 @@ import numpy as np
 import pytest
 import yaml
 
-from scim_ros.ros.common import BoundedQueue, Counters, PoseBuffer, StampSynchronizer, parse_qos
+from scim_ros.ros.poses import PoseBuffer
+from scim_ros.ros.qos import parse_qos
+from scim_ros.ros.runtime import BoundedQueue, Counters
+from scim_ros.ros.sync import StampSynchronizer
 
 REPO = Path(__file__).resolve().parents[1]
 NODES = ["segmentation", "mapping", "rendering", "discovery", "trainer"]
@@ -206,7 +209,7 @@ def test_make_qos_profile():
     pytest.importorskip("rclpy")
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-    from scim_ros.ros.common import make_qos, qos_from_params
+    from scim_ros.ros.qos import make_qos, qos_from_params
 
     q = qos_from_params({"qos_reliability": "best_effort", "qos_depth": 3})
     assert q.reliability == ReliabilityPolicy.BEST_EFFORT and q.depth == 3
@@ -236,7 +239,8 @@ def test_status_publisher_json():
     rclpy = pytest.importorskip("rclpy")
     from std_msgs.msg import String
 
-    from scim_ros.ros.common import StatusPublisher, latched_qos
+    from scim_ros.ros.qos import latched_qos
+    from scim_ros.ros.runtime import StatusPublisher
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
@@ -262,7 +266,7 @@ def test_status_publisher_json():
 
 
 def test_guarded_counts_errors_but_not_shutdown() -> None:
-    from scim_ros.ros.common import guarded
+    from scim_ros.ros.runtime import guarded
 
     logged: list[str] = []
 

@@ -117,7 +117,7 @@ class Probe:
         from std_msgs.msg import String
         from std_srvs.srv import Trigger
 
-        from scim_ros.ros import common
+        from scim_ros.ros.qos import make_qos
 
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
@@ -129,9 +129,9 @@ class Probe:
         # volatile: matches every publisher; transient-local as well: the nodes' StatusPublisher keeps its
         # last stages, so a "ready" sent before the probe was matched still arrives (a status published
         # before both matched may arrive twice: the checks filter, they do not count)
-        self.node.create_subscription(String, "/scim/status", on_status, common.make_qos("reliable", 100))
+        self.node.create_subscription(String, "/scim/status", on_status, make_qos("reliable", 100))
         self.node.create_subscription(String, "/scim/status", on_status,
-                                      common.make_qos("reliable", 100, "transient_local"))
+                                      make_qos("reliable", 100, "transient_local"))
         self.finalize_cli = self.node.create_client(Trigger, "/scim/finalize")
         self._Trigger = Trigger
 

@@ -21,11 +21,11 @@ from std_msgs.msg import String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from scim_ros.data import conversions as cv  # noqa: E402
-from scim_ros.ros import common  # noqa: E402
+from scim_ros.ros.qos import latched_qos, make_qos  # noqa: E402
 
 pytestmark = pytest.mark.ros
 W, H = 64, 48
-STATUS_QOS = common.make_qos("reliable", 100, "transient_local")
+STATUS_QOS = make_qos("reliable", 100, "transient_local")
 
 
 class Harness:
@@ -47,11 +47,11 @@ class Harness:
 
     def listen(self, topic: str, msg_type: Any, qos: Any = None) -> list[Any]:
         box = self.got.setdefault(topic, [])
-        self.probe.create_subscription(msg_type, topic, box.append, qos or common.make_qos("reliable", 100))
+        self.probe.create_subscription(msg_type, topic, box.append, qos or make_qos("reliable", 100))
         return box
 
     def pub(self, topic: str, msg_type: Any) -> Any:
-        return self.probe.create_publisher(msg_type, topic, common.make_qos("reliable", 100))
+        return self.probe.create_publisher(msg_type, topic, make_qos("reliable", 100))
 
     def spin_until(self, cond: Callable[[], bool], timeout: float = 20.0) -> bool:
         end = time.monotonic() + timeout
@@ -469,7 +469,7 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
                                parameter_overrides=overrides(**DISCOVERY_OVERRIDES)))
     pseudo = h.listen("/scim/pseudolabels", Image)
     clusters = h.listen("/scim/clusters", Image)
-    classes = h.listen("/scim/pseudolabels/classes", String, common.latched_qos())
+    classes = h.listen("/scim/pseudolabels/classes", String, latched_qos())
     status = h.listen("/scim/status", String, STATUS_QOS)
     keyframes = h.listen("/scim/map/keyframes", PoseStamped)
     cli = h.probe.create_client(Trigger, "/scim/finalize")
@@ -563,8 +563,8 @@ def test_mapping_accepts_odometry_poses_auto_typed(h):
 
 
 def test_pose_source_tf_without_tf2_fails_clearly(h):
-    from scim_ros.ros.common import tf2_available
     from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.poses import tf2_available
 
     if tf2_available():
         pytest.skip("tf2_ros is installed here")

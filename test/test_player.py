@@ -198,7 +198,7 @@ def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Image
 
-    from scim_ros.ros import common
+    from scim_ros.ros.qos import make_qos
 
     stamps = sorted(bag_images(small_bag))
     ctx = rclpy.Context()
@@ -209,7 +209,7 @@ def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
     node.create_subscription(Image, "/camera/color/image_raw",
                              lambda m: seen.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
                                                     node.get_clock().now().nanoseconds)),
-                             common.make_qos("reliable", 100))
+                             make_qos("reliable", 100))
     ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     stop_spin = threading.Event()

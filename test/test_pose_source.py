@@ -1,4 +1,4 @@
-"""scim_ros.ros.common.PoseSource: camera poses from TF (with a stand-in ``tf2_ros``) and from the pose
+"""scim_ros.ros.poses.PoseSource: camera poses from TF (with a stand-in ``tf2_ros``) and from the pose
 topic (PoseStamped / Odometry), on a real rclpy node.
 
 tf2_ros is not on PyPI, so the TF path is exercised against a small fake module installed into
@@ -25,8 +25,11 @@ from geometry_msgs.msg import TransformStamped  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from scim_ros.data import conversions as cv  # noqa: E402
-from scim_ros.ros import common  # noqa: E402
-from scim_ros.ros.common import POSE_PARAMS, Counters, PoseSource, StampSynchronizer  # noqa: E402
+from scim_ros.ros import poses  # noqa: E402
+from scim_ros.ros.poses import POSE_PARAMS, PoseSource  # noqa: E402
+from scim_ros.ros.qos import make_qos  # noqa: E402
+from scim_ros.ros.runtime import Counters  # noqa: E402
+from scim_ros.ros.sync import StampSynchronizer  # noqa: E402
 
 STAMPS = [1_000_000_000, 1_033_333_333, 1_066_666_666, 2_000_000_123]
 
@@ -184,7 +187,7 @@ def values(**over) -> dict:
 
 
 def tf_source(node, counters: Counters | None = None, **over) -> tuple[PoseSource, FakeBuffer]:
-    ps = PoseSource(node, values(pose_source="tf", **over), common.make_qos(), counters or Counters())
+    ps = PoseSource(node, values(pose_source="tf", **over), make_qos(), counters or Counters())
     return ps, FAKE.buffers[-1]
 
 
@@ -327,30 +330,30 @@ def test_transform_to_matrix_accepts_transform_and_matches_pose():
 
 def test_tf_without_tf2_ros_is_clear_runtime_error(monkeypatch, node):
     monkeypatch.setitem(sys.modules, "tf2_ros", None)  # import tf2_ros -> ImportError, even on a full install
-    assert not common.tf2_available()
+    assert not poses.tf2_available()
     with pytest.raises(RuntimeError, match="pose_source is 'tf' but tf2_ros does not import.*pose_source:=topic"):
-        PoseSource(node, values(pose_source="tf"), common.make_qos(), Counters())
+        PoseSource(node, values(pose_source="tf"), make_qos(), Counters())
 
 
 def test_tf2_available_with_fake(fake_tf2):
-    assert common.tf2_available()
+    assert poses.tf2_available()
 
 
 @pytest.mark.parametrize("bad", ["tff", "", "odometry", "TF2"])
 def test_invalid_pose_source_is_value_error(node, bad):
     with pytest.raises(ValueError, match="pose_source must be 'topic' or 'tf'"):
-        PoseSource(node, values(pose_source=bad), common.make_qos(), Counters())
+        PoseSource(node, values(pose_source=bad), make_qos(), Counters())
 
 
 def test_invalid_pose_type_is_value_error(node):
     with pytest.raises(ValueError, match="pose_type must be one of"):
-        PoseSource(node, values(pose_type="twist"), common.make_qos(), Counters())
+        PoseSource(node, values(pose_type="twist"), make_qos(), Counters())
 
 
 def test_pose_source_is_case_insensitive(fake_tf2, node):
     ps, _ = tf_source(node)
     assert ps.source == "tf"
-    ps = PoseSource(node, values(pose_source="TF"), common.make_qos(), Counters())
+    ps = PoseSource(node, values(pose_source="TF"), make_qos(), Counters())
     assert ps.source == "tf" and ps._tf_buffer is FAKE.buffers[-1]
 
 
@@ -366,11 +369,11 @@ def test_topic_pose_stamped_and_odometry_agree_with_tf(fake_tf2, node):
     counters = Counters()
     notified = []
     src_ps = PoseSource(node, values(pose_topic="/pose_source_test/pose", pose_type="pose_stamped"),
-                        common.make_qos(), counters, on_pose=lambda: notified.append(1))
+                        make_qos(), counters, on_pose=lambda: notified.append(1))
     src_odom = PoseSource(node, values(pose_topic="/pose_source_test/odom", pose_type="auto"),
-                          common.make_qos(), counters)
-    pub_ps = node.create_publisher(PoseStamped, "/pose_source_test/pose", common.make_qos())
-    pub_odom = node.create_publisher(Odometry, "/pose_source_test/odom", common.make_qos())
+                          make_qos(), counters)
+    pub_ps = node.create_publisher(PoseStamped, "/pose_source_test/pose", make_qos())
+    pub_odom = node.create_publisher(Odometry, "/pose_source_test/odom", make_qos())
     msgs = []
     for s, (q, t) in poses.items():
         header = cv.make_header(s, "map", "rclpy")
@@ -447,7 +450,7 @@ def _run_mapping_on_tf(camera_frame: str) -> None:
         buf.set_transform(make_tf(nan, "map", "camera", (0.0, 0.0, 0.0, 1.0), (float("nan"), 0, 0)), "test")
         types_ = {mn.DEPTH_TOPIC: Image, mn.LABELS_TOPIC: Image, mn.UNCERTAINTY_TOPIC: Image,
                   mn.INFO_TOPIC: CameraInfo}
-        pubs = {k: probe.create_publisher(v, k, common.make_qos("reliable", 100)) for k, v in types_.items()}
+        pubs = {k: probe.create_publisher(v, k, make_qos("reliable", 100)) for k, v in types_.items()}
 
         def spin_until(cond, timeout: float) -> bool:
             end = time.monotonic() + timeout

@@ -45,10 +45,11 @@ from std_srvs.srv import Trigger
 
 from scim_ros.data import conversions as cv
 from scim_ros.discovery.pipeline import DiscoveryConfig
-from scim_ros.ros import common
+from scim_ros.ros import runtime
 from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
 from scim_ros.ros.nodes.rendering_node import RenderingNode
 from scim_ros.ros.params import Param, declare
+from scim_ros.ros.qos import QOS_PARAMS, latched_qos, make_qos, qos_from_params
 
 NODE_NAME = "discovery"
 COLOR_TOPIC = "/camera/color/image_raw"
@@ -93,7 +94,7 @@ PARAMS: list[Param] = [
     Param("publish_clusters", True, "also publish /scim/clusters"),
     Param("ack_timeout_s", 2.0, "after each published result image wait up to this long for subscribers to "
                                 "acknowledge it (so a reliable recorder loses none; 0 = no wait)"),
-    *common.QOS_PARAMS,
+    *QOS_PARAMS,
 ]
 
 
@@ -137,7 +138,7 @@ class _Frame:
 class FrameBuffer:
     """Per-stamp colour / labels / features of the stream, bounded (oldest stamp dropped first)."""
 
-    def __init__(self, max_frames: int, counters: common.Counters) -> None:
+    def __init__(self, max_frames: int, counters: runtime.Counters) -> None:
         self.max_frames = int(max_frames)
         self.counters = counters
         self._frames: collections.OrderedDict[int, _Frame] = collections.OrderedDict()
@@ -171,7 +172,7 @@ class DiscoveryNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         self.values = v = declare(self, PARAMS)
         self.store, self.renderer, self.mapping = store, renderer, mapping
-        self.counters = common.Counters()
+        self.counters = runtime.Counters()
         discovery_config(v, 1.0).validate()  # bad parameters fail at start, not at finalize
         if segmenter is None:
             from scim_ros.perception import segmentation as seg
@@ -183,16 +184,16 @@ class DiscoveryNode(Node):
         self.delta = resolve_delta(str(v["delta"]), segmenter)
         self.frames = FrameBuffer(int(v["max_frames"]), self.counters)
         cbg = ReentrantCallbackGroup()
-        qos = common.qos_from_params(v)
-        g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+        qos = qos_from_params(v)
+        g = lambda name, fn: runtime.guarded(self, self.counters, name, fn)  # noqa: E731
         self.create_subscription(Image, COLOR_TOPIC, g("color_in", self._on_color), qos, callback_group=cbg)
         self.create_subscription(Image, LABELS_TOPIC, g("labels_in", self._on_labels), qos, callback_group=cbg)
         self.create_subscription(Image, FEATURES_TOPIC, g("features_in", self._on_features), qos, callback_group=cbg)
-        out_qos = common.make_qos("reliable", 100)
+        out_qos = make_qos("reliable", 100)
         self.pub_pseudo = self.create_publisher(Image, PSEUDO_TOPIC, out_qos)
         self.pub_clusters = self.create_publisher(Image, CLUSTERS_TOPIC, out_qos)
-        self.pub_classes = self.create_publisher(String, CLASSES_TOPIC, common.latched_qos())
-        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.pub_classes = self.create_publisher(String, CLASSES_TOPIC, latched_qos())
+        self.status = runtime.StatusPublisher(self, counters=self.counters)
         self.create_service(Trigger, FINALIZE_SERVICE, g("finalize", self._on_finalize),
                             callback_group=MutuallyExclusiveCallbackGroup())
         self._run_lock = threading.Lock()
@@ -350,7 +351,7 @@ def make_mapper(**node_kwargs: Any) -> list[Node]:
 
 
 def main(args: list[str] | None = None) -> int:
-    return common.run_node(make_mapper, args, threads=4)
+    return runtime.run_node(make_mapper, args, threads=4)
 
 
 if __name__ == "__main__":

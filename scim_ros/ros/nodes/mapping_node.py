@@ -2,7 +2,7 @@
 
 Synchronises, by header stamp, ``/camera/depth/image_raw`` (16UC1 mm or 32FC1 m),
 ``/scim/semantics/labels`` (mono16), ``/scim/semantics/uncertainty`` (32FC1), the camera pose
-(``/camera/pose`` PoseStamped / Odometry, or TF; see ``common.POSE_PARAMS``) and
+(``/camera/pose`` PoseStamped / Odometry, or TF; see ``poses.POSE_PARAMS``) and
 ``/camera/color/camera_info`` (exact stamp, or the latest one with ``camera_info_sync: latest``),
 with a bounded wait; every dropped item is counted per reason on ``/scim/status``. Synchronised
 frames go through a bounded queue to a worker thread that calls ``SemanticMap.integrate``; bad
@@ -43,8 +43,9 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from scim_ros.data import conversions as cv
-from scim_ros.ros import common
+from scim_ros.ros import poses, runtime, sync
 from scim_ros.ros.params import Param, declare
+from scim_ros.ros.qos import QOS_PARAMS, make_qos, qos_from_params
 
 NODE_NAME = "mapping"
 DEPTH_TOPIC = "/camera/depth/image_raw"
@@ -86,8 +87,8 @@ PARAMS: list[Param] = [
     Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure", read_only=True),
     Param("frame_id", "map", "frame of /scim/map/voxels"),
     Param("status_period_s", 2.0, "seconds between /scim/status messages"),
-    *common.POSE_PARAMS,
-    *common.QOS_PARAMS,
+    *poses.POSE_PARAMS,
+    *QOS_PARAMS,
 ]
 
 
@@ -203,7 +204,7 @@ class MappingNode(Node):
         self.values = v = declare(self, PARAMS)
         if v["camera_info_sync"] not in ("exact", "latest"):
             raise ValueError(f"camera_info_sync must be 'exact' or 'latest', not {v['camera_info_sync']!r}")
-        self.counters = common.Counters()
+        self.counters = runtime.Counters()
         self.store = store if store is not None else MapStore()
         if self.store.map is None:
             from scim_ros.mapping.semantic_map import SemanticMap
@@ -211,27 +212,27 @@ class MappingNode(Node):
             self.store.map = SemanticMap(**map_kwargs(v))
         self.num_classes = int(v["num_classes"])
         self.cbg = ReentrantCallbackGroup()  # every shared structure below is locked
-        qos = common.qos_from_params(v)
+        qos = qos_from_params(v)
         topics = ["depth", "labels", "uncertainty"] + (["color"] if v["integrate_color"] else [])
         # one mutually exclusive group per synchronised stream and per lookup (pose, camera info): the
         # synchroniser assumes each arrives in stamp order (FIFO); in the reentrant group two executor
         # threads could hand it two messages of one topic out of order (the older dropped as superseded /
         # late, or frames completed out of stamp order)
         self.stream_groups = {t: MutuallyExclusiveCallbackGroup() for t in [*topics, "pose", "camera_info"]}
-        self.pose_source = common.PoseSource(self, v, qos, self.counters, on_pose=self._poll,
+        self.pose_source = poses.PoseSource(self, v, qos, self.counters, on_pose=self._poll,
                                              callback_group=self.stream_groups["pose"])
         self._infos: dict[int, tuple[np.ndarray, int, int]] = {}
         self._latest_info: tuple[np.ndarray, int, int] | None = None
         self._info_lock = threading.Lock()
-        self.sync = common.StampSynchronizer(
+        self.sync = sync.StampSynchronizer(
             topics, lookups={"pose": self.pose_source.lookup, "camera_info": self._info_lookup},
             timeout_s=float(v["sync_timeout_s"]), max_pending=int(v["sync_max_pending"]),
             callback=self._on_synced, counters=self.counters)
-        self.queue = common.BoundedQueue(int(v["integrate_queue"]), self.counters, "drop_integrate_queue_full")
+        self.queue = runtime.BoundedQueue(int(v["integrate_queue"]), self.counters, "drop_integrate_queue_full")
         self._work_lock = threading.Lock()
         self._unfinished = 0  # synchronised frames not integrated (or dropped) yet
         sub = self.create_subscription
-        g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+        g = lambda name, fn: runtime.guarded(self, self.counters, name, fn)  # noqa: E731
         sub(Image, DEPTH_TOPIC, g("depth_in", lambda m: self._add("depth", m)), qos,
             callback_group=self.stream_groups["depth"])
         sub(Image, LABELS_TOPIC, g("labels_in", lambda m: self._add("labels", m)), qos,
@@ -243,9 +244,9 @@ class MappingNode(Node):
                 callback_group=self.stream_groups["color"])
         sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
             callback_group=self.stream_groups["camera_info"])
-        self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, common.make_qos("reliable", 1))
-        self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, common.make_qos("reliable", 100))
-        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, make_qos("reliable", 1))
+        self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, make_qos("reliable", 100))
+        self.status = runtime.StatusPublisher(self, counters=self.counters)
         self._svc_cbg = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=self._svc_cbg)
         self.create_service(Trigger, LOAD_SERVICE, self._on_load, callback_group=self._svc_cbg)
@@ -292,7 +293,7 @@ class MappingNode(Node):
     def _poll(self) -> None:
         self.sync.poll()
 
-    def _on_synced(self, group: common.SyncGroup) -> None:
+    def _on_synced(self, group: sync.SyncGroup) -> None:
         with self._work_lock:
             self._unfinished += 1
         if self.queue.put(group) is not None:  # the oldest waiting frame was dropped
@@ -315,7 +316,7 @@ class MappingNode(Node):
                 finally:
                     self._finished()
 
-    def integrate_group(self, g: common.SyncGroup) -> bool:
+    def integrate_group(self, g: sync.SyncGroup) -> bool:
         """Convert one synchronised frame and integrate it; False (and counted) when it was dropped."""
         from scim_ros.mapping.semantic_map import MapError, MapFullError
 
@@ -452,7 +453,7 @@ def main(args: list[str] | None = None) -> int:
         mapping = MappingNode(store)
         return [mapping, RenderingNode(store)]
 
-    return common.run_node(make, args)
+    return runtime.run_node(make, args)
 
 
 if __name__ == "__main__":

@@ -24,8 +24,8 @@ import threading
 import time
 from typing import Any
 
-from scim_ros.ros import common
 from scim_ros.ros.params import Param, declare
+from scim_ros.ros.qos import latched_qos, make_qos
 
 PARAMS: list[Param] = [
     Param("bag", "", "rosbag2 folder to play", read_only=True),
@@ -103,7 +103,7 @@ class Player:
         self.total_frames = self.info.topics.get(cfg["frame_topic"], ("", 0))[1]
         if cfg["max_frames"] > 0:
             self.total_frames = min(self.total_frames, int(cfg["max_frames"]))
-        qos = common.make_qos("reliable", int(cfg["qos_depth"]))
+        qos = make_qos("reliable", int(cfg["qos_depth"]))
         self.pubs = {t: node.create_publisher(message_class(self.info.topics[t][0]), t, qos) for t in topics}
         self.clock_pub = None
         if cfg["publish_clock"]:
@@ -111,7 +111,7 @@ class Player:
 
             self.clock_pub = node.create_publisher(Clock, "/clock", 10)
             self._Clock = Clock
-        latched = common.latched_qos()
+        latched = latched_qos()
         self.done_pub = node.create_publisher(Bool, cfg["done_topic"], latched)
         self.status_pub = node.create_publisher(String, cfg["status_topic"], latched)
         self._Bool, self._String = Bool, String
@@ -132,7 +132,7 @@ class Player:
     # -- acknowledgements
     def _subscribe_acks(self) -> None:
 
-        qos = common.make_qos("reliable", max(10, int(self.cfg["max_in_flight"]) * 4))
+        qos = make_qos("reliable", max(10, int(self.cfg["max_in_flight"]) * 4))
         deadline = time.monotonic() + float(self.cfg["startup_timeout_s"])
         for name, typ in self._wait_specs:
             while typ is None and time.monotonic() < deadline and not self.stop.is_set():
@@ -238,7 +238,7 @@ class Player:
     # -- reporting
     def status(self, state: str) -> dict[str, Any]:
         dt = max(1e-9, time.monotonic() - self.t_start)
-        # "stage" as every node's /scim/status (common.StatusPublisher); "state" kept for older readers
+        # "stage" as every node's /scim/status (runtime.StatusPublisher); "state" kept for older readers
         return {"node": self.node.get_name(), "stage": state, "state": state, "mode": self.cfg["mode"],
                 "bag": str(self.cfg["bag"]), "frames": self.frames, "total_frames": self.total_frames, "acknowledged": self.acked,
                 "in_flight": len(self.pending), "timeouts": self.timeouts, "messages": self.messages,

@@ -22,9 +22,9 @@ import threading
 import time
 from typing import Any
 
-from scim_ros.ros import common
 from scim_ros.ros.nodes.player_node import message_class, split_topic_spec
 from scim_ros.ros.params import Param, declare
+from scim_ros.ros.qos import make_qos, status_qos
 
 PARAMS: list[Param] = [
     Param("bag", "", "rosbag2 folder to create", read_only=True),
@@ -85,7 +85,7 @@ class Recorder:
         # the writer lives in its own thread (sqlite3 connections must stay in the thread that made them)
         self.writer = RecordingWriter(cfg["bag"], storage=cfg["storage"], force=bool(cfg["force"]), flush_every_s=0)
         self._opened = threading.Event()
-        self.qos = common.make_qos("reliable", int(cfg["qos_depth"]))
+        self.qos = make_qos("reliable", int(cfg["qos_depth"]))
         self.q: queue.Queue = queue.Queue(maxsize=max(1, int(cfg["queue_size"])))
         self.subs: dict[str, Any] = {}
         self.types: dict[str, str] = {}
@@ -99,14 +99,14 @@ class Recorder:
         self._String = String
         # transient-local as the other /scim/status publishers: a subscriber asking for the last stages
         # (transient-local) would not match a volatile publisher and would never hear the recorder
-        self.status_pub = node.create_publisher(String, cfg["status_topic"], common.status_qos())
+        self.status_pub = node.create_publisher(String, cfg["status_topic"], status_qos())
         self._subscribe_known()
         self._disc_timer = node.create_timer(max(0.05, float(cfg["discovery_period_s"])), self._discover)
         self._status_timer = node.create_timer(max(0.1, float(cfg["status_period_s"])), self._report)
         self._stop_timer = node.create_timer(0.05, self._check_stop)
         self._stop_sub = None
         if cfg["stop_on_topic"]:
-            latched = common.make_qos("reliable", 10, "transient_local" if cfg["stop_on_type"].endswith("Bool")
+            latched = make_qos("reliable", 10, "transient_local" if cfg["stop_on_type"].endswith("Bool")
                                       else "volatile")
             self._stop_sub = node.create_subscription(message_class(cfg["stop_on_type"]), cfg["stop_on_topic"],
                                                       self._on_stop_msg, latched)

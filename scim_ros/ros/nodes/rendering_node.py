@@ -32,9 +32,10 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 
 from scim_ros.data import conversions as cv
-from scim_ros.ros import common
+from scim_ros.ros import runtime
 from scim_ros.ros.nodes.mapping_node import INFO_TOPIC, Keyframe, MapStore
 from scim_ros.ros.params import Param, declare
+from scim_ros.ros.qos import QOS_PARAMS, make_qos, qos_from_params
 
 NODE_NAME = "rendering"
 RENDER_TOPICS = {"depth": "/scim/render/depth", "labels": "/scim/render/labels",
@@ -49,7 +50,7 @@ PARAMS: list[Param] = [
     Param("publish_depth", 100, "history depth of the render publishers (reliable)"),
     Param("ack_timeout_s", 2.0, "after each published rendering wait up to this long for subscribers to "
                                 "acknowledge it (paces bursts so no reliable subscriber loses one; 0 = no wait)"),
-    *common.QOS_PARAMS,
+    *QOS_PARAMS,
 ]
 
 
@@ -59,7 +60,7 @@ class RenderingNode(Node):
     def __init__(self, store: MapStore | None = None, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
         self.values = v = declare(self, PARAMS)
-        self.counters = common.Counters()
+        self.counters = runtime.Counters()
         if store is None:
             store = MapStore()
             if not v["map_path"]:
@@ -68,16 +69,16 @@ class RenderingNode(Node):
             n = store.load(v["map_path"], device=str(v["map_device"]))
             self.get_logger().info(f"loaded {v['map_path']} with {n} keyframes")
         self.store = store
-        qos_out = common.make_qos("reliable", int(v["publish_depth"]))
+        qos_out = make_qos("reliable", int(v["publish_depth"]))
         self.pubs = {k: self.create_publisher(Image, t, qos_out) for k, t in RENDER_TOPICS.items()}
         self.ack_timeout = float(v["ack_timeout_s"])
-        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.status = runtime.StatusPublisher(self, counters=self.counters)
         self._cbg = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, KEYFRAMES_SERVICE, self._on_render_keyframes, callback_group=self._cbg)
         self._latest_info: tuple[np.ndarray, int, int] | None = None
         if v["render_requests"]:
-            qos = common.qos_from_params(v)
-            g = lambda name, fn: common.guarded(self, self.counters, name, fn)  # noqa: E731
+            qos = qos_from_params(v)
+            g = lambda name, fn: runtime.guarded(self, self.counters, name, fn)  # noqa: E731
             self.create_subscription(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
                                      callback_group=self._cbg)
             self.create_subscription(PoseStamped, REQUEST_TOPIC, g("request", self._on_request), qos,
@@ -166,7 +167,7 @@ class RenderingNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Standalone: renders a saved map (``map_path``) on request."""
-    return common.run_node(RenderingNode, args)
+    return runtime.run_node(RenderingNode, args)
 
 
 if __name__ == "__main__":

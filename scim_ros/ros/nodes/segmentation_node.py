@@ -23,8 +23,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 
 from scim_ros.data import conversions as cv
-from scim_ros.ros import common
+from scim_ros.ros import runtime
 from scim_ros.ros.params import Param, declare
+from scim_ros.ros.qos import QOS_PARAMS, make_qos, qos_from_params
 
 NODE_NAME = "segmentation"
 COLOR_TOPIC = "/camera/color/image_raw"
@@ -42,7 +43,7 @@ PARAMS: list[Param] = [
     Param("feature_every", 5, "publish /scim/semantics/features for every k-th processed frame (0 = never)"),
     Param("uncertainty", "", "uncertainty method override ('sml', 'maxlogit', 'entropy'); empty = the checkpoint's"),
     Param("status_period_s", 2.0, "seconds between /scim/status messages"),
-    *common.QOS_PARAMS,
+    *QOS_PARAMS,
 ]
 
 
@@ -59,7 +60,7 @@ class SegmentationNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         self.values = declare(self, PARAMS)
         v = self.values
-        self.counters = common.Counters()
+        self.counters = runtime.Counters()
         self.feature_every = int(v["feature_every"])
         if self.feature_every < 0:
             raise ValueError(f"feature_every must be >= 0, not {self.feature_every}")
@@ -74,17 +75,17 @@ class SegmentationNode(Node):
             self.get_logger().info(f"loaded {path} on {v['device']}: {segmenter.num_classes} classes "
                                    f"(ids {min(segmenter.class_ids)}..{max(segmenter.class_ids)})")
         self.segmenter = segmenter
-        self.queue = common.BoundedQueue(int(v["queue_size"]), self.counters, "drop_queue_full")
-        qos = common.qos_from_params(v)
-        out_qos = common.make_qos("reliable", 10)
+        self.queue = runtime.BoundedQueue(int(v["queue_size"]), self.counters, "drop_queue_full")
+        qos = qos_from_params(v)
+        out_qos = make_qos("reliable", 10)
         self.pub_labels = self.create_publisher(Image, LABELS_TOPIC, out_qos)
         self.pub_unc = self.create_publisher(Image, UNCERTAINTY_TOPIC, out_qos)
         self.pub_feat = self.create_publisher(Image, FEATURES_TOPIC, out_qos)
-        self.sub = self.create_subscription(Image, COLOR_TOPIC, common.guarded(self, self.counters, "color_in",
+        self.sub = self.create_subscription(Image, COLOR_TOPIC, runtime.guarded(self, self.counters, "color_in",
                                                                                self._on_color), qos)
-        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.status = runtime.StatusPublisher(self, counters=self.counters)
         self.status_timer = self.create_timer(float(v["status_period_s"]),
-                                               common.guarded(self, self.counters, "status", self._publish_status))
+                                               runtime.guarded(self, self.counters, "status", self._publish_status))
         self.processed = 0
         self.infer_s = 0.0
         self._stop = threading.Event()
@@ -161,7 +162,7 @@ class SegmentationNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return common.run_node(SegmentationNode, args)
+    return runtime.run_node(SegmentationNode, args)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from typing import Any
 
 from rclpy.node import Node
 
-from scim_ros.ros import common
+from scim_ros.ros import runtime
 from scim_ros.ros.params import Param, declare
 
 NODE_NAME = "trainer"
@@ -52,8 +52,8 @@ class TrainerNode(Node):
         for name in ("bag", "out"):
             if not v[name]:
                 raise ValueError(f"parameter {name!r} is required (trainer_node --ros-args -p {name}:=...)")
-        self.counters = common.Counters()
-        self.status = common.StatusPublisher(self, counters=self.counters)
+        self.counters = runtime.Counters()
+        self.status = runtime.StatusPublisher(self, counters=self.counters)
         self.done = threading.Event()
         self.exit_code = 0
         self.result: Any = None
@@ -112,7 +112,7 @@ class TrainerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return common.run_node(TrainerNode, args)
+    return runtime.run_node(TrainerNode, args)
 
 
 if __name__ == "__main__":
