@@ -12,11 +12,9 @@ nodes:
   - name: player
     module: scim_ros.ros.nodes.player_node
     parameters:
-      - player.yaml
-      - mode: lossless
-        # a frame is done when the mapper has integrated it (paces by the slowest stage)
-        wait_for_topics: ["/scim/map/keyframes"]
-        max_in_flight: 2
+      # lossless (the default mode): a frame is done when the mapper has integrated it (paces by the
+      # slowest stage)
+      - wait_for_topics: ["/scim/map/keyframes"]
         # colour subscribers to wait for before the first frame (segmentation, discovery, recorder): none may miss a frame
         wait_for_subscribers: 3
         start_delay_s: 1.0     # the other topics of those nodes match a moment later
@@ -25,7 +23,6 @@ nodes:
   - name: segmentation
     module: scim_ros.ros.nodes.segmentation_node
     parameters:
-      - segmentation.yaml
       # the features of every frame: the finalize step's dense assignment then needs no second network pass
       # in the mapper (a short trajectory: 150 maps of 96 x 30 x 40 floats, 69 MB)
       - feature_every: 1
@@ -34,12 +31,10 @@ nodes:
   - name: mapper
     module: scim_ros.ros.nodes.discovery_node
     ros_nodes: [mapping, rendering, discovery]
-    parameters: [mapping.yaml, rendering.yaml, discovery.yaml]
 
   - name: recorder
     module: scim_ros.ros.nodes.recorder_node
     parameters:
-      - recorder.yaml
       - bag: runs/demo/pseudolabels_bag
         topics:
           - /camera/color/image_raw:sensor_msgs/msg/Image

@@ -1,7 +1,8 @@
 # The online SCIM graph: bag player -> pipeline nodes -> recorder.
 #   scim launch config/graph_online.yaml -p player.bag=bags/NAME -p recorder.bag=runs/NAME/outputs
 #   ros2 launch scim_ros scim.launch.py config:=graph_online.yaml params:="player.bag=bags/NAME;recorder.bag=runs/NAME/outputs"  (full ROS install)
-# Parameter files are looked up next to this file; dicts override them (last wins).
+# Every node starts from its settings' defaults (docs/parameters.md); the dicts below override them and
+# `-p NODE.PARAM=VALUE` overrides those. Parameter files (names or paths) may be listed too.
 launch:
   transport: shm           # shm: Fast DDS shared memory only (config/fastdds_shm.xml); default: UDP (multi-host)
   domain_id: null          # null: keep $ROS_DOMAIN_ID (or pick one for this launch)
@@ -12,10 +13,7 @@ nodes:
   - name: player
     module: scim_ros.ros.nodes.player_node
     parameters:
-      - player.yaml
-      - mode: lossless
-        wait_for_topics: ["/scim/map/keyframes"]   # integrated by the mapper
-        max_in_flight: 2
+      - wait_for_topics: ["/scim/map/keyframes"]   # integrated by the mapper
         # colour subscribers to wait for before the first frame (segmentation, discovery, recorder): none may miss a frame
         wait_for_subscribers: 3
         start_delay_s: 1.0     # the other topics of those nodes match a moment later
@@ -23,19 +21,16 @@ nodes:
 
   - name: segmentation
     module: scim_ros.ros.nodes.segmentation_node
-    parameters: [segmentation.yaml]
 
   # The mapper process: three rclpy nodes (mapping, rendering, discovery) around one map; it is not
   # renamed and its parameters are keyed by those node names (docs/architecture.md).
   - name: mapper
     module: scim_ros.ros.nodes.discovery_node
     ros_nodes: [mapping, rendering, discovery]
-    parameters: [mapping.yaml, rendering.yaml, discovery.yaml]
 
   - name: recorder
     module: scim_ros.ros.nodes.recorder_node
     parameters:
-      - recorder.yaml
       - bag: runs/online/outputs
         topics:
           # the colour frames too: with them this bag is what `scim train` / the trainer node fine-tune on

@@ -217,24 +217,6 @@ def test_make_qos_profile():
     assert q.reliability == ReliabilityPolicy.RELIABLE and q.durability == DurabilityPolicy.TRANSIENT_LOCAL
 
 
-# ------------------------------------------------------------------ parameters vs config yaml
-@pytest.mark.parametrize("name", NODES)
-def test_params_mirror_config_yaml(name):
-    """Every PARAMS entry of a node is in config/<node>.yaml with the same default, and vice versa."""
-    mod = importlib.import_module(f"scim_ros.ros.nodes.{name}_node")
-    doc = yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text())
-    node_name = mod.NODE_NAME
-    assert list(doc) == [node_name], f"config/{name}.yaml must be keyed by the node name {node_name}"
-    ros_params = doc[node_name]["ros__parameters"]
-    declared = {p.name: p.default for p in mod.PARAMS}
-    assert len(declared) == len(mod.PARAMS), "PARAMS names repeat"
-    assert set(ros_params) == set(declared), (set(ros_params) ^ set(declared))
-    for k, v in declared.items():
-        assert ros_params[k] == v and type(ros_params[k]) is type(v), (k, ros_params[k], v)
-    for p in mod.PARAMS:
-        assert p.description.strip(), f"{name}: parameter {p.name} has no description"
-
-
 def test_status_publisher_json():
     rclpy = pytest.importorskip("rclpy")
     from std_msgs.msg import String

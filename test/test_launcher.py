@@ -170,14 +170,6 @@ def test_ros2_launch_file_matches_yaml() -> None:
         assert f'"{s["executable"].removesuffix("_node")}"' in setup
 
 
-def test_node_param_files_match_params_tables() -> None:
-    from scim_ros.ros.nodes import player_node, recorder_node
-
-    for mod, name in ((player_node, "player"), (recorder_node, "recorder")):
-        data = yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text())
-        assert data[name]["ros__parameters"] == {p.name: p.default for p in mod.PARAMS}
-
-
 @pytest.mark.ros
 @pytest.mark.slow
 def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
@@ -201,10 +193,10 @@ def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
         "launch": {"transport": "shm", "grace_period_s": 3.0},
         "nodes": [
             {"name": "player", "module": "scim_ros.ros.nodes.player_node",
-             "parameters": ["player.yaml", {"bag": str(tmp_path / "in"), "mode": "realtime", "rate": 2.0,
+             "parameters": [{"bag": str(tmp_path / "in"), "mode": "realtime", "rate": 2.0,
                                             "done_linger_s": 0.5}]},
             {"name": "recorder", "module": "scim_ros.ros.nodes.recorder_node", "end": True,
-             "parameters": ["recorder.yaml", {"bag": str(tmp_path / "out"), "stop_delay_s": 0.5,
+             "parameters": [{"bag": str(tmp_path / "out"), "stop_delay_s": 0.5,
                                               "topics": ["/camera/color/image_raw:sensor_msgs/msg/Image"]}]},
         ]}))
     res = _run(cfg, "-p", f"recorder.force={'true'}", timeout=90)

@@ -26,10 +26,11 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from scim_ros.data import conversions as cv  # noqa: E402
 from scim_ros.ros import poses  # noqa: E402
-from scim_ros.ros.poses import POSE_PARAMS, PoseSource  # noqa: E402
+from scim_ros.ros.poses import PoseSettings, PoseSource  # noqa: E402
 from scim_ros.ros.qos import make_qos  # noqa: E402
 from scim_ros.ros.runtime import Counters  # noqa: E402
 from scim_ros.ros.sync import StampSynchronizer  # noqa: E402
+from scim_ros.settings import settings_of  # noqa: E402
 
 STAMPS = [1_000_000_000, 1_033_333_333, 1_066_666_666, 2_000_000_123]
 
@@ -181,7 +182,7 @@ def make_tf(stamp: int, parent: str, child: str, q, t) -> TransformStamped:
 
 
 def values(**over) -> dict:
-    v = {p.name: p.default for p in POSE_PARAMS}
+    v = {s.name: s.default for s in settings_of(PoseSettings)}
     v.update(over)
     return v
 

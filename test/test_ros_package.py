@@ -433,7 +433,7 @@ def test_launch_file_starts_the_launcher_graph(graph: str, monkeypatch: pytest.M
     assert names == ["player", "segmentation", None, "recorder"]  # None: the mapper process is not renamed
     mapper = launched.nodes[2]
     assert mapper.executable == "discovery_node"
-    assert [list(d) for d in _params_docs(mapper.cmd())] == [["mapping"], ["rendering"], ["discovery"]]
+    assert _params_docs(mapper.cmd()) == []   # the three nodes run on their defaults
     for node in launched.nodes:
         for p in node.parameters:
             assert Path(p).parent in (REPO / "config", tmp_path) or Path(p).parent.name.startswith("scim_launch_")
@@ -462,11 +462,11 @@ def test_launch_arguments_override_like_scim_launch(monkeypatch: pytest.MonkeyPa
 def test_exit_handlers_follow_required_and_end(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     cfg = tmp_path / "g.yaml"
     cfg.write_text(yaml.safe_dump({"launch": {"transport": "shm"}, "nodes": [
-        {"name": "player", "executable": "player_node", "parameters": ["player.yaml"], "required": False,
+        {"name": "player", "executable": "player_node", "parameters": [{"rate": 2.0}], "required": False,
          "remappings": ["/a:=/b"], "arguments": ["--extra"], "env": {"OMP_NUM_THREADS": 1}},
-        {"name": "segmentation", "module": "scim_ros.ros.nodes.segmentation_node", "parameters": ["segmentation.yaml"]},
+        {"name": "segmentation", "module": "scim_ros.ros.nodes.segmentation_node", "parameters": [{"batch_size": 2}]},
         {"name": "trainer", "module": "scim_ros.ros.nodes.trainer_node", "enabled": False},
-        {"name": "recorder", "module": "scim_ros.ros.nodes.recorder_node", "parameters": ["recorder.yaml"], "end": True}]}))
+        {"name": "recorder", "module": "scim_ros.ros.nodes.recorder_node", "parameters": [{"storage": "sqlite3"}], "end": True}]}))
     shutil.copy(REPO / "config" / "fastdds_shm.xml", tmp_path / "elsewhere.xml")  # the profile comes from config/
     mod = load_launch_file(monkeypatch, tmp_path)
     launched = run_launch(mod, {"config": str(cfg)}, BASE_ENV)

@@ -241,7 +241,7 @@ def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.Capture
     base = seg.save_checkpoint(tmp_path / "base.pt", m, meta)
     out = tmp_path / "adapted.pt"
     rc = scim(["train", str(bag), "--model", str(base), "-o", str(out), "--epochs", "1", "--crop", "16",
-               "--batch-size", "4", "--heads-only", "--no-progress", "--threads", "2", "--distill", "0.5"])
+               "--batch-size", "4", "--no-train-backbone", "--no-progress", "--threads", "2", "--distill", "0.5"])
     assert rc == 0, capsys.readouterr().err
     assert "novel classes ['41=c1']" in capsys.readouterr().out
     adapted = seg.load_checkpoint(out)

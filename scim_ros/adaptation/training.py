@@ -59,6 +59,7 @@ from torch import nn
 from scim_ros.data.classes import FIRST_NOVEL_ID, class_name
 from scim_ros.evaluation.metrics import Evaluator
 from scim_ros.perception import segmentation as seg
+from scim_ros.settings import setting
 
 __all__ = [
     "TrainingError", "TrainConfig", "PAPER_CONFIG", "CPU_SMALL_CONFIG", "PseudoLabelDataset",
@@ -82,34 +83,33 @@ class TrainingError(ValueError):
 # =============================================================================================
 @dataclass
 class TrainConfig:
-    """Fine-tuning settings (defaults tuned for the small CPU model; see module docstring)."""
+    """Fine-tuning settings (defaults for the small CPU model)."""
 
-    epochs: int = 8
-    lr: float = 1e-3
-    batch_size: int = 8
-    crop: int = 192                 # square random crop (capped to the image size)
-    weight_decay: float = 0.0
-    poly_power: float = 0.9
-    aux_weight: float = 0.4         # weight of the auxiliary head's loss (if the model has one)
-    flip: bool = True
-    brightness: float = 0.2         # multiplicative jitter range +-brightness
-    hue: float = 0.05               # hue rotation range +-hue (fraction of a full turn)
-    val_block: int = 5              # held-out split: blocks of val_block consecutive frames ...
-    val_every: int = 10             # ... every val_every-th block is held out (10 %)
-    min_val_frames: int = 1
-    seed: int = 0
-    device: str = "cpu"
-    threads: int | None = None
-    freeze_bn: bool = False         # keep BatchNorm statistics of the base model
-    # beyond the paper: fine-tune the heads only (ASPP, decoder, classifiers); the backbone keeps the base
-    # model's weights and BatchNorm statistics. Full fine-tuning of the default base model on one trajectory
-    # forgets classes the new trajectory shows (see the module docstring); True = the paper's full fine-tuning
-    train_backbone: bool = False
-    max_iters_per_epoch: int | None = None   # cap (e.g. for smoke tests); None = one pass over the data
-    # beyond the paper: weight of a distillation loss (KL of the base model's class distribution to the
-    # adapted model's over the old classes) on the pixels the pseudo-labels leave unlabelled, so that
-    # where the pseudo-labels are silent the adapted model keeps the base model's answer (0 = off)
-    distill: float = 1.0
+    epochs: int = setting(8, "fine-tuning epochs")
+    lr: float = setting(1e-3, "learning rate (Adam); 1e-3 for the small CPU model, which did not learn the novel "
+                              "class at the paper's 1e-4 / 1e-5")
+    batch_size: int = setting(8, "frames per batch")
+    crop: int = setting(192, "square random crop in pixels (capped to the image size)")
+    weight_decay: float = setting(0.0, "Adam weight decay")
+    poly_power: float = setting(0.9, "power of the polynomial learning-rate decay")
+    aux_weight: float = setting(0.4, "weight of the auxiliary head's loss (if the model has one)")
+    flip: bool = setting(True, "random horizontal flips")
+    brightness: float = setting(0.2, "multiplicative brightness jitter range +-brightness")
+    hue: float = setting(0.05, "hue rotation range +-hue (fraction of a full turn)")
+    val_block: int = setting(5, "held-out split: blocks of val_block consecutive frames ...")
+    val_every: int = setting(10, "... every val_every-th block is held out (10 %)")
+    min_val_frames: int = setting(1, "fewest held-out frames")
+    seed: int = setting(0, "seed of the new layer, augmentation and batch order")
+    device: str = setting("cpu", "torch device")
+    threads: int = setting(0, "torch threads (0 = torch's default)")
+    freeze_bn: bool = setting(False, "keep the BatchNorm statistics of the base model")
+    train_backbone: bool = setting(False, "fine-tune the backbone too, as the paper (beyond the paper: false, the "
+                                          "heads only; the backbone keeps the base model's weights, which forgets "
+                                          "less of the classes the new trajectory shows)")
+    max_iters_per_epoch: int = setting(0, "cap iterations per epoch (0 = one pass over the data)")
+    distill: float = setting(1.0, "beyond the paper: weight of a distillation loss (KL of the base model's class "
+                                  "distribution to the adapted model's over the old classes) on the pixels the "
+                                  "pseudo-labels leave unlabelled (0 = off, the paper)")
 
     def __post_init__(self) -> None:
         if self.epochs < 1:

@@ -16,11 +16,12 @@ import sys
 import time
 from pathlib import Path
 
+from scim_ros import settings
+
 
 def build_parser() -> argparse.ArgumentParser:
     from scim_ros.discovery.pipeline import DiscoveryConfig
 
-    d = DiscoveryConfig()   # one default per setting: the node's and the benchmark's too
     ap = argparse.ArgumentParser(prog="scim discover", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bag", help="rosbag2 folder with the topic contract's camera topics")
@@ -28,22 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("-o", "--out", required=True, help="output folder")
     ap.add_argument("--delta", type=float, default=None,
                     help="confidence threshold on the rendered uncertainty (default: the checkpoint's calibrated delta)")
-    ap.add_argument("--frame-step", type=int, default=d.frame_step, help="sample every k-th frame (paper: 5)")
-    ap.add_argument("--samples-per-frame", type=int, default=d.samples_per_frame, help="random cells per sampled frame (paper: 100)")
-    ap.add_argument("--n-calls", type=int, default=d.n_calls, help="GP optimiser calls (paper: 200)")
-    ap.add_argument("--descriptors", default=",".join(d.descriptors),
-                    help="comma-separated: segmentation, geometric, visual, dino, imagenet")
     ap.add_argument("--dino-weights", default=None, help="DINO ViT-S/16 state dict (for the dino descriptor)")
     ap.add_argument("--resnet-weights", default=None, help="ImageNet ResNet state dict (for the imagenet descriptor)")
     ap.add_argument("--resnet-arch", default="resnet101", choices=("resnet50", "resnet101"))
-    ap.add_argument("--max-novel", type=int, default=d.max_novel)
-    ap.add_argument("--select-tolerance", type=float, default=d.select_tolerance,
-                    help="beyond the paper: fewest clusters among calls within this of the best objective "
-                         f"(0 = the paper's argmax; default {d.select_tolerance:g})")
-    ap.add_argument("--min-novel-pixels", type=int, default=d.min_novel_pixels)
-    ap.add_argument("--n-neighbors", type=int, default=d.n_neighbors,
-                    help="candidate graph of the fast HDBSCAN path (0 = complete graph)")
-    ap.add_argument("--seed", type=int, default=d.seed)
+    settings.add_arguments(ap, DiscoveryConfig)  # the graph's discovery node declares the same settings
     ap.add_argument("--voxel-size", type=float, default=0.03, help="map voxel size in metres (paper: 0.03)")
     ap.add_argument("--depth-max", type=float, default=5.0)
     ap.add_argument("--render-method", choices=("mesh", "raycast"), default="mesh",
@@ -78,14 +67,11 @@ def main(argv: list[str]) -> int:
             raise BagError(f"bag {args.bag} lacks topic(s) {missing} (has {sorted(info.topics)})")
         if (out / "pseudolabels_bag").exists() and not args.force and not args.no_bag:
             raise BagError(f"{out / 'pseudolabels_bag'} exists; pass --force to replace it")
-        names = tuple(n.strip() for n in args.descriptors.split(",") if n.strip())
+        names = tuple(n.strip() for item in args.descriptors for n in item.split(",") if n.strip())
         ds.check_names(names)
-        config_kw = dict(frame_step=args.frame_step, samples_per_frame=args.samples_per_frame, descriptors=names,
-                         n_calls=args.n_calls, max_novel=args.max_novel, min_novel_pixels=args.min_novel_pixels,
-                         seed=args.seed, select_tolerance=args.select_tolerance, n_neighbors=args.n_neighbors,
-                         descriptor_settings=ds.DescriptorSettings(dino_weights=args.dino_weights,
-                                                                   resnet_weights=args.resnet_weights,
-                                                                   resnet_arch=args.resnet_arch))
+        args.descriptors = names
+        descriptor_settings = ds.DescriptorSettings(dino_weights=args.dino_weights, resnet_weights=args.resnet_weights,
+                                                    resnet_arch=args.resnet_arch)
 
         from scim_ros.mapping.semantic_map import SemanticMap
         from scim_ros.perception import segmentation as seg
@@ -96,7 +82,8 @@ def main(argv: list[str]) -> int:
         if delta is None:
             raise ValueError(f"checkpoint {args.model or seg.default_checkpoint_path()} has no calibrated delta "
                              "(meta['uncertainty']['delta']); pass --delta")
-        config = dc.DiscoveryConfig(delta=float(delta), **config_kw)
+        config = settings.from_args(dc.DiscoveryConfig, args, delta=float(delta),
+                                    descriptor_settings=descriptor_settings)
         config.validate()
         n_color = info.topics[dc.BAG_TOPICS["color"]][1]
         n_frames = min(n_color, args.max_frames) if args.max_frames else n_color

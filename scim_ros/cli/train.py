@@ -13,38 +13,22 @@ import json
 import sys
 from pathlib import Path
 
+from scim_ros import settings
+
 
 def main(argv: list[str]) -> int:
     from scim_ros.adaptation.training import CLASSES_TOPIC, COLOR_TOPIC, LABEL_TOPIC, PAPER_CONFIG, TrainConfig
 
-    d = TrainConfig()
     ap = argparse.ArgumentParser(prog="scim train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bag", help="rosbag2 with pseudo-labels and colour frames")
     ap.add_argument("--model", default=None, help="base checkpoint (default: $SCIM_MODEL, else the shipped base model)")
     ap.add_argument("-o", "--out", required=True, type=Path, help="adapted checkpoint to write")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out (never --model)")
-    ap.add_argument("--epochs", type=int, default=None, help=f"default {d.epochs} (paper: {PAPER_CONFIG['epochs']})")
-    ap.add_argument("--lr", type=float, default=None, help=f"Adam learning rate, default {d.lr} (paper: 1e-5)")
-    ap.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size} (paper: 10)")
-    ap.add_argument("--crop", type=int, default=None, help=f"random square crop, default {d.crop} (paper: 256)")
-    ap.add_argument("--paper-defaults", action="store_true", help="Adam lr 1e-5, batch 10, 30 epochs, 256 crops, no distillation, the backbone fine-tuned")
-    bb = ap.add_mutually_exclusive_group()
-    bb.add_argument("--train-backbone", dest="train_backbone", action="store_true", default=None,
-                    help="fine-tune the backbone too, as the paper (--paper-defaults sets it)")
-    bb.add_argument("--heads-only", dest="train_backbone", action="store_false",
-                    help="freeze the backbone: the default (beyond the paper; it forgot less, see core.training)")
-    ap.add_argument("--freeze-bn", action="store_true", help="keep the base model's BatchNorm statistics")
-    ap.add_argument("--distill", type=float, default=None,
-                    help=f"beyond the paper: weight of the loss that keeps the base model's answer on unlabelled "
-                         f"pixels, default {d.distill} (0 = off, as the paper; --paper-defaults sets 0)")
-    ap.add_argument("--val-block", type=int, default=d.val_block, help="held-out split: block length (frames)")
-    ap.add_argument("--val-every", type=int, default=d.val_every, help="held-out split: every N-th block")
-    ap.add_argument("--max-iters-per-epoch", type=int, default=None)
-    ap.add_argument("--max-frames", type=int, default=None, help="use only the first N matched frames")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--paper-defaults", action="store_true",
+                    help="the paper's recipe as defaults: " + ", ".join(f"{k}={v}" for k, v in PAPER_CONFIG.items()))
+    settings.add_arguments(ap, TrainConfig)
+    ap.add_argument("--max-frames", type=int, default=0, help="use only the first N matched frames (0 = all)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.state if it exists")
     ap.add_argument("--classes", type=Path, default=None, help="classes.json when the bag has no class table")
     ap.add_argument("--label-topic", default=LABEL_TOPIC)
@@ -52,6 +36,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--classes-topic", default=CLASSES_TOPIC)
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    if args.paper_defaults:  # the paper's values replace the defaults; options given still win
+        ap.set_defaults(**PAPER_CONFIG)
+        args = ap.parse_args(argv)
 
     from scim_ros.adaptation.training import Trainer, TrainingError, load_pseudolabel_bag
     from scim_ros.perception.segmentation import default_checkpoint_path
@@ -64,17 +51,10 @@ def main(argv: list[str]) -> int:
         print(f"scim train: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
         return 1
 
-    base = dict(PAPER_CONFIG) if args.paper_defaults else {}
-    for key in ("epochs", "lr", "batch_size", "crop", "distill", "train_backbone"):
-        v = getattr(args, key)
-        if v is not None:
-            base[key] = v
     try:
-        cfg = TrainConfig(**base, val_block=args.val_block, val_every=args.val_every, device=args.device,
-                          threads=args.threads, seed=args.seed,
-                          freeze_bn=args.freeze_bn, max_iters_per_epoch=args.max_iters_per_epoch)
+        cfg = settings.from_args(TrainConfig, args)
         ds = load_pseudolabel_bag(args.bag, args.label_topic, args.color_topic, args.classes_topic, args.classes,
-                                  args.max_frames)
+                                  args.max_frames or None)
         rep = ds.report
         print(f"{args.bag}: {rep['matched']} frames with pseudo-labels and colour "
               f"({rep['labels']} pseudo-labels, {rep['colour_frames']} colour frames, class table: "
@@ -89,7 +69,7 @@ def main(argv: list[str]) -> int:
         if args.resume:
             trainer.resume()
         res = trainer.fit()
-    except (TrainingError, ValueError, FileNotFoundError) as e:
+    except (TrainingError, settings.SettingsError, ValueError, FileNotFoundError) as e:
         print(f"scim train: {e}", file=sys.stderr)
         return 1
     novel = [f"{i}={n}" for i, n in zip(res.meta["class_ids"], res.meta["class_names"]) if i > 40]

@@ -40,6 +40,7 @@ from scim_ros.discovery import clustering
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery import pseudolabels as pl
 from scim_ros.discovery.samples import FEATURE_STRIDE, FrameRecord, Samples, draw_samples, frame_cells, pixel_cells
+from scim_ros.settings import setting
 
 Progress = Callable[[dict[str, Any]], None]
 
@@ -62,23 +63,27 @@ SELECT_TOLERANCE = 0.08
 class DiscoveryConfig:
     """Parameters of discovery (paper defaults where the paper gives them)."""
 
-    frame_step: int = 5                  # sample every k-th frame (paper: 5)
-    samples_per_frame: int = 100         # random cells per sampled frame (paper: 100)
-    descriptors: tuple[str, ...] = ("segmentation", "geometric", "visual")
-    n_calls: int = 200                   # GP optimiser calls (paper: 200)
+    frame_step: int = setting(5, "sample every k-th frame (paper: 5)")
+    samples_per_frame: int = setting(100, "random feature cells per sampled frame (paper: 100)")
+    descriptors: tuple[str, ...] = setting(("segmentation", "geometric", "visual"), "descriptors fused in the clustering")
+    n_calls: int = setting(200, "GP optimisation calls of the clustering parameters (paper: 200)")
+    max_novel: int = setting(10, "at most this many novel classes (ids 41..)")
+    min_novel_pixels: int = setting(1000, "pseudo-labelled pixels a novel class needs")
+    iou_threshold: float = setting(0.5, "a cluster merges into a known class above this IoU (paper: 0.5)")
+    keep_uncertain_novel: float = setting(0.0, "beyond the paper: a cluster with at least this share of uncertain "
+                                               "pixels never merges into a known class (0 = off, the paper's rule)")
+    select_tolerance: float = setting(SELECT_TOLERANCE, "beyond the paper: keep the search call with the fewest "
+                                                        "clusters among those within this of the best objective "
+                                                        "(0 = the paper's argmax)")
+    min_cluster_size: tuple[int, int] = setting((2, 100), "HDBSCAN min_cluster_size search range")
+    min_samples: tuple[int, int] = setting((1, 5), "HDBSCAN min_samples search range")
+    n_neighbors: int = setting(24, "candidate graph of the fast HDBSCAN path (0 = complete graph)")
+    min_total_samples: int = setting(20, "fewer samples than this is an error")
+    include_noise: bool = setting(True, "the dense assignment searches noise samples too (they map to ignore)")
+    assign_threads: int = setting(2, "frames assigned in parallel (the same result; 1 = one at a time)")
+    seed: int = setting(0, "seed of sampling and optimisation")
+    # computed by the caller, not user settings
     delta: float | None = None           # confident iff rendered uncertainty < delta (required)
-    max_novel: int = 10                  # at most this many novel classes (41..)
-    min_novel_pixels: int = 1000         # a novel class needs this many pseudo-labelled pixels
-    iou_threshold: float = 0.5           # cluster merges into a class above this IoU (paper: .5)
-    keep_uncertain_novel: float | None = None  # beyond the paper: clusters this uncertain never merge (off)
-    select_tolerance: float = SELECT_TOLERANCE  # beyond the paper: fewest clusters within this of the best (0 = argmax)
-    min_cluster_size: tuple[int, int] = (2, 100)   # HDBSCAN search range
-    min_samples: tuple[int, int] = (1, 5)          # HDBSCAN search range
-    n_neighbors: int = 24                # candidate graph of the fast HDBSCAN path (0 = complete graph)
-    min_total_samples: int = 20          # fewer samples than this is an error
-    include_noise: bool = True           # dense assignment searches noise samples too (-> ignore)
-    assign_threads: int = 2              # frames assigned in parallel (the same result; 1 = one at a time)
-    seed: int = 0
     feature_stride: int = FEATURE_STRIDE
     descriptor_settings: ds.DescriptorSettings = field(default_factory=ds.DescriptorSettings)
 
@@ -261,7 +266,7 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
 
     t0 = time.perf_counter()
     labeler = new_labeler(records, n_clusters, delta, config.iou_threshold, config.max_novel,
-                          config.min_novel_pixels, config.keep_uncertain_novel)
+                          config.min_novel_pixels, config.keep_uncertain_novel or None)
     clusters: list[np.ndarray] = []
 
     def assign(pos: int) -> np.ndarray:

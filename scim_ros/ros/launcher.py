@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import difflib
-import importlib
 import os
 import random
 import shutil
@@ -42,6 +41,8 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import yaml
+
+from scim_ros.ros.settings import NODES, node_settings
 
 REPO_CONFIG = Path(__file__).resolve().parents[2] / "config"
 SHM_PROFILE = "fastdds_shm.xml"
@@ -106,19 +107,12 @@ def _remaps(raw: Any, where: str) -> list[tuple[str, str]]:
 
 
 def known_parameters(module: str | None, ros_nodes: list[str]) -> dict[str, set[str]] | None:
-    """Parameter names of the rclpy nodes a scim_ros process runs (node name -> names), from each node
-    module's ``PARAMS`` table; None for other packages' executables (nothing to check against)."""
+    """Parameter names of the rclpy nodes a scim_ros process runs (node name -> names), from their settings
+    (:data:`scim_ros.ros.settings.NODES`); None for other packages' executables (nothing to check against)."""
     if not module or not module.startswith("scim_ros.ros.nodes."):
         return None
     names = ros_nodes or [module.rsplit(".", 1)[1].removesuffix("_node")]
-    known = {}
-    for n in names:
-        try:
-            mod = importlib.import_module(f"scim_ros.ros.nodes.{n}_node" if ros_nodes else module)
-        except ImportError:   # e.g. no rclpy in the launching environment: the node itself will say so
-            return None
-        known[n] = {p.name for p in getattr(mod, "PARAMS", [])} | {"use_sim_time"}
-    return known
+    return {n: {s.name for s in node_settings(n)} | {"use_sim_time"} for n in names if n in NODES} or None
 
 
 def _check_overrides(extra: dict[str, dict[str, Any]], name: str, module: str | None, ros_nodes: list[str]) -> None:
@@ -180,13 +174,18 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
         else:
             raise LaunchError(f"{where}: needs 'module' or 'executable'")
         ros_nodes = [str(r) for r in n.get("ros_nodes") or []]
-        _check_overrides(extra, name, str(n["module"]) if "module" in n else None, ros_nodes)
+        module = str(n["module"]) if "module" in n else None
+        _check_overrides(extra, name, module, ros_nodes)
         params: list[Path | dict] = []
         for p in n.get("parameters") or []:
             if isinstance(p, dict):
                 if ros_nodes and not set(p) <= set(ros_nodes):
                     raise LaunchError(f"{where}: a parameters dict of a multi-node process must be keyed by its "
                                       f"ros_nodes {ros_nodes}, got keys {sorted(p)}")
+                try:
+                    _check_overrides(p if ros_nodes else {name: p}, name, module, ros_nodes)
+                except LaunchError as exc:
+                    raise LaunchError(f"{where}: {exc}".replace("override ", "parameter ", 1)) from None
                 params.append(dict(p))
             elif isinstance(p, str):
                 f = _find_file(p, base)

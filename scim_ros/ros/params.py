@@ -1,27 +1,18 @@
-"""Declaring a node's parameters from one table (name, default, description).
+"""Declaring a node's parameters from its settings (:mod:`scim_ros.ros.settings`), with their descriptions.
 
-Each node module keeps its own ``PARAMS`` list of :class:`Param`; ``config/<node>.yaml`` sets them
-(``ros__parameters`` layout, so the same files serve ``ros2 launch``). :func:`declare` reads them
-back as a plain dict for the core.
+``config/*.yaml`` and launch configs only override them (``ros__parameters`` layout, so the same files serve
+``ros2 launch``); :func:`declare` reads the values back as a plain dict for the core.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Iterable
 from typing import Any
 
-
-@dataclass(frozen=True)
-class Param:
-    name: str
-    default: Any
-    description: str
-    # fixed at launch: a file or folder the node reads or writes must not be moved at run time by whoever
-    # reaches the graph (``ros2 param set /mapping map_path /etc/x`` then ``/scim/map/save``)
-    read_only: bool = False
+from scim_ros.settings import Setting
 
 
-def declare(node: Any, params: list[Param]) -> dict[str, Any]:
+def declare(node: Any, params: Iterable[Setting]) -> dict[str, Any]:
     """Declare every parameter on ``node`` (with its description) and return their values."""
     from rcl_interfaces.msg import ParameterDescriptor
 
@@ -30,7 +21,8 @@ def declare(node: Any, params: list[Param]) -> dict[str, Any]:
         if not node.has_parameter(p.name):  # use_sim_time is declared by rclpy itself
             # an empty list would be typed BYTE_ARRAY and reject a string list from a params file
             dynamic = isinstance(p.default, (list, tuple)) and len(p.default) == 0
-            node.declare_parameter(p.name, p.default,
+            default = list(p.default) if isinstance(p.default, tuple) else p.default
+            node.declare_parameter(p.name, default,
                                    ParameterDescriptor(description=p.description, dynamic_typing=dynamic,
                                                        read_only=p.read_only))
         value = node.get_parameter(p.name).value
@@ -38,10 +30,3 @@ def declare(node: Any, params: list[Param]) -> dict[str, Any]:
             value = list(p.default)  # `name: []` in a params file arrives unset
         values[p.name] = value
     return values
-
-
-def table(params: list[Param]) -> str:
-    """Markdown table of a node's parameters (for docs/architecture.md)."""
-    rows = ["| parameter | default | description |", "|---|---|---|"]
-    rows += [f"| `{p.name}` | `{p.default!r}` | {p.description} |" for p in params]
-    return "\n".join(rows)

@@ -7,12 +7,13 @@ import bisect
 import collections
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from scim_ros.ros.params import Param
 from scim_ros.ros.runtime import Counters, guarded
+from scim_ros.settings import setting
 
 BAD_POSE = np.full((4, 4), np.nan)
 
@@ -86,17 +87,18 @@ class PoseBuffer:
 
 
 
-POSE_PARAMS: list[Param] = [
-    Param("pose_source", "topic", "where camera poses come from: 'topic' (pose_topic) or 'tf' (needs tf2_ros)"),
-    Param("pose_topic", "/camera/pose", "pose topic (geometry_msgs/PoseStamped or nav_msgs/Odometry)"),
-    Param("pose_type", "auto", "type of pose_topic: 'pose_stamped', 'odometry' or 'auto' (from the ROS graph)"),
-    Param("pose_tolerance_s", 0.0, "use the nearest pose within this many seconds when no pose has the exact stamp"),
-    Param("pose_buffer", 2000, "poses kept for stamp lookup"),
-    Param("world_frame", "map", "world frame of the TF lookup (pose_source 'tf')"),
-    Param("camera_frame", "", "camera optical frame of the TF lookup; empty = the image's header.frame_id"),
-    Param("tf_cache_s", 60.0, "history the TF buffer keeps, seconds (pose_source 'tf'; tf2's default is 10): "
-          "labels may lag their images by up to this much"),
-]
+@dataclass
+class PoseSettings:
+    """Where a node gets camera poses: a pose topic or TF."""
+
+    pose_source: str = setting('topic', "where camera poses come from: 'topic' (pose_topic) or 'tf' (needs tf2_ros)")
+    pose_topic: str = setting('/camera/pose', 'pose topic (geometry_msgs/PoseStamped or nav_msgs/Odometry)')
+    pose_type: str = setting('auto', "type of pose_topic: 'pose_stamped', 'odometry' or 'auto' (from the ROS graph)")
+    pose_tolerance_s: float = setting(0.0, 'use the nearest pose within this many seconds when no pose has the exact stamp')
+    pose_buffer: int = setting(2000, 'poses kept for stamp lookup')
+    world_frame: str = setting('map', "world frame of the TF lookup (pose_source 'tf')")
+    camera_frame: str = setting('', "camera optical frame of the TF lookup; empty = the image's header.frame_id")
+    tf_cache_s: float = setting(60.0, "history the TF buffer keeps, seconds (pose_source 'tf'; tf2's default is 10): labels may lag their images by up to this much")
 POSE_TYPES = ("auto", "pose_stamped", "odometry")
 
 

@@ -4,20 +4,21 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
-from scim_ros.ros.params import Param
+from scim_ros.settings import setting
 
 RELIABILITIES = ("reliable", "best_effort")
 DURABILITIES = ("volatile", "transient_local")
 
 
-QOS_PARAMS: list[Param] = [
-    Param("qos_reliability", "reliable",
-          "input QoS reliability: 'reliable' (default; best-effort loses most large images between "
-          "processes with Fast DDS's default transport) or 'best_effort'"),
-    Param("qos_depth", 10, "input QoS history depth (KEEP_LAST)"),
-]
+@dataclass
+class QosSettings:
+    """Input QoS of a node's subscriptions."""
+
+    qos_reliability: str = setting('reliable', "input QoS reliability: 'reliable' (default; best-effort loses most large images between processes with Fast DDS's default transport) or 'best_effort'")
+    qos_depth: int = setting(10, 'input QoS history depth (KEEP_LAST)')
 
 
 def parse_qos(reliability: str, depth: int, durability: str = "volatile") -> tuple[str, int, str]:

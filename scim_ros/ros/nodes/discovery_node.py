@@ -43,13 +43,15 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from scim_ros import settings
 from scim_ros.data import conversions as cv
 from scim_ros.discovery.pipeline import DiscoveryConfig
 from scim_ros.ros import runtime
 from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
 from scim_ros.ros.nodes.rendering_node import RenderingNode
-from scim_ros.ros.params import Param, declare
-from scim_ros.ros.qos import QOS_PARAMS, latched_qos, make_qos, qos_from_params
+from scim_ros.ros.params import declare
+from scim_ros.ros.qos import latched_qos, make_qos, qos_from_params
+from scim_ros.ros.settings import node_settings
 
 NODE_NAME = "discovery"
 COLOR_TOPIC = "/camera/color/image_raw"
@@ -60,42 +62,7 @@ CLASSES_TOPIC = "/scim/pseudolabels/classes"
 CLUSTERS_TOPIC = "/scim/clusters"
 FINALIZE_SERVICE = "/scim/finalize"
 
-# the discovery settings' defaults are the core's (one place): the graph, `scim discover` and the benchmark
-# run the same discovery unless told otherwise
-_D = DiscoveryConfig()
-
-PARAMS: list[Param] = [
-    Param("model_path", "", "checkpoint for features of frames that came without them, and its delta; "
-                            "empty = core.segmentation.default_checkpoint_path()", read_only=True),
-    Param("device", "cpu", "torch device of that model"),
-    Param("threads", 2, "torch threads (0 = torch's default)"),
-    Param("delta", "checkpoint", "confidence threshold on the rendered uncertainty: 'checkpoint' (the checkpoint's "
-                                 "calibrated meta['uncertainty']['delta']), 'percentile' (its "
-                                 "meta['uncertainty']['percentile_delta']) or a number, e.g. '-5.5'"),
-    Param("frame_step", _D.frame_step, "sample every k-th frame (paper: 5)"),
-    Param("samples_per_frame", _D.samples_per_frame, "random feature cells per sampled frame (paper: 100)"),
-    Param("descriptors", list(_D.descriptors), "descriptors fused in the clustering"),
-    Param("n_calls", _D.n_calls, "GP optimisation calls of the clustering parameters (paper: 200)"),
-    Param("max_novel", _D.max_novel, "at most this many novel classes (ids 41..)"),
-    Param("min_novel_pixels", _D.min_novel_pixels, "pseudo-labelled pixels a novel class needs"),
-    Param("iou_threshold", _D.iou_threshold, "a cluster merges into a known class above this IoU (paper: 0.5)"),
-    Param("keep_uncertain_novel", float(_D.keep_uncertain_novel or 0.0), "beyond the paper: a cluster with at least this share of uncertain pixels "
-          "never merges into a known class (0 = off, the paper's rule)"),
-    Param("select_tolerance", _D.select_tolerance, "beyond the paper: keep the search call with the fewest clusters among those "
-          "within this of the best objective (0 = the paper's argmax)"),
-    Param("min_cluster_size", list(_D.min_cluster_size), "HDBSCAN min_cluster_size search range"),
-    Param("min_samples", list(_D.min_samples), "HDBSCAN min_samples search range"),
-    Param("n_neighbors", _D.n_neighbors, "candidate graph of the fast HDBSCAN path (0 = complete graph)"),
-    Param("min_total_samples", _D.min_total_samples, "fewer samples than this is an error"),
-    Param("seed", _D.seed, "seed of sampling and optimisation"),
-    Param("max_frames", 5000, "frames kept for the finalize step (oldest dropped first, counted)"),
-    Param("out_dir", "", "write trace.csv, trace.png and discovery.json of each run here (empty = nowhere)", read_only=True),
-    Param("drain_timeout_s", 60.0, "finalize first waits this long for the mapping node to integrate queued frames"),
-    Param("publish_clusters", True, "also publish /scim/clusters"),
-    Param("ack_timeout_s", 2.0, "after each published result image wait up to this long for subscribers to "
-                                "acknowledge it (so a reliable recorder loses none; 0 = no wait)"),
-    *QOS_PARAMS,
-]
+PARAMS = node_settings(NODE_NAME)
 
 
 def resolve_delta(spec: str, segmenter: Any) -> float | None:
@@ -114,17 +81,9 @@ def resolve_delta(spec: str, segmenter: Any) -> float | None:
     return None if d is None else float(d)
 
 
-def discovery_config(v: dict[str, Any], delta: float) -> Any:
-    """``core.discovery.DiscoveryConfig`` from the node parameters."""
-    return DiscoveryConfig(
-        frame_step=int(v["frame_step"]), samples_per_frame=int(v["samples_per_frame"]),
-        descriptors=tuple(v["descriptors"]), n_calls=int(v["n_calls"]), delta=float(delta),
-        max_novel=int(v["max_novel"]), min_novel_pixels=int(v["min_novel_pixels"]),
-        iou_threshold=float(v["iou_threshold"]), min_cluster_size=tuple(int(x) for x in v["min_cluster_size"]),
-        min_samples=tuple(int(x) for x in v["min_samples"]), n_neighbors=int(v["n_neighbors"]),
-        min_total_samples=int(v["min_total_samples"]), seed=int(v["seed"]),
-        keep_uncertain_novel=float(v["keep_uncertain_novel"]) if float(v["keep_uncertain_novel"]) > 0 else None,
-        select_tolerance=float(v["select_tolerance"]))
+def discovery_config(v: dict[str, Any], delta: float) -> DiscoveryConfig:
+    """The method's settings from the node parameters (the node declares DiscoveryConfig's settings)."""
+    return settings.build(DiscoveryConfig, v, delta=float(delta))
 
 
 @dataclass

@@ -44,8 +44,9 @@ from std_srvs.srv import Trigger
 
 from scim_ros.data import conversions as cv
 from scim_ros.ros import poses, runtime, sync
-from scim_ros.ros.params import Param, declare
-from scim_ros.ros.qos import QOS_PARAMS, make_qos, qos_from_params
+from scim_ros.ros.params import declare
+from scim_ros.ros.qos import make_qos, qos_from_params
+from scim_ros.ros.settings import node_settings
 
 NODE_NAME = "mapping"
 DEPTH_TOPIC = "/camera/depth/image_raw"
@@ -58,38 +59,7 @@ KEYFRAMES_TOPIC = "/scim/map/keyframes"
 SAVE_SERVICE = "/scim/map/save"
 LOAD_SERVICE = "/scim/map/load"
 
-PARAMS: list[Param] = [
-    # the map (core.mapping.SemanticMap)
-    Param("voxel_size", 0.03, "voxel edge in metres (paper: 3 cm)"),
-    Param("trunc_voxels", 3.0, "TSDF truncation in voxels"),
-    Param("depth_min", 0.1, "closest valid depth in metres"),
-    Param("depth_max", 5.0, "farthest integrated depth in metres"),
-    Param("block_resolution", 8, "voxels per block edge (4, 8 or 16)"),
-    Param("block_count", 50000, "most voxel blocks (bounds memory; a frame needing more is dropped as map_full)"),
-    Param("num_classes", 40, "class-count slots per voxel; label ids above it do not vote (counted)"),
-    Param("map_device", "CPU:0", "device of the map ('CPU:0', 'CUDA:0'; torch's 'cpu', 'cuda' too)"),
-    Param("clear_radius", 0.0, "drop blocks farther than this (m) from the camera before each frame; 0 = never"),
-    Param("threads", 2, "Open3D / torch threads of the map (0 = library default)"),
-    Param("integrate_color", False, "also synchronise /camera/color/image_raw and integrate colour"),
-    # synchronisation
-    Param("sync_timeout_s", 10.0, "seconds (wall clock) a frame waits for its other parts before it is dropped"),
-    Param("sync_max_pending", 60, "most frames waiting for their other parts (oldest dropped first)"),
-    Param("camera_info_sync", "exact", "'exact': camera info of the same stamp; 'latest': the latest camera info"),
-    Param("integrate_queue", 30, "synchronised frames waiting for integration (oldest dropped first)"),
-    # outputs
-    Param("publish_period_s", 1.0, "seconds between /scim/map/voxels messages (0 = never)"),
-    Param("voxels_weight_threshold", 1.0, "TSDF weight a voxel needs to be published"),
-    Param("voxels_max_duty", 0.1, "most share of the time spent on /scim/map/voxels (the extraction takes CPU "
-                                  "from integration): after a message that took t s the next waits at least "
-                                  "t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit"),
-    Param("render_method", "mesh", "how renders find the surface: 'mesh' (marching cubes once per map state + "
-                                   "Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)"),
-    Param("map_path", "", "file of the save / load services (.npz); empty = the services answer failure", read_only=True),
-    Param("frame_id", "map", "frame of /scim/map/voxels"),
-    Param("status_period_s", 2.0, "seconds between /scim/status messages"),
-    *poses.POSE_PARAMS,
-    *QOS_PARAMS,
-]
+PARAMS = node_settings(NODE_NAME)
 
 
 @dataclass

@@ -24,38 +24,12 @@ import threading
 import time
 from typing import Any
 
-from scim_ros.ros.params import Param, declare
+from scim_ros.ros.params import declare
 from scim_ros.ros.qos import latched_qos, make_qos
+from scim_ros.ros.settings import node_settings
 
-PARAMS: list[Param] = [
-    Param("bag", "", "rosbag2 folder to play", read_only=True),
-    Param("topics", [], "topics to publish (empty: all topics of the bag)"),
-    Param("mode", "lossless", "'lossless' (paced by wait_for_topics) or 'realtime' (bag time x rate)"),
-    Param("rate", 1.0, "realtime mode: playback speed factor"),
-    Param("frame_topic", "/camera/color/image_raw", "topic whose messages define frames"),
-    Param("wait_for_topics", [], "lossless mode: outputs ('name' or 'name:pkg/msg/Type') whose header stamps "
-                                 "acknowledge a frame; empty = no pacing (as fast as possible)"),
-    Param("max_in_flight", 2, "lossless mode: frames published but not yet acknowledged"),
-    Param("frame_timeout_s", 30.0, "lossless mode: release (and count) a frame not acknowledged in time"),
-    Param("qos_depth", 100, "publisher history depth (reliable, volatile)"),
-    Param("publish_clock", True, "publish rosgraph_msgs/Clock with the bag time"),
-    Param("wait_for_subscribers", 1, "wait until the frame topic has this many subscribers before starting"),
-    Param("subscribers_on_all_topics", False, "wait until every played topic (not only the frame topic) has "
-                                              "wait_for_subscribers subscribers, e.g. for a recorder of all of them"),
-    Param("startup_timeout_s", 20.0, "how long to wait for subscribers / acknowledging publishers"),
-    Param("start_delay_s", 0.2, "extra settling time before the first message"),
-    Param("delivery_timeout_s", 10.0, "after the first frame (lossless mode) and at the end, wait up to this long "
-                                      "until every reliable subscriber acknowledged every message (0 = no wait)"),
-    Param("max_frames", 0, "stop after this many frames (0: whole bag)"),
-    Param("call_finalize", False, "call the finalize service (std_srvs/Trigger) after the last frame"),
-    Param("finalize_service", "/scim/finalize", "finalize service name"),
-    Param("finalize_timeout_s", 600.0, "how long to wait for the finalize response"),
-    Param("done_topic", "/scim/player/done", "std_msgs/Bool (transient-local) set True at the end"),
-    Param("status_topic", "/scim/status", "std_msgs/String JSON progress and the done event"),
-    Param("status_period_s", 1.0, "progress report period"),
-    Param("exit_on_done", True, "exit after the end of the bag (else keep the node alive)"),
-    Param("done_linger_s", 1.0, "time the done message is served before exiting"),
-]
+NODE_NAME = "player"
+PARAMS = node_settings(NODE_NAME)
 
 
 def message_class(typename: str) -> Any:
@@ -348,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = sys.argv if argv is None else argv
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("player")
+    node = rclpy.create_node(NODE_NAME)
     stop = threading.Event()
     player: Player | None = None
 

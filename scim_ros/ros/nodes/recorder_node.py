@@ -23,29 +23,12 @@ import time
 from typing import Any
 
 from scim_ros.ros.nodes.player_node import message_class, split_topic_spec
-from scim_ros.ros.params import Param, declare
+from scim_ros.ros.params import declare
 from scim_ros.ros.qos import make_qos, status_qos
+from scim_ros.ros.settings import node_settings
 
-PARAMS: list[Param] = [
-    Param("bag", "", "rosbag2 folder to create", read_only=True),
-    Param("storage", "mcap", "'mcap' or 'sqlite3'"),
-    Param("topics", [], "topics to record: 'name' (type from the graph) or 'name:pkg/msg/Type'"),
-    Param("all_topics", False, "record every topic discovered (except ROS internals) when 'topics' is empty"),
-    Param("force", False, "replace an existing bag (only once the new one is complete)"),
-    Param("qos_depth", 100, "subscription history depth (reliable)"),
-    Param("queue_size", 500, "bounded queue between subscriptions and the writer"),
-    Param("queue_block_s", 0.5, "how long a full queue may block a callback before the message is dropped"),
-    Param("flush_period_s", 1.0, "make recorded messages durable at this period"),
-    Param("timestamp", "header", "'header' (header stamp where the type has one) or 'receive' (node clock)"),
-    Param("discovery_period_s", 0.5, "how often to look for topics whose type is not known yet"),
-    Param("stop_on_topic", "/scim/player/done", "stop after True (Bool) / a 'done' JSON state (String) here; '' = off"),
-    Param("stop_on_type", "std_msgs/msg/Bool", "type of stop_on_topic: std_msgs/msg/Bool or std_msgs/msg/String"),
-    Param("stop_delay_s", 1.0, "keep recording this long after a stop condition (trailing outputs)"),
-    Param("stop_after", [], "stop after N messages on a topic: 'topic:N' entries"),
-    Param("max_duration_s", 0.0, "stop after this long (0: no limit)"),
-    Param("status_topic", "/scim/status", "std_msgs/String JSON progress"),
-    Param("status_period_s", 2.0, "progress report period"),
-]
+NODE_NAME = "recorder"
+PARAMS = node_settings(NODE_NAME)
 
 _INTERNAL = {"/rosout", "/parameter_events"}
 
@@ -260,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = sys.argv if argv is None else argv
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("recorder")
+    node = rclpy.create_node(NODE_NAME)
     stop = threading.Event()
     rec: Recorder | None = None
 

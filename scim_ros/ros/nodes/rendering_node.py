@@ -34,8 +34,9 @@ from std_srvs.srv import Trigger
 from scim_ros.data import conversions as cv
 from scim_ros.ros import runtime
 from scim_ros.ros.nodes.mapping_node import INFO_TOPIC, Keyframe, MapStore
-from scim_ros.ros.params import Param, declare
-from scim_ros.ros.qos import QOS_PARAMS, make_qos, qos_from_params
+from scim_ros.ros.params import declare
+from scim_ros.ros.qos import make_qos, qos_from_params
+from scim_ros.ros.settings import node_settings
 
 NODE_NAME = "rendering"
 RENDER_TOPICS = {"depth": "/scim/render/depth", "labels": "/scim/render/labels",
@@ -43,15 +44,7 @@ RENDER_TOPICS = {"depth": "/scim/render/depth", "labels": "/scim/render/labels",
 KEYFRAMES_SERVICE = "/scim/render/keyframes"
 REQUEST_TOPIC = "/scim/render/request"
 
-PARAMS: list[Param] = [
-    Param("map_path", "", "standalone only: saved map to load at start (.npz from /scim/map/save)", read_only=True),
-    Param("map_device", "CPU:0", "standalone only: Open3D device of the loaded map"),
-    Param("render_requests", False, "render every PoseStamped on /scim/render/request (K from camera info)"),
-    Param("publish_depth", 100, "history depth of the render publishers (reliable)"),
-    Param("ack_timeout_s", 2.0, "after each published rendering wait up to this long for subscribers to "
-                                "acknowledge it (paces bursts so no reliable subscriber loses one; 0 = no wait)"),
-    *QOS_PARAMS,
-]
+PARAMS = node_settings(NODE_NAME)
 
 
 class RenderingNode(Node):

@@ -24,8 +24,9 @@ from sensor_msgs.msg import Image
 
 from scim_ros.data import conversions as cv
 from scim_ros.ros import runtime
-from scim_ros.ros.params import Param, declare
-from scim_ros.ros.qos import QOS_PARAMS, make_qos, qos_from_params
+from scim_ros.ros.params import declare
+from scim_ros.ros.qos import make_qos, qos_from_params
+from scim_ros.ros.settings import node_settings
 
 NODE_NAME = "segmentation"
 COLOR_TOPIC = "/camera/color/image_raw"
@@ -33,18 +34,7 @@ LABELS_TOPIC = "/scim/semantics/labels"
 UNCERTAINTY_TOPIC = "/scim/semantics/uncertainty"
 FEATURES_TOPIC = "/scim/semantics/features"
 
-PARAMS: list[Param] = [
-    Param("model_path", "", "segmentation checkpoint (.pt); empty = core.segmentation.default_checkpoint_path() "
-                            "($SCIM_MODEL, else the base model shipped in the package)", read_only=True),
-    Param("device", "cpu", "torch device of the network ('cpu', 'cuda', 'cuda:0')"),
-    Param("threads", 2, "torch intra-op threads (0 = torch's default)"),
-    Param("queue_size", 2, "colour frames waiting for inference; a full queue drops its oldest frame (counted)"),
-    Param("batch_size", 1, "frames per inference call (the worker takes up to this many queued frames)"),
-    Param("feature_every", 5, "publish /scim/semantics/features for every k-th processed frame (0 = never)"),
-    Param("uncertainty", "", "uncertainty method override ('sml', 'maxlogit', 'entropy'); empty = the checkpoint's"),
-    Param("status_period_s", 2.0, "seconds between /scim/status messages"),
-    *QOS_PARAMS,
-]
+PARAMS = node_settings(NODE_NAME)
 
 
 def _rgb(msg: Any) -> np.ndarray:

@@ -17,30 +17,14 @@ from typing import Any
 
 from rclpy.node import Node
 
+from scim_ros import settings
 from scim_ros.ros import runtime
-from scim_ros.ros.params import Param, declare
+from scim_ros.ros.params import declare
+from scim_ros.ros.settings import node_settings
 
 NODE_NAME = "trainer"
 
-PARAMS: list[Param] = [
-    Param("bag", "", "recorded rosbag2 with /scim/pseudolabels and /camera/color/image_raw (required)", read_only=True),
-    Param("base_model", "", "checkpoint to extend; empty = core.segmentation.default_checkpoint_path()", read_only=True),
-    Param("out", "", "adapted checkpoint to write (.pt, required)", read_only=True),
-    Param("classes_file", "", "class table JSON when the bag has no /scim/pseudolabels/classes (empty = the bag's)", read_only=True),
-    Param("max_frames", 0, "use at most this many frames of the bag (0 = all)"),
-    Param("epochs", 8, "fine-tuning epochs"),
-    Param("lr", 1e-3, "learning rate (Adam); 1e-3 for the small CPU model (1e-4 did not learn the novel class, see core.training)"),
-    Param("batch_size", 8, "frames per batch"),
-    Param("crop", 192, "square random crop in pixels (capped to the image size)"),
-    Param("max_iters_per_epoch", 0, "cap iterations per epoch (0 = one pass over the data)"),
-    Param("freeze_bn", False, "keep the BatchNorm statistics of the base model"),
-    Param("train_backbone", False, "fine-tune the backbone too, as the paper (beyond the paper: false, the heads only, forgot less)"),
-    Param("distill", 1.0, "beyond the paper: weight of the loss that keeps the base model's answer where the pseudo-labels are silent (0 = off, the paper)"),
-    Param("device", "cpu", "torch device"),
-    Param("threads", 2, "torch threads (0 = torch's default)"),
-    Param("seed", 0, "seed of the new layer, augmentation and batch order"),
-    Param("resume", False, "continue from <out>.state when it exists"),
-]
+PARAMS = node_settings(NODE_NAME)
 
 
 class TrainerNode(Node):
@@ -63,12 +47,7 @@ class TrainerNode(Node):
     def _config(self) -> Any:
         from scim_ros.adaptation.training import TrainConfig
 
-        v = self.values
-        return TrainConfig(epochs=int(v["epochs"]), lr=float(v["lr"]), batch_size=int(v["batch_size"]),
-                           crop=int(v["crop"]), seed=int(v["seed"]), device=str(v["device"]),
-                           threads=int(v["threads"]) or None, freeze_bn=bool(v["freeze_bn"]),
-                           distill=float(v["distill"]), train_backbone=bool(v["train_backbone"]),
-                           max_iters_per_epoch=int(v["max_iters_per_epoch"]) or None)
+        return settings.build(TrainConfig, self.values)
 
     def _log(self, text: str) -> None:
         self.get_logger().info(text)
