@@ -59,9 +59,9 @@ def segmentation_pass() -> float:
 
     from scim_ros.data import scene
     from scim_ros.perception import segmentation
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
-    traj = synth.cached_scene(0, novel=(25,), n_frames=150, width=320, height=240)[0]
+    traj = cached_scene(0, novel=(25,), n_frames=150, width=320, height=240)[0]
     rgb = np.stack([f.color for f in scene.Scene.open(traj).frames()])
     s = segmentation.load_checkpoint(segmentation.default_checkpoint_path())
     t = time.perf_counter()

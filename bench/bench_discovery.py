@@ -68,11 +68,11 @@ def main() -> int:
     from scim_ros.data.scene import Scene
     from scim_ros.discovery import pipeline as dc
     from scim_ros.mapping.semantic_map import SemanticMap
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
     torch.set_num_threads(args.threads)
-    path = synth.cached_scene(seed=args.seed, novel=("television",), n_frames=args.frames, width=args.width,
-                              height=args.height, trajectories=1)[0]
+    path = cached_scene(seed=args.seed, novel=("television",), n_frames=args.frames, width=args.width,
+                        height=args.height, trajectories=1)[0]
     frames = list(Scene.open(path).frames())
     segmenter, predict_fn, delta = None, None, 0.0
     if args.predict == "gt":

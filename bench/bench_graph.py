@@ -157,7 +157,7 @@ def main() -> int:
 
     from scim_ros.data import bag as bagmod
     from scim_ros.perception import segmentation as seg
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     model = Path(a.model) if a.model else seg.default_checkpoint_path()
     if not model.is_file():

@@ -1,7 +1,7 @@
 """Benchmark the semantic TSDF map: integration and rendering time per frame, map memory.
 
 Runs on the real 7-Scenes frames (``../shared/data/7scenes-redkitchen-300``, 640x480) or,
-when absent, on a synthetic scene (``scim_ros.synth.generator``).  Per voxel size it integrates the
+when absent, on a synthetic scene (``scim_ros.synth.cache.cached_scene``).  Per voxel size it integrates the
 frames with the semantic update (labels + uncertainty + colour) and, as the baseline in the same
 run, TSDF(+colour)-only integration of the same frames into a second map; then renders every
 ``--render-every``-th pose.  ``--threads`` / ``--torch-threads`` compare Open3D (TBB,
@@ -51,7 +51,7 @@ def _frames_7scenes(root: Path, n: int, stride: int):
 
 def _frames_synth(n: int, stride: int):
     from scim_ros.data.scene import Scene
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     sc = Scene.open(cached_scene(0, n_frames=n * stride, width=640, height=480)[0])
     for k, fr in enumerate(sc.frames()):

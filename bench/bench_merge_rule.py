@@ -13,7 +13,7 @@ from scim_ros.discovery.pipeline import DiscoveryConfig, build_records, run_disc
 from scim_ros.experiments import reporting as experiment
 from scim_ros.mapping.semantic_map import SemanticMap
 from scim_ros.perception import segmentation
-from scim_ros.synth.generator import cached_scene
+from scim_ros.synth.cache import cached_scene
 
 torch.set_num_threads(1)
 t0 = time.time()

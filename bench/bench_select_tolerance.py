@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     from scim_ros.experiments import reporting as experiment
     from scim_ros.mapping.semantic_map import SemanticMap
     from scim_ros.perception import segmentation as seg
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
     torch.set_num_threads(args.threads)
     model_path = resolve_model(args.model)
@@ -54,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     names = tuple(args.descriptors.split(","))
     rows = []
     for spec in parse_scenes(args.scenes):
-        trajs = synth.cached_scene(spec.seed, novel=(spec.novel,), n_frames=args.frames, width=320, height=240,
-                                   threads=args.threads)
+        trajs = cached_scene(spec.seed, novel=(spec.novel,), n_frames=args.frames, width=320, height=240,
+                             threads=args.threads)
         frames = list(Scene.open(trajs[0]).frames())
         gts = [f.labels for f in frames]
         model, meta = seg.load_model(model_path)

@@ -42,7 +42,7 @@ def main() -> None:
     from scim_ros.data.scene import Scene
     from scim_ros.evaluation.metrics import Evaluator
     from scim_ros.perception.segmentation import load_checkpoint
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.split("x"))

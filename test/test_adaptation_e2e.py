@@ -36,7 +36,7 @@ def _evaluate(ckpt: Path, scene: Path) -> dict:
 @pytest.mark.slow
 def test_adapted_model_predicts_the_novel_class(tmp_path: Path) -> None:
     from scim_ros.adaptation.pretrain import cached_base_model
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     train_traj, new_traj = cached_scene(0, n_frames=20, width=160, height=120)
     base = cached_base_model("test")

@@ -226,7 +226,7 @@ def trajectory():
     from scim_ros.data.scene import Scene
     from scim_ros.discovery.pipeline import build_records
     from scim_ros.mapping.semantic_map import SemanticMap
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     frames = list(Scene.open(cached_scene(0, n_frames=20, width=160, height=120)[0]).frames())
     smap = SemanticMap(voxel_size=0.05)

@@ -163,9 +163,9 @@ def gt_predict_fn(F: int = 32, seed: int = 0, confuse: int = 1):
 def synth_scene():
     from scim_ros.data.scene import Scene
     from scim_ros.mapping.semantic_map import SemanticMap
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
-    path = synth.cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
+    path = cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
     frames = list(Scene.open(path).frames())
     smap = SemanticMap(voxel_size=0.05, o3d_threads=2, torch_threads=2)
     recs = dc.build_records(frames, None, smap, feature_step=1, predict_fn=gt_predict_fn())
@@ -223,9 +223,9 @@ def test_discover_command_on_a_bag(tmp_path):
     from scim_ros.data import conversions as cv
     from scim_ros.data.bag import bag_info, convert_scene, read_messages
     from scim_ros.perception import segmentation as seg
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
-    scene = synth.cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
+    scene = cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
     bag = tmp_path / "bag"
     convert_scene(scene, bag, max_frames=6)
     torch.manual_seed(0)

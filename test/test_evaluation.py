@@ -188,7 +188,7 @@ def test_bad_input_is_rejected() -> None:
 # ---------------------------------------------------------------------------------------------
 # scim evaluate on a tiny synthetic scene
 def _scene():
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     return cached_scene(0, n_frames=20, width=160, height=120)[0]
 

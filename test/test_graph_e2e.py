@@ -173,7 +173,7 @@ def run(request, tmp_path_factory):
     """Run the whole graph once per model; the tests below check what it produced."""
     from scim_ros.adaptation.pretrain import cached_base_model
     from scim_ros.data import bag as bagmod
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     t_start = time.monotonic()
     W, H = MODELS[request.param]

@@ -162,7 +162,7 @@ def _corrupt(lab: np.ndarray, rng: np.random.Generator, flip: float = 0.3, blobs
 
 def test_map_voting_beats_single_frames_on_synthetic_scene():
     from scim_ros.data.scene import Scene
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     path = cached_scene(0, n_frames=30, width=160, height=120)[0]
     sc = Scene.open(path)

@@ -432,7 +432,7 @@ def test_render_keyframes_service_publishes_with_source_header(h):
 @pytest.fixture(scope="module")
 def tiny_scene():
     from scim_ros.data.scene import Scene
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     path = cached_scene(0, novel=("television",), n_frames=20, width=160, height=120)[0]
     return list(Scene.open(path).frames())[:12]

@@ -20,7 +20,7 @@ from scim_ros.data.scene import (
     write_export,
     write_sens,
 )
-from scim_ros.synth.generator import cached_scene
+from scim_ros.synth.cache import cached_scene
 
 
 @pytest.fixture(scope="module")

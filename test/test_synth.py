@@ -9,7 +9,10 @@ import pytest
 
 from scim_ros.data.classes import NOVEL_CLASS_IDS
 from scim_ros.data.scene import Scene
-from scim_ros.synth.generator import cached_scene, generate_scene, parse_novel
+from scim_ros.synth.cache import cached_scene
+from scim_ros.synth.furniture import build_room
+from scim_ros.synth.generator import generate_scene, parse_novel
+from scim_ros.synth.trajectory import is_free, make_trajectory
 
 
 def _load(folder):
@@ -136,8 +139,6 @@ def test_bad_novel_name_is_an_error(tmp_path):
 
 def test_trajectory_rotation_is_smooth_at_full_length():
     """300-frame trajectories (poses only, no rendering): small per-frame turns and moves, free space."""
-    from scim_ros.synth.generator import _free, build_room, make_trajectory
-
     for seed in (0, 3):
         room = build_room(seed, [23, 25, 27])
         for traj, kind in enumerate(("orbit", "wander")):
@@ -147,7 +148,7 @@ def test_trajectory_rotation_is_smooth_at_full_length():
             step = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
             assert ang.max() < 12 and ang.mean() < 3, (seed, kind, ang.max(), ang.mean())
             assert step.max() < 0.1
-            assert np.mean([_free(room, p, margin=0.0) for p in P[:, :3, 3]]) > 0.9
+            assert np.mean([is_free(room, p, margin=0.0) for p in P[:, :3, 3]]) > 0.9
 
 
 @pytest.mark.slow

@@ -233,7 +233,7 @@ def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
 
 def test_scim_train_and_evaluate_commands(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from scim_ros.cli.main import main as scim
-    from scim_ros.synth.generator import cached_scene
+    from scim_ros.synth.cache import cached_scene
 
     fr = _frames(6, 32, 40)
     bag = _write_bag(tmp_path / "pl", fr, classes={"41": {"name": "c1", "kind": "novel"}})

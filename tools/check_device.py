@@ -156,9 +156,9 @@ def _open3d_missing(device: torch.device) -> str | None:
 
 def _scene(frames: int) -> Path:
     """The check's scene: evaluation scene 0 with its television, at least 8 frames (one cache entry)."""
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
-    return synth.cached_scene(0, novel=("television",), n_frames=max(8, frames), width=320, height=240)[0]
+    return cached_scene(0, novel=("television",), n_frames=max(8, frames), width=320, height=240)[0]
 
 
 def prepare(cache: Path, model: Path | None, frames: int) -> dict[str, Any]:
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cuda", help="torch device to check against the CPU (default cuda)")
     ap.add_argument("--model", default=None, help="checkpoint (default: <cache>/models/base_resnet18_v3plus.pt)")
     ap.add_argument("--frames", type=int, default=8, help="synthetic frames (320x240) of evaluation scene 0")
-    ap.add_argument("--cache", default=None, help="the project cache to read scenes from ($SCIM_CACHE; default cache/)")
+    ap.add_argument("--cache", default=None, help="the project cache to read scenes from (default $SCIM_CACHE or ~/.cache/scim_ros)")
     ap.add_argument("--prepare", action="store_true",
                     help="only generate the scenes into --cache and copy the model there (for a machine without Open3D)")
     args = ap.parse_args(argv)
@@ -195,9 +195,9 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["SCIM_CACHE"] = str(Path(args.cache).resolve())
     from scim_ros.data.scene import Scene
     from scim_ros.perception import segmentation as seg
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cache_root
 
-    cache = synth.cache_root()
+    cache = cache_root()
     model_path = args.model or str(cache / "models" / seg.DEFAULT_MODEL_FILE)
     if args.prepare:
         src = Path(args.model) if args.model else seg.default_checkpoint_path()

@@ -234,10 +234,10 @@ def novel_for_seed(seed: int, share: float = 0.5) -> tuple[int, ...]:
 def _scene_path(seed: int, n_frames: int, width: int, height: int, novel: Sequence[int],
                 threads: int | None = None) -> Path:
     """The cached training trajectory of synthetic scene ``seed`` (generated on first use)."""
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
-    return synth.cached_scene(int(seed), novel=tuple(novel), n_frames=n_frames, width=width, height=height,
-                              trajectories=1, threads=threads)[0]
+    return cached_scene(int(seed), novel=tuple(novel), n_frames=n_frames, width=width, height=height,
+                        trajectories=1, threads=threads)[0]
 
 
 def _scene_frames(seed: int, n_frames: int, width: int, height: int, novel: Sequence[int]
@@ -272,13 +272,13 @@ def validation_frames(cfg: PretrainConfig, progress: bool = False) -> FrameSet:
 def load_frames(seeds: Sequence[int], frames_per_scene: int, width: int, height: int,
                 novel: Callable[[int], Sequence[int]] = novel_for_seed, progress: bool = False,
                 workers: int = 1) -> FrameSet:
-    """All frames of the given synthetic scenes (generated / cached by :mod:`scim_ros.synth.generator`);
+    """All frames of the given synthetic scenes (generated / cached by :mod:`scim_ros.synth.cache`);
     ``novel(seed)`` gives the novel classes placed in each scene.
 
     With ``workers`` > 1 the scenes are generated in that many threads first. Why: a 4-frame scene costs
     about 0.3 s, much of it in Open3D's ray casting and numpy, which release the GIL: 20 scenes take about
-    0.6x the time with 2 threads, the same files (:func:`synth.cached_scene` is seeded and safe for parallel
-    callers).
+    0.6x the time with 2 threads, the same files (:func:`~scim_ros.synth.cache.cached_scene` is seeded and safe
+    for parallel callers).
     """
     if workers > 1 and len(seeds) > 1:
         from concurrent.futures import ThreadPoolExecutor
@@ -602,9 +602,9 @@ def train_interrupted(config: str | PretrainConfig, out: str | os.PathLike[str],
 
 def model_dir() -> Path:
     """Where base models of recipes other than the shipped default are cached (``<cache>/models``)."""
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cache_root
 
-    return synth.cache_root() / "models"
+    return cache_root() / "models"
 
 
 def default_out(cfg: PretrainConfig) -> Path:

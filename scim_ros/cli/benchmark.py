@@ -411,7 +411,7 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
     from scim_ros.experiments import reporting as experiment
     from scim_ros.mapping.semantic_map import SemanticMap
     from scim_ros.perception import segmentation as seg
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
     scene_dir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -427,8 +427,8 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
     t0 = time.perf_counter()
     log(f"scene: synthetic seed {spec.seed} with a {classes.class_name(spec.novel)} "
         f"({cfg.frames} frames, {cfg.width}x{cfg.height})")
-    trajs = synth.cached_scene(spec.seed, novel=novel_ids, n_frames=cfg.frames, width=cfg.width, height=cfg.height,
-                               threads=cfg.threads)
+    trajs = cached_scene(spec.seed, novel=novel_ids, n_frames=cfg.frames, width=cfg.width, height=cfg.height,
+                         threads=cfg.threads)
     frames = list(Scene.open(trajs[0]).frames())
     gts = [f.labels for f in frames]
     new_frames = [(f.color, f.labels) for f in Scene.open(trajs[1]).frames()]

@@ -78,7 +78,7 @@ def main(argv: list[str]) -> int:
     from scim_ros.data import classes
     from scim_ros.experiments import reporting as experiment
     from scim_ros.perception import segmentation
-    from scim_ros.synth import generator as synth
+    from scim_ros.synth.cache import cached_scene
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -100,7 +100,7 @@ def main(argv: list[str]) -> int:
     step.info(f"checkpoint {model}")
 
     step(f"synthetic scene seed {args.seed} with a {classes.class_name(novel_id)} ({args.frames} frames, {args.size})")
-    trajs = synth.cached_scene(args.seed, novel=(novel_id,), n_frames=args.frames, width=width, height=height)
+    trajs = cached_scene(args.seed, novel=(novel_id,), n_frames=args.frames, width=width, height=height)
     step.info(f"training trajectory {trajs[0]}\n            new trajectory      {trajs[1]}")
 
     step("rosbag2 of the training trajectory")
