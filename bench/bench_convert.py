@@ -19,6 +19,7 @@ import numpy as np
 
 from scim_ros.data import bag
 from scim_ros.data import conversions as cv
+from scim_ros.data.images import depth_to_mm
 from scim_ros.data.scene import Frame
 
 
@@ -41,7 +42,7 @@ def serialise_only(scene: MemScene) -> float:
     t0 = time.perf_counter()
     for fr in scene.frames():
         hdr = cv.make_header(fr.stamp_ns, "c", backend="rosbags")
-        for enc, a in (("rgb8", fr.color), ("16UC1", bag._depth_mm(fr.depth)), ("mono16", fr.labels)):
+        for enc, a in (("rgb8", fr.color), ("16UC1", depth_to_mm(fr.depth)), ("mono16", fr.labels)):
             ts.serialize_cdr(cv.numpy_to_image(a, enc, hdr, backend="rosbags"), "sensor_msgs/msg/Image")
         ts.serialize_cdr(cv.make_camera_info(fr.K, 640, 480, hdr, backend="rosbags"), "sensor_msgs/msg/CameraInfo")
         ts.serialize_cdr(cv.matrix_to_pose_stamped(fr.pose, hdr, backend="rosbags"), "geometry_msgs/msg/PoseStamped")

@@ -61,7 +61,7 @@ def _check_bag_equals_scene(path: Path, frames: list[Frame]) -> None:
             np.testing.assert_array_equal(cv.image_to_numpy(msg), fr.color)
         elif topic == "/camera/depth/image_raw":
             assert msg.encoding == "16UC1"
-            np.testing.assert_array_equal(cv.image_to_numpy(msg), np.rint(fr.depth * 1000).astype(np.uint16))
+            np.testing.assert_array_equal(cv.image_to_numpy(msg), np.rint(fr.depth.astype(np.float64) * 1000).astype(np.uint16))
         elif topic == "/camera/color/camera_info":
             K2, w, h = cv.camera_info_to_intrinsics(msg)
             np.testing.assert_allclose(K2, fr.K)

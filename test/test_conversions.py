@@ -192,3 +192,31 @@ def test_backends_agree_on_the_wire() -> None:
     msg = deserialize_message(bytes(raw), Image)
     np.testing.assert_array_equal(cv.image_to_numpy(msg, expect="rgb8"), a)
     assert cv.stamp_to_ns(msg.header.stamp) == 9
+
+
+def test_one_depth_rule_for_files_bags_and_topics():
+    """0, 65535, negative and non-finite depth are 0.0 m ("no measurement") whatever the source."""
+    from scim_ros.data import images
+
+    mm = np.array([[0, 1500, 65535, 65534]], np.uint16)
+    np.testing.assert_array_equal(images.depth_to_metres(mm), np.float32([[0, 1.5, 0, 65.534]]))
+    np.testing.assert_array_equal(images.depth_to_metres(mm.astype(np.int32), shift=500.0), np.float32([[0, 3, 0, 131.068]]))
+    m = np.array([[np.nan, -1.0, np.inf, 2.25]], np.float32)
+    np.testing.assert_array_equal(images.depth_to_metres(m), np.float32([[0, 0, 0, 2.25]]))
+    np.testing.assert_array_equal(images.depth_to_mm(np.float32([[np.nan, -1, 1.5, 70.0]])), [[0, 0, 1500, 0]])
+    for enc, arr in (("16UC1", mm), ("mono16", mm), ("32FC1", m)):
+        msg = cv.numpy_to_image(arr, enc, backend="rosbags")
+        np.testing.assert_array_equal(cv.image_to_depth(msg), images.depth_to_metres(arr))
+    with pytest.raises(cv.ConversionError, match="encoding"):
+        cv.image_to_depth(cv.numpy_to_image(np.zeros((2, 2), np.uint8), "mono8", backend="rosbags"))
+
+
+@pytest.mark.parametrize("enc", ["rgb8", "bgr8", "rgba8", "bgra8"])
+def test_colour_encodings_decode_to_rgb(enc):
+    rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    img = rgb[..., ::-1] if enc.startswith("bgr") else rgb
+    if enc.endswith("a8"):
+        img = np.concatenate([img, np.full((2, 3, 1), 255, np.uint8)], axis=2)
+    out = cv.image_to_rgb(cv.numpy_to_image(np.ascontiguousarray(img), enc, backend="rosbags"))
+    np.testing.assert_array_equal(out, rgb)
+    assert out.flags.c_contiguous and out.shape == (2, 3, 3)

@@ -251,10 +251,10 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
         if stamp in labels and stamp not in colours:
             msg = bagio.typestore().deserialize_cdr(raw, "sensor_msgs/msg/Image")
             try:
-                rgb = cv.image_to_numpy(msg, expect=("rgb8", "bgr8"))
+                rgb = cv.image_to_rgb(msg)
             except cv.ConversionError as e:
                 raise TrainingError(f"bag {path}: colour frame at stamp {stamp}: {e}") from e
-            colours[stamp] = rgb[..., ::-1].copy() if msg.encoding == "bgr8" else rgb
+            colours[stamp] = rgb
     matched = sorted(s for s in labels if s in colours)
     unmatched = sorted(s for s in labels if s not in colours)
     if not matched:

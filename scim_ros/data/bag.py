@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from scim_ros.data.images import depth_to_mm
+
 __all__ = [
     "BagError", "IncompleteBagError", "BagExistsError", "STORAGES", "TOPICS", "typestore", "default_qos",
     "BagWriter", "RecordingWriter", "recover", "RecoveryReport", "read_messages", "read_raw", "bag_info",
@@ -654,13 +656,6 @@ class ConvertReport:
         return sum(self.skipped.values())
 
 
-def _depth_mm(depth: np.ndarray) -> np.ndarray:
-    d = np.nan_to_num(np.asarray(depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    mm = np.rint(d * 1000.0)
-    mm[(mm < 0) | (mm > 65535)] = 0  # out of range = invalid, never clipped to a wrong distance
-    return mm.astype(np.uint16)
-
-
 def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "mcap",
                   frame_id: str = "camera_color_optical_frame", world_frame: str = "map", force: bool = False,
                   max_frames: int | None = None, label_map: Any = None,
@@ -715,7 +710,7 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
                     (TOPICS["color"][0], cv.numpy_to_image(color, "rgb8", hdr, backend="rosbags")),
                     (TOPICS["camera_info"][0], cv.make_camera_info(fr.K, color.shape[1], color.shape[0], hdr,
                                                                    backend="rosbags")),
-                    (TOPICS["depth"][0], cv.numpy_to_image(_depth_mm(depth), "16UC1", hdr, backend="rosbags")),
+                    (TOPICS["depth"][0], cv.numpy_to_image(depth_to_mm(depth), "16UC1", hdr, backend="rosbags")),
                     (TOPICS["pose"][0], pose),
                 ]
                 if getattr(fr, "labels", None) is not None:

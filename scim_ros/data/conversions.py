@@ -17,9 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from scim_ros.data import images
+
 __all__ = [
     "ConversionError", "msg_types", "stamp_to_ns", "ns_to_stamp", "make_header",
-    "image_to_numpy", "numpy_to_image", "camera_info_to_intrinsics", "make_camera_info",
+    "image_to_numpy", "image_to_rgb", "image_to_depth", "numpy_to_image", "camera_info_to_intrinsics", "make_camera_info",
     "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
     "pointcloud2_to_arrays", "arrays_to_pointcloud2", "IMAGE_ENCODINGS",
 ]
@@ -183,6 +185,16 @@ def image_to_numpy(msg: Any, expect: str | tuple[str, ...] | None = None) -> np.
     dt = dtype.newbyteorder(">" if big else "<") if dtype.itemsize > 1 else dtype
     arr = np.ascontiguousarray(rows).view(dt).reshape(h, w, ch).astype(dtype, copy=True)
     return arr[..., 0] if ch == 1 else arr
+
+
+def image_to_rgb(msg: Any) -> np.ndarray:
+    """Colour message (rgb8, bgr8, rgba8, bgra8) -> H x W x 3 RGB uint8 (:mod:`scim_ros.data.images`)."""
+    return images.color_to_rgb(image_to_numpy(msg, expect=images.COLOR_ENCODINGS), str(msg.encoding))
+
+
+def image_to_depth(msg: Any) -> np.ndarray:
+    """Depth message (16UC1 / mono16 mm, 32FC1 m) -> float32 metres, invalid values 0 (:mod:`scim_ros.data.images`)."""
+    return images.depth_to_metres(image_to_numpy(msg, expect=images.DEPTH_ENCODINGS))
 
 
 def numpy_to_image(arr: np.ndarray, encoding: str, header: Any = None, backend: str = "auto") -> Any:

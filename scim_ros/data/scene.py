@@ -29,6 +29,7 @@ import numpy as np
 from PIL import Image
 
 from scim_ros.data.classes import NUM_CLASSES, NYU40_NAMES
+from scim_ros.data.images import depth_to_metres, depth_to_mm
 
 __all__ = [
     "Frame", "Scene", "SceneError", "TruncatedSensError", "read_label_map", "write_export", "write_sens",
@@ -37,7 +38,6 @@ __all__ = [
 
 LABEL_MAP_NAME = "scannetv2-labels.combined.tsv"
 STAMP_HZ = 30.0  # stamp of frame i when a format has no timestamps: i / 30 s
-INVALID_DEPTH_MM = 65535
 SENS_VERSION = 4
 COLOR_JPEG = 2
 DEPTH_ZLIB_USHORT = 1
@@ -89,15 +89,6 @@ def scale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, 
     K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
     K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
     return K2
-
-
-def _clean_depth_mm(raw: np.ndarray, shift: float = 1000.0) -> np.ndarray:
-    """uint16 (or float) depth -> float32 metres; 0, 65535 and non-finite become 0."""
-    d = raw.astype(np.float32)
-    bad = ~np.isfinite(d) | (d <= 0) | (raw == INVALID_DEPTH_MM)
-    d = d / np.float32(shift)
-    d[bad] = 0.0
-    return d
 
 
 def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -403,7 +394,7 @@ class _ExportScene(Scene):
                 inst = _read_index_png(self._inst_dir / f"{i}.png", "instance")
                 instances = _resize_nearest(inst, wh).astype(np.uint16)
             yield Frame(index=i, stamp_ns=self._stamps.get(i, _index_stamp(i)), color=color,
-                        depth=_clean_depth_mm(raw), pose=self._poses[i].copy(), K=self.K.copy(),
+                        depth=depth_to_metres(raw), pose=self._poses[i].copy(), K=self.K.copy(),
                         labels=labels, instances=instances)
 
 
@@ -444,7 +435,7 @@ class _SevenScenes(Scene):
         for i in self._indices:
             raw = _read_depth_png(self._depth[i])
             color = _resize_color(_read_color(self._file(i, "color.jpg")), wh)
-            yield Frame(index=i, stamp_ns=_index_stamp(i), color=color, depth=_clean_depth_mm(raw),
+            yield Frame(index=i, stamp_ns=_index_stamp(i), color=color, depth=depth_to_metres(raw),
                         pose=self._poses[i].copy(), K=self.K.copy())
 
 
@@ -561,7 +552,7 @@ class _SensScene(Scene):
                 depth = np.frombuffer(draw, dtype="<u2").reshape(self.height, self.width)
                 stamp = e.stamp_us * 1000 if self._use_stamps else _index_stamp(e.index)
                 yield Frame(index=e.index, stamp_ns=int(stamp), color=_resize_color(im, wh),
-                            depth=_clean_depth_mm(depth, self.depth_shift), pose=e.pose.copy(), K=self.K.copy())
+                            depth=depth_to_metres(depth, self.depth_shift), pose=e.pose.copy(), K=self.K.copy())
 
 
 # --------------------------------------------------------------------------------------------- writers
@@ -575,12 +566,6 @@ def _mat4(K: np.ndarray) -> np.ndarray:
     M = np.eye(4)
     M[:3, :3] = K
     return M
-
-
-def _depth_to_mm(depth: np.ndarray, shift: float = 1000.0) -> np.ndarray:
-    d = np.asarray(depth, dtype=np.float64)
-    mm = np.where(np.isfinite(d) & (d > 0), np.round(d * shift), 0)
-    return np.clip(mm, 0, 65534).astype(np.uint16)
 
 
 def _encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -597,7 +582,7 @@ def write_frame_files(folder: Path, frame: Frame, jpeg_quality: int = 92) -> Non
     """Write one frame's files into an export folder that is being built (no atomicity on its own)."""
     i = frame.index
     (folder / "color" / f"{i}.jpg").write_bytes(_encode_jpeg(frame.color, jpeg_quality))
-    _save_png(folder / "depth" / f"{i}.png", _depth_to_mm(frame.depth))
+    _save_png(folder / "depth" / f"{i}.png", depth_to_mm(frame.depth))
     np.savetxt(folder / "pose" / f"{i}.txt", np.asarray(frame.pose, dtype=np.float64), fmt="%.9f")
     if frame.labels is not None:
         (folder / "label-filt").mkdir(exist_ok=True)
@@ -714,7 +699,7 @@ def _write_sens_frame(f: BinaryIO, fr: Frame, cwh: tuple[int, int], dwh: tuple[i
         raise ValueError(f"{path}: frame {fr.index} depth is {fr.depth.shape[1]}x{fr.depth.shape[0]}, "
                          f"file is {dwh[0]}x{dwh[1]}")
     cb = _encode_jpeg(fr.color, quality)
-    db = zlib.compress(_depth_to_mm(fr.depth, shift).astype("<u2").tobytes(), 6)
+    db = zlib.compress(depth_to_mm(fr.depth, shift).astype("<u2").tobytes(), 6)
     stamp_us = int(fr.stamp_ns) // 1000
     f.write(_HEADER_FRAME.pack(*np.asarray(fr.pose, dtype=np.float32).ravel(), stamp_us, stamp_us, len(cb), len(db)))
     f.write(cb)

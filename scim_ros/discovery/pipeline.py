@@ -405,24 +405,6 @@ BAG_TOPICS = {
 }
 
 
-def _color_array(msg: Any) -> np.ndarray:
-    from scim_ros.data import conversions as cv
-
-    img = cv.image_to_numpy(msg, expect=("rgb8", "bgr8", "rgba8", "bgra8"))
-    if msg.encoding.startswith("bgr"):
-        img = img[..., 2::-1] if img.shape[2] == 4 else img[..., ::-1]
-    return np.ascontiguousarray(img[..., :3])
-
-
-def _depth_array(msg: Any) -> np.ndarray:
-    from scim_ros.data import conversions as cv
-
-    d = cv.image_to_numpy(msg, expect=("16UC1", "mono16", "32FC1"))
-    d = d.astype(np.float32) / 1000.0 if d.dtype == np.uint16 else d.astype(np.float32)
-    d[~np.isfinite(d) | (d < 0)] = 0.0
-    return d
-
-
 def bag_frames(bag: str | os.PathLike, topics: dict[str, str] | None = None, max_frames: int | None = None,
                stats: dict[str, int] | None = None) -> Iterable[Any]:
     """Frames (``index, stamp_ns, color, depth, pose, K, frame_id``) of a bag, paired by header stamp.
@@ -450,10 +432,10 @@ def bag_frames(bag: str | os.PathLike, topics: dict[str, str] | None = None, max
         entry = pending.setdefault(stamp, {})
         try:
             if kind == "color":
-                entry["color"] = _color_array(msg)
+                entry["color"] = cv.image_to_rgb(msg)
                 entry["frame_id"] = str(msg.header.frame_id)
             elif kind == "depth":
-                entry["depth"] = _depth_array(msg)
+                entry["depth"] = cv.image_to_depth(msg)
             else:
                 entry["pose"] = cv.pose_to_matrix(msg)
         except (cv.ConversionError, ValueError):

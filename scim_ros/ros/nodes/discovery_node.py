@@ -164,13 +164,11 @@ class DiscoveryNode(Node):
     # ------------------------------------------------------------------ stream (executor threads)
     def _on_color(self, msg: Any) -> None:
         try:
-            img = cv.image_to_numpy(msg, expect=("rgb8", "bgr8"))
+            img = cv.image_to_rgb(msg)
         except cv.ConversionError as e:
             self.counters.inc("drop_bad_color")
             self.get_logger().warn(f"bad colour frame: {e}", throttle_duration_sec=5.0)
             return
-        if str(msg.encoding) == "bgr8":
-            img = np.ascontiguousarray(img[..., ::-1])
         self.frames.put(cv.stamp_to_ns(msg.header.stamp), color=img, frame_id=str(msg.header.frame_id))
         self.counters.inc("color_in")
 

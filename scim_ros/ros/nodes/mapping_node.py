@@ -154,18 +154,6 @@ def map_kwargs(v: dict[str, Any]) -> dict[str, Any]:
                 render_method=str(v["render_method"]))
 
 
-def depth_to_metres(msg: Any) -> np.ndarray:
-    """Depth message (16UC1 mm / 32FC1 m) -> float32 metres, invalid (0, NaN, inf, 65535 mm) -> 0."""
-    d = cv.image_to_numpy(msg, expect=("16UC1", "mono16", "32FC1"))
-    if d.dtype == np.uint16:
-        out = d.astype(np.float32) / 1000.0
-        out[d == 65535] = 0.0
-        return out
-    out = d.astype(np.float32, copy=True)
-    out[~np.isfinite(out)] = 0.0
-    return out
-
-
 class MappingNode(Node):
     """Thin shell around :class:`scim_ros.mapping.semantic_map.SemanticMap`."""
 
@@ -292,7 +280,7 @@ class MappingNode(Node):
 
         header = g["depth"].header
         try:
-            depth = depth_to_metres(g["depth"])
+            depth = cv.image_to_depth(g["depth"])
             labels = cv.image_to_numpy(g["labels"], expect=("mono16", "16UC1"))
             unc = cv.image_to_numpy(g["uncertainty"], expect="32FC1")
             color = cv.image_to_numpy(g["color"], expect="rgb8") if "color" in g.items else None

@@ -37,12 +37,6 @@ FEATURES_TOPIC = "/scim/semantics/features"
 PARAMS = node_settings(NODE_NAME)
 
 
-def _rgb(msg: Any) -> np.ndarray:
-    """Colour message -> uint8 H x W x 3 RGB (rgb8, or bgr8 swapped)."""
-    img = cv.image_to_numpy(msg, expect=("rgb8", "bgr8"))
-    return np.ascontiguousarray(img[..., ::-1]) if str(msg.encoding) == "bgr8" else img
-
-
 class SegmentationNode(Node):
     """Thin shell around :class:`scim_ros.perception.segmentation.Segmenter`."""
 
@@ -115,7 +109,7 @@ class SegmentationNode(Node):
         frames, headers = [], []
         for m in msgs:
             try:
-                frames.append(_rgb(m))
+                frames.append(cv.image_to_rgb(m))
                 headers.append(m.header)
             except cv.ConversionError as e:
                 self.counters.inc("drop_bad_image")
