@@ -21,6 +21,9 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # planted.py: the tests' synthetic descriptors
 
 
 def _worker(args: argparse.Namespace) -> None:
@@ -28,7 +31,9 @@ def _worker(args: argparse.Namespace) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from scim_ros.discovery.clustering import ClusterSearch, planted_descriptors
+    from planted import planted_descriptors
+
+    from scim_ros.discovery.search import ClusterSearch
 
     d = planted_descriptors(args.n, seed=args.seed)
     cs = ClusterSearch(n_calls=args.calls, seed=args.seed, fast=args.mode == "fast", n_neighbors=args.k,
@@ -62,10 +67,11 @@ def _gp_overhead(calls: int, seed: int) -> None:
     import warnings
 
     import numpy as np
+    from planted import planted_descriptors
     from skopt import gp_minimize
     from skopt.space import Integer, Real
 
-    from scim_ros.discovery.clustering import ClusterSearch, planted_descriptors
+    from scim_ros.discovery.search import ClusterSearch
 
     warnings.simplefilter("ignore")
     dims = [Integer(2, 100), Integer(1, 5), Real(0, 1), Real(0, 1)]
@@ -93,15 +99,12 @@ def _agreement(n: int, settings: int, a: argparse.Namespace) -> None:
     from sklearn.metrics import adjusted_rand_score
 
     torch.set_num_threads(a.threads)
-    from scim_ros.discovery.clustering import (
-        FusedDistance,
-        FusedGraph,
-        _plain_hdbscan,
-        compute_scales,
-        planted_descriptors,
-        same_partition,
-        simplex_from_unit,
-    )
+    from planted import planted_descriptors
+
+    from scim_ros.discovery.distance import FusedDistance, compute_scales
+    from scim_ros.discovery.graph import FusedGraph
+    from scim_ros.discovery.hdbscan import plain_hdbscan, same_partition
+    from scim_ros.discovery.search import simplex_from_unit
 
     d = planted_descriptors(n, seed=a.seed)
     alphas = compute_scales(d["descs"], d["confident"], d["labels"])
@@ -112,7 +115,7 @@ def _agreement(n: int, settings: int, a: argparse.Namespace) -> None:
         mcs, ms = int(rng.integers(2, 101)), int(rng.integers(1, 6))
         w = dict(zip(d["descs"], simplex_from_unit(rng.random(len(d["descs"]) - 1))))
         fast = g.cluster(w, mcs, ms, a.mst_k)
-        plain = _plain_hdbscan(d["descs"], FusedDistance(alphas, w), mcs, ms)
+        plain = plain_hdbscan(d["descs"], FusedDistance(alphas, w), mcs, ms)
         same += same_partition(fast, plain)
         aris.append(adjusted_rand_score(plain, fast))
     print(f"{n:6d} sparse (k={a.k}, mst_k={a.mst_k}) vs plain on {settings} random settings: identical partition "

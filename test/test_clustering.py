@@ -6,26 +6,13 @@ import csv
 
 import numpy as np
 import pytest
+from planted import planted_descriptors
 from sklearn.metrics import v_measure_score
 
-from scim_ros.discovery.clustering import (
-    ClusteringInputError,
-    ClusterSearch,
-    FusedDistance,
-    FusedGraph,
-    _eom_labels,
-    _labels_from_tree,
-    _plain_hdbscan,
-    assign_nearest,
-    cluster_once,
-    compute_scales,
-    matched_miou,
-    planted_descriptors,
-    plot_trace,
-    same_partition,
-    simplex_from_unit,
-    unit_from_simplex,
-)
+from scim_ros.discovery.distance import ClusteringInputError, FusedDistance, assign_nearest, compute_scales
+from scim_ros.discovery.graph import FusedGraph, cluster_once
+from scim_ros.discovery.hdbscan import eom_labels, labels_from_tree, plain_hdbscan, same_partition
+from scim_ros.discovery.search import ClusterSearch, matched_miou, plot_trace, simplex_from_unit, unit_from_simplex
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +111,7 @@ def test_fast_path_equals_plain_hdbscan_on_complete_graph():
         for mcs, ms in [(2, 1), (5, 5), (12, 3), (40, 2)]:
             w = dict(zip(d["descs"], rng.dirichlet(np.ones(3))))
             fast = graph.cluster(w, mcs, ms)
-            plain = _plain_hdbscan(d["descs"], FusedDistance(alphas, w), mcs, ms)
+            plain = plain_hdbscan(d["descs"], FusedDistance(alphas, w), mcs, ms)
             assert same_partition(fast, plain), (seed, mcs, ms)
             # Kruskal on the same complete graph: equal up to the order of tied MST edges
             kruskal = FusedGraph(d["descs"], alphas, n_neighbors=None, exact_ties=False).cluster(w, mcs, ms)
@@ -139,7 +126,7 @@ def test_eom_matches_hdbscan_tree_code():
     for ms in (1, 4):
         slt = g.single_linkage(np.array([0.3, 0.7]), ms)
         for mcs in (2, 3, 8, 25, 90):
-            assert same_partition(_eom_labels(slt, mcs), _labels_from_tree(slt, mcs))
+            assert same_partition(eom_labels(slt, mcs), labels_from_tree(slt, mcs))
 
 
 def test_sparse_graph_agrees_mostly_with_plain(planted):
@@ -149,7 +136,7 @@ def test_sparse_graph_agrees_mostly_with_plain(planted):
     w = _uniform(d["descs"])
     agree = []
     for mcs, ms in [(5, 1), (10, 3), (20, 5)]:
-        plain = _plain_hdbscan(d["descs"], FusedDistance(alphas, w), mcs, ms)
+        plain = plain_hdbscan(d["descs"], FusedDistance(alphas, w), mcs, ms)
         fast = g.cluster(w, mcs, ms, mst_neighbors=10)
         agree.append(v_measure_score(plain, fast))
     assert min(agree) > 0.95, agree

@@ -290,14 +290,15 @@ def objective_vs_truth(result: Any, gts: Sequence[np.ndarray], points: int = 40,
     labels are the ones the search scored; the truth is the Hungarian mIoU against the ground truth
     of the sample pixels (all samples with a label, not only the confident ones).
     """
-    from scim_ros.discovery import clustering
+    from scim_ros.discovery.graph import FusedGraph
+    from scim_ros.discovery.search import matched_miou
 
     s = result.samples
     gt_s = np.array([gts[int(r)][int(v), int(u)] for r, v, u in zip(s.record, s.v, s.u)], np.int64)
     lab = np.asarray(s.rendered_label, np.int64)
     unc = np.asarray(s.rendered_uncertainty, np.float64)
     confident = np.isfinite(unc) & (unc < result.delta) & (lab > 0)
-    graph = clustering.FusedGraph(s.descriptors, result.alphas, n_neighbors=n_neighbors, seed=seed)
+    graph = FusedGraph(s.descriptors, result.alphas, n_neighbors=n_neighbors, seed=seed)
     names = list(s.descriptors)
     trace = result.trace
     every = max(1, len(trace) // max(1, points))
@@ -308,8 +309,8 @@ def objective_vs_truth(result: Any, gts: Sequence[np.ndarray], points: int = 40,
         w = {k: v / tot for k, v in w.items()}
         c = graph.cluster(w, int(row["min_cluster_size"]), int(row["min_samples"]), mst_neighbors)
         calls.append(int(row["call"]))
-        obj.append(float(clustering.matched_miou(c, lab, confident)))
-        truth.append(float(clustering.matched_miou(c, gt_s, gt_s > 0)))
+        obj.append(float(matched_miou(c, lab, confident)))
+        truth.append(float(matched_miou(c, gt_s, gt_s > 0)))
         recorded.append(float(row["objective"]))
     return {"call": calls, "objective": obj, "true_miou": truth, "traced_objective": recorded}
 

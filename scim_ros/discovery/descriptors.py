@@ -411,7 +411,7 @@ def build_dino_vits16(weights: str | os.PathLike[str] | None = None) -> Any:
 
 
 def build_imagenet_resnet(arch: str = "resnet101", weights: str | os.PathLike[str] | None = None) -> Any:
-    """torchvision-layout ResNet (``core.segmentation.ResNetBackbone``, stride 32) returning ``layer4``."""
+    """torchvision-layout ResNet (``perception.segmentation.ResNetBackbone``, stride 32) returning ``layer4``."""
     from scim_ros.perception.segmentation import ResNetBackbone
 
     if arch not in ("resnet50", "resnet101", "resnet18", "resnet34"):

@@ -10,12 +10,12 @@ Choices (documented here because they shape the pseudo-labels):
   only every k-th frame, so frames without features have them recomputed offline with the
   segmentation model (``features_fn``, e.g. :func:`segmenter_features_fn`); then every cell of
   every frame gets the cluster of its nearest sample under the fused distance of the search
-  (``clustering.assign_nearest``, exact, all samples incl. noise). Without ``features_fn`` a
-  record lacking features is an error when the ``segmentation`` descriptor is used.
+  (:func:`~scim_ros.discovery.distance.assign_nearest`, exact, all samples incl. noise). Without
+  ``features_fn`` a record lacking features is an error when the ``segmentation`` descriptor is used.
 - Cells are upsampled to image resolution with nearest neighbour; pixels without a map hit are
   cluster -1 and pseudo-label 0.
 - The contingency between rendered classes and clusters is counted over pixels
-  (``core.pseudolabels``).
+  (``discovery.pseudolabels``).
 - ``delta`` (the confidence threshold on the rendered uncertainty) has no universal default: it
   depends on the network; ``scim discover`` takes the checkpoint's calibrated
   ``meta["uncertainty"]["delta"]``.
@@ -35,11 +35,14 @@ from typing import Any
 
 import numpy as np
 
+from scim_ros.data import conversions as cv
 from scim_ros.data.atomic import atomic_write_text
-from scim_ros.discovery import clustering
+from scim_ros.data.bag import BagWriter, default_qos, read_messages
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery import pseudolabels as pl
+from scim_ros.discovery.distance import ClusteringInputError, assign_nearest
 from scim_ros.discovery.samples import FEATURE_STRIDE, FrameRecord, Samples, draw_samples, frame_cells, pixel_cells
+from scim_ros.discovery.search import ClusterSearch, plot_trace, write_trace_csv
 
 Progress = Callable[[dict[str, Any]], None]
 
@@ -148,7 +151,7 @@ class DiscoveryResult:
 
 
 def segmenter_features_fn(segmenter: Any) -> Callable[[FrameRecord], np.ndarray]:
-    """``features_fn`` recomputing a frame's features with a ``core.segmentation.Segmenter``."""
+    """``features_fn`` recomputing a frame's features with a ``perception.segmentation.Segmenter``."""
 
     def fn(record: FrameRecord) -> np.ndarray:
         return segmenter.predict(record.color, batch_size=1, return_logits=False).features[0]
@@ -178,8 +181,7 @@ def assign_frame(record: FrameRecord, pos: int, records: Sequence[FrameRecord], 
     cells = frame_cells(record, pos, stride)
     if len(cells):
         q = ds.compute_descriptors(names, records, cells, context=ctx)
-        lab = clustering.assign_nearest(q, sample_desc, sample_clusters, weights, alphas,
-                                        include_noise=include_noise)
+        lab = assign_nearest(q, sample_desc, sample_clusters, weights, alphas, include_noise=include_noise)
         grid[cells.row, cells.col] = lab
     out = upsample_cells(grid, H, W)
     out[np.asarray(record.rendering.voxel_ids) < 0] = -1
@@ -243,7 +245,7 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
     if not confident.any():
         raise DiscoveryError(f"no sample is confident (rendered uncertainty < delta={delta:g} with a class): "
                              "the search has nothing to optimise against; check delta")
-    search = clustering.ClusterSearch(
+    search = ClusterSearch(
         n_calls=config.n_calls, min_cluster_size=tuple(config.min_cluster_size),
         min_samples=tuple(config.min_samples), seed=config.seed, select_tolerance=float(config.select_tolerance),
         trace_csv=(out_path / "trace.csv") if out_path is not None else None,
@@ -251,7 +253,7 @@ def run_discovery(records: Sequence[FrameRecord], surface: Any, config: Discover
         n_neighbors=int(config.n_neighbors or 0) or None)
     try:
         search.fit(samples.descriptors, confident, labels)
-    except clustering.ClusteringInputError as exc:
+    except ClusteringInputError as exc:
         raise DiscoveryError(f"clustering search failed: {exc}") from exc
     sample_clusters = np.asarray(search.labels_, dtype=np.int64)
     n_clusters = int(sample_clusters.max() + 1) if sample_clusters.size else 0
@@ -318,8 +320,8 @@ def write_search_outputs(result: DiscoveryResult, out_dir: Path, config: Discove
     """``trace.csv`` (rewritten complete), ``trace.png`` and ``discovery.json`` in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if result.trace:
-        clustering._write_csv(result.trace, out_dir / "trace.csv")
-        clustering.plot_trace(result.trace, out_dir / "trace.png")
+        write_trace_csv(result.trace, out_dir / "trace.csv")
+        plot_trace(result.trace, out_dir / "trace.png")
     summary = result.summary()
     if config is not None:
         summary["config"] = config.to_dict()
@@ -337,7 +339,7 @@ def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feat
                   predict_fn: Callable[[Sequence[Any]], Any] | None = None) -> list[FrameRecord]:
     """Run the trajectory through the map and return one :class:`FrameRecord` per frame.
 
-    ``frames`` yield objects with ``index, stamp_ns, color, depth, pose, K`` (``core.scene.Frame``).
+    ``frames`` yield objects with ``index, stamp_ns, color, depth, pose, K`` (``data.scene.Frame``).
     Pass 1 segments (batches of ``batch_size``) and integrates every frame into ``semantic_map``
     (``integrate(depth, K, pose, labels, uncertainty)``); features are kept every ``feature_step``-th
     frame (memory). Pass 2 renders the finished map into every pose (``render(K, pose, W, H)``).
@@ -401,8 +403,6 @@ BAG_TOPICS = {
 
 
 def _color_array(msg: Any) -> np.ndarray:
-    from scim_ros.data import conversions as cv
-
     img = cv.image_to_numpy(msg, expect=("rgb8", "bgr8", "rgba8", "bgra8"))
     if msg.encoding.startswith("bgr"):
         img = img[..., 2::-1] if img.shape[2] == 4 else img[..., ::-1]
@@ -410,8 +410,6 @@ def _color_array(msg: Any) -> np.ndarray:
 
 
 def _depth_array(msg: Any) -> np.ndarray:
-    from scim_ros.data import conversions as cv
-
     d = cv.image_to_numpy(msg, expect=("16UC1", "mono16", "32FC1"))
     d = d.astype(np.float32) / 1000.0 if d.dtype == np.uint16 else d.astype(np.float32)
     d[~np.isfinite(d) | (d < 0)] = 0.0
@@ -425,9 +423,6 @@ def bag_frames(bag: str | os.PathLike, topics: dict[str, str] | None = None, max
     Colour, depth and pose with one header stamp make a frame; the intrinsics are the latest camera
     info. Stamps that stay incomplete are dropped and counted in ``stats["incomplete"]``.
     """
-    from scim_ros.data import conversions as cv
-    from scim_ros.data.bag import read_messages
-
     t = {**BAG_TOPICS, **(topics or {})}
     by_topic = {v: k for k, v in t.items()}
     stats = stats if stats is not None else {}
@@ -523,9 +518,6 @@ def write_outputs(result: DiscoveryResult, records: Sequence[FrameRecord], out_d
                                                         indent=1, sort_keys=True))
     report: dict[str, Any] = {"pngs": len(records), "pseudolabels_dir": str(pdir)}
     if write_bag:
-        from scim_ros.data import conversions as cv
-        from scim_ros.data.bag import BagWriter, default_qos
-
         bag_path = out / "pseudolabels_bag"
         w = BagWriter(bag_path, storage=storage, force=force, custom_data={"scim.kind": "pseudolabels"}).open()
         try:

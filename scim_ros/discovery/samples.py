@@ -31,7 +31,7 @@ class SamplingError(ValueError):
 class FrameRecord:
     """What the finalize step knows about one frame of the finished trajectory.
 
-    ``rendering`` is the map rendered into ``pose`` (``core.rendering.Rendering``: depth, labels,
+    ``rendering`` is the map rendered into ``pose`` (``mapping.rendering.Rendering``: depth, labels,
     uncertainty, voxel ids, all at image resolution). ``features`` (F x h x w, the segmentation
     network's features at 1/8 resolution) may be ``None``: the segmentation node publishes them
     only every k-th frame.
@@ -42,7 +42,7 @@ class FrameRecord:
     color: np.ndarray           # H x W x 3 uint8 RGB
     pose: np.ndarray            # 4x4 camera-to-world
     K: np.ndarray               # 3x3 intrinsics
-    rendering: Any              # core.rendering.Rendering (duck-typed)
+    rendering: Any              # mapping.rendering.Rendering (duck-typed)
     pred_labels: np.ndarray | None = None   # H x W uint16 single-frame prediction
     entropy: np.ndarray | None = None       # H x W or h x w softmax entropy
     features: np.ndarray | None = None      # F x h x w segmentation features
@@ -181,7 +181,7 @@ def select_sample_frames(records: Sequence[FrameRecord], frame_step: int) -> lis
     return list(range(0, len(records), frame_step))
 
 
-def _at(arr: np.ndarray | None, v: np.ndarray, u: np.ndarray, H: int, W: int, fill: float) -> np.ndarray:
+def values_at(arr: np.ndarray | None, v: np.ndarray, u: np.ndarray, H: int, W: int, fill: float) -> np.ndarray:
     """Values of an image-like array at image pixels (v, u), whatever its resolution."""
     if arr is None:
         return np.full(v.shape, fill)
@@ -236,6 +236,6 @@ def annotate(records: Sequence[FrameRecord], cells: Cells) -> Samples:
         out.frame[sel] = rec.index
         out.rendered_label[sel] = np.asarray(rec.rendering.labels)[v, u]
         out.rendered_uncertainty[sel] = np.asarray(rec.rendering.uncertainty)[v, u]
-        out.pred_label[sel] = _at(rec.pred_labels, v, u, H, W, 0)
-        out.entropy[sel] = _at(rec.entropy, v, u, H, W, np.nan)
+        out.pred_label[sel] = values_at(rec.pred_labels, v, u, H, W, 0)
+        out.entropy[sel] = values_at(rec.entropy, v, u, H, W, np.nan)
     return out

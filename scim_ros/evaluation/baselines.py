@@ -243,9 +243,9 @@ def matched_miou_fallback(clusters: np.ndarray, labels: np.ndarray) -> float:
 
 
 def _objective_fn() -> Callable[[np.ndarray, np.ndarray], float]:
-    """SCIM's objective ``clustering.matched_miou`` (same objective as SCIM), else the fallback."""
+    """SCIM's objective ``search.matched_miou`` (same objective as SCIM), else the fallback."""
     try:
-        from scim_ros.discovery.clustering import matched_miou
+        from scim_ros.discovery.search import matched_miou
     except ImportError:
         return matched_miou_fallback
 
@@ -341,9 +341,9 @@ class NakajimaResult:
 
 
 def _cell_entropy(record: Any, cells: Any, num_classes: int) -> np.ndarray:
-    from scim_ros.discovery.samples import _at
+    from scim_ros.discovery.samples import values_at
 
-    return normalised_entropy(_at(record.entropy, cells.v, cells.u, record.height, record.width, np.nan), num_classes)
+    return normalised_entropy(values_at(record.entropy, cells.v, cells.u, record.height, record.width, np.nan), num_classes)
 
 
 def sample_positions(records: Sequence[Any], frame_step: int, can_compute_features: bool = False) -> list[int]:
