@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # planted.py: the tests' synthetic descriptors
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test" / "discovery"))  # planted.py: the tests' synthetic descriptors
 
 
 def _worker(args: argparse.Namespace) -> None:

@@ -27,3 +27,19 @@ def shared_path(rel: str) -> Path:
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO
+
+
+@pytest.fixture
+def fake_records():
+    """Builder of discovery frame records: wall | floor | an object the map is unsure of."""
+    from builders import fake_records
+
+    return fake_records
+
+
+@pytest.fixture
+def make_record():
+    """Builder of one discovery frame record with features, a rendering and an optional hole."""
+    from builders import make_record
+
+    return make_record

@@ -9,7 +9,7 @@ once with ``--symlink-install``, then check each install tree (lib/scim_ros/<con
 scim_ros/{package.xml,launch,config}, the ament index marker), source its setup.sh and import
 scim_ros / load every console-script entry point / run ``lib/scim_ros/scim --help`` with --python
 (default: the repo's .venv python, which has rclpy), and evaluate the installed launch file
-(test/test_ros_package.py::test_installed_tree, fake launch modules). Prints PASS/FAIL per check;
+(test/ros/test_ros_package.py::test_installed_tree, fake launch modules). Prints PASS/FAIL per check;
 exits 1 on any FAIL.
 
     python3 tools/check_colcon.py [--workspace DIR] [--venv DIR] [--python PY] [--keep]
@@ -181,7 +181,7 @@ def check_tree(mode: str, ws: Path, scripts: dict[str, str], runpy_: str, pytest
         return
     env["SCIM_ROS_INSTALL"] = str(prefix)
     res = run([runpy_, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--rootdir", str(src),
-               str(src / "test" / "test_ros_package.py") + "::test_installed_tree"], src, env)
+               str(src / "test" / "ros" / "test_ros_package.py") + "::test_installed_tree"], src, env)
     report(res.returncode == 0 and " passed" in res.stdout,
            f"[{mode}] installed launch file: nodes, parameter files, env (fake launch modules)", tail(res, 1500))
 

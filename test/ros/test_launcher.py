@@ -17,7 +17,7 @@ import yaml
 
 from scim_ros.ros import launcher
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 # A stand-in node: prints, then exits with a code, or waits until SIGINT and writes a marker file.
 FAKE = f"#!{sys.executable}\n" + textwrap.dedent("""

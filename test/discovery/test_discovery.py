@@ -20,42 +20,13 @@ TV = 25
 # ------------------------------------------------------------------------------------------------
 
 
-def fake_records(n: int = 16, novel: bool = True, H: int = 48, W: int = 48, F: int = 16, seed: int = 0,
-                 split: bool = True, colour_noise: bool = True):
-    """Wall | floor | object; the map labels the object half floor, half cabinet and is unsure of it
-    (``split=False``: all cabinet, which the paper's merge rule folds into cabinet)."""
-    rng = np.random.default_rng(seed)
-    centres = rng.normal(size=(3, F))
-    region = np.zeros((H, W), int)
-    region[:, W // 3:2 * W // 3] = 1
-    region[:, 2 * W // 3:] = 2
-    recs = []
-    for i in range(n):
-        labels = np.array([1, 2, 3])[region].astype(np.uint16)
-        unc = (0.1 + 0.1 * rng.random((H, W))).astype(np.float32)
-        if novel:
-            if split:
-                labels[(region == 2) & (np.arange(H)[:, None] % 16 < 8)] = 2
-            unc[region == 2] += 2.0
-        vox = (np.arange(H * W).reshape(H, W) + i * H * W).astype(np.int64)
-        rendering = SimpleNamespace(depth=np.full((H, W), 2.0, np.float32), labels=labels, uncertainty=unc,
-                                    voxel_ids=vox)
-        reg8 = region[4::8, 4::8]
-        feats = (centres[reg8] + 0.3 * rng.normal(size=reg8.shape + (F,))).transpose(2, 0, 1).astype(np.float32)
-        col = np.array([[200, 50, 50], [50, 200, 50], [50, 50, 200]], np.uint8)[region]
-        if colour_noise:
-            col = np.clip(col.astype(int) + rng.integers(-10, 10, col.shape), 0, 255).astype(np.uint8)
-        recs.append(sm.FrameRecord(index=i, stamp_ns=i * 10**8, color=col, pose=np.eye(4),
-                                   K=np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]),
-                                   rendering=rendering, pred_labels=labels.copy(), features=feats))
-    return recs
 
 
 FAST = dict(frame_step=2, samples_per_frame=30, descriptors=("segmentation", "visual"), n_calls=12, delta=1.0,
             min_novel_pixels=50, seed=0)
 
 
-def test_fake_scene_finds_the_object_as_novel_and_writes_outputs(tmp_path):
+def test_fake_scene_finds_the_object_as_novel_and_writes_outputs(fake_records, tmp_path):
     recs = fake_records()
     events = []
     res = dc.run_discovery(recs, None, dc.DiscoveryConfig(**FAST), progress=events.append, out_dir=tmp_path)
@@ -82,7 +53,7 @@ def test_fake_scene_finds_the_object_as_novel_and_writes_outputs(tmp_path):
     assert set(res.timings) >= {"sampling", "descriptors", "search", "assignment", "pseudolabels"}
 
 
-def test_discovery_is_deterministic():
+def test_discovery_is_deterministic(fake_records):
     a = dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**FAST))
     b = dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**FAST))
     assert a.params == b.params and a.weights == b.weights
@@ -90,7 +61,7 @@ def test_discovery_is_deterministic():
         np.testing.assert_array_equal(x, y)
 
 
-def test_nothing_uncertain_gives_zero_novel_classes():
+def test_nothing_uncertain_gives_zero_novel_classes(fake_records):
     res = dc.run_discovery(fake_records(novel=False), None, dc.DiscoveryConfig(**FAST))
     assert res.n_novel == 0
     assert all(v["kind"] == "known" for v in res.classes.values())
@@ -98,7 +69,7 @@ def test_nothing_uncertain_gives_zero_novel_classes():
     np.testing.assert_array_equal(P, np.stack([r.rendering.labels for r in fake_records(novel=False)]))
 
 
-def test_bad_input_errors():
+def test_bad_input_errors(fake_records):
     cfg = dc.DiscoveryConfig(**FAST)
     with pytest.raises(dc.DiscoveryError, match="no frame records"):
         dc.run_discovery([], None, cfg)
@@ -124,7 +95,7 @@ def test_bad_input_errors():
         dc.run_discovery(fake_records(), None, dc.DiscoveryConfig(**{**FAST, "descriptors": ("sift",)}))
 
 
-def test_frames_without_features_use_features_fn():
+def test_frames_without_features_use_features_fn(fake_records):
     recs = fake_records()
     stored = {r.index: r.features for r in recs}
     for r in recs[1::2]:

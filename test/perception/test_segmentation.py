@@ -11,7 +11,7 @@ import torch
 
 from scim_ros.perception import segmentation as seg
 
-FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURES = Path(__file__).parents[1] / "fixtures"
 
 
 def _bn(prefix: str, c: int) -> list[tuple[str, list[int]]]:

@@ -12,7 +12,7 @@ import torch
 
 from scim_ros.perception import segmentation as seg
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _tool():

@@ -7,7 +7,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from test_samples import make_record
 
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery import samples as sm
@@ -38,7 +37,7 @@ def test_registry_names_and_errors():
         ds.check_names([])
 
 
-def test_segmentation_and_visual_shapes_and_unit_norm():
+def test_segmentation_and_visual_shapes_and_unit_norm(make_record):
     recs = [make_record(i) for i in range(3)]
     s = sm.draw_samples(recs, frame_step=1, samples_per_frame=10, seed=0)
     out = ds.compute_descriptors(["segmentation", "visual"], recs, s)
@@ -52,7 +51,7 @@ def test_segmentation_and_visual_shapes_and_unit_norm():
     np.testing.assert_allclose(out["segmentation"][0], f / np.linalg.norm(f), rtol=1e-5)
 
 
-def test_missing_features_use_features_fn_or_fail_clearly():
+def test_missing_features_use_features_fn_or_fail_clearly(make_record):
     rec = make_record(0, features=False)
     cells = sm.frame_cells(rec)
     with pytest.raises(ds.DescriptorError, match="no features"):
@@ -131,7 +130,7 @@ def test_geometric_rejects_repeating_ids():
         ds.build_geometric_index(None)
 
 
-def test_geometric_descriptor_through_registry():
+def test_geometric_descriptor_through_registry(make_record):
     surf = _plane_and_sphere()
     rec = make_record(0, hole=False)
     rec.rendering.voxel_ids[:] = surf.voxel_ids[np.arange(48 * 64).reshape(48, 64) % len(surf.voxel_ids)]
@@ -143,7 +142,7 @@ def test_geometric_descriptor_through_registry():
     np.testing.assert_array_equal(out, index.features[rows])
 
 
-def test_non_finite_descriptor_is_named():
+def test_non_finite_descriptor_is_named(make_record):
     rec = make_record(0)
     rec.features[0, 2, 3] = np.nan
     cells = sm.frame_cells(rec)
@@ -157,7 +156,7 @@ def test_imagenet_normalisation():
     np.testing.assert_allclose(x[0, :, 0, 0].numpy(), exp, rtol=1e-5)
 
 
-def test_foundation_models_shapes_with_random_weights(tmp_path):
+def test_foundation_models_shapes_with_random_weights(make_record, tmp_path):
     torch.manual_seed(0)
     vit = ds.build_dino_vits16()
     p = tmp_path / "dino.pth"
@@ -186,7 +185,7 @@ def test_foundation_models_shapes_with_random_weights(tmp_path):
     np.testing.assert_array_equal(ctx.cache["dino"].pos_embed.detach().numpy(), vit.pos_embed.detach().numpy())
 
 
-def test_foundation_weights_errors(tmp_path):
+def test_foundation_weights_errors(make_record, tmp_path):
     rec = make_record(0)
     cells = sm.frame_cells(rec)
     with pytest.raises(ds.DescriptorError, match="dino_weights"):

@@ -28,7 +28,7 @@ import yaml
 
 from scim_ros.ros import launcher
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PKG = "scim_ros"
 LAUNCH_FILE = REPO / "launch" / "scim.launch.py"
 GRAPHS = sorted(p.name for p in (REPO / "config").glob("graph_*.yaml"))

@@ -238,7 +238,7 @@ def test_uncertain_cluster_rule_keeps_an_uncertain_cluster_out_of_a_known_class(
 
 def _rule_records(n: int = 12) -> list:
     """Wall | floor | object; the map renders the unsure object as cabinet (the paper's rule merges it)."""
-    from test_discovery import fake_records
+    from builders import fake_records
 
     return fake_records(n=n, split=False, colour_noise=False)
 

@@ -2,38 +2,13 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
 from scim_ros.discovery import samples as sm
 
 
-def make_record(index: int, H: int = 48, W: int = 64, F: int = 4, hole: bool = True, features: bool = True,
-                depth: float = 2.0) -> sm.FrameRecord:
-    rng = np.random.default_rng(index)
-    vox = (np.arange(H * W).reshape(H, W) + 1000 * index).astype(np.int32)
-    labels = np.ones((H, W), np.uint16)
-    labels[:, W // 2:] = 2
-    unc = np.full((H, W), 0.1, np.float32)
-    d = np.full((H, W), depth, np.float32)
-    if hole:  # left 16 columns: no map hit
-        vox[:, :16] = -1
-        labels[:, :16] = 0
-        unc[:, :16] = np.nan
-        d[:, :16] = 0
-    rendering = SimpleNamespace(depth=d, labels=labels, uncertainty=unc, voxel_ids=vox)
-    K = np.array([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]])
-    pose = np.eye(4)
-    pose[:3, 3] = [1.0, 2.0, 3.0]
-    return sm.FrameRecord(index=index, stamp_ns=index * 1000, color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
-                          pose=pose, K=K, rendering=rendering, pred_labels=labels.copy(),
-                          entropy=np.full((H // 8, W // 8), 0.25, np.float32),
-                          features=rng.normal(size=(F, H // 8, W // 8)).astype(np.float32) if features else None)
-
-
-def test_grid_and_cell_centres():
+def test_grid_and_cell_centres(make_record):
     r = make_record(0)
     assert r.grid_shape() == (6, 8)
     v, u = sm.cell_centres((6, 8), 48, 64)
@@ -45,7 +20,7 @@ def test_grid_and_cell_centres():
     assert r.grid_shape() == (7, 9)  # ceil like the network's output stride
 
 
-def test_frame_cells_skip_cells_without_hit_and_use_centre():
+def test_frame_cells_skip_cells_without_hit_and_use_centre(make_record):
     r = make_record(0)
     c = sm.frame_cells(r, record_pos=3)
     # columns 0..15 have no hit -> grid columns 0, 1 are left out
@@ -56,7 +31,7 @@ def test_frame_cells_skip_cells_without_hit_and_use_centre():
     np.testing.assert_array_equal(c.voxel_id, r.rendering.voxel_ids[c.v, c.u])
 
 
-def test_frame_cells_fall_back_to_nearest_valid_pixel():
+def test_frame_cells_fall_back_to_nearest_valid_pixel(make_record):
     r = make_record(0, hole=False)
     r.rendering.voxel_ids[4, 4] = -1  # centre of cell (0, 0) has no hit, its neighbours do
     c = sm.frame_cells(r)
@@ -66,7 +41,7 @@ def test_frame_cells_fall_back_to_nearest_valid_pixel():
     assert c.voxel_id[k] >= 0
 
 
-def test_backprojection_uses_rendered_depth_and_pose():
+def test_backprojection_uses_rendered_depth_and_pose(make_record):
     r = make_record(0)
     c = sm.frame_cells(r)
     K = r.K
@@ -75,7 +50,7 @@ def test_backprojection_uses_rendered_depth_and_pose():
     np.testing.assert_allclose(c.point[:, 2], 2.0 + 3.0)
 
 
-def test_draw_samples_is_seeded_and_per_frame():
+def test_draw_samples_is_seeded_and_per_frame(make_record):
     recs = [make_record(i) for i in range(12)]
     a = sm.draw_samples(recs, frame_step=5, samples_per_frame=10, seed=3)
     b = sm.draw_samples(recs, frame_step=5, samples_per_frame=10, seed=3)
@@ -93,7 +68,7 @@ def test_draw_samples_is_seeded_and_per_frame():
     assert len(np.unique(key)) == len(a)
 
 
-def test_samples_carry_rendered_and_predicted_values():
+def test_samples_carry_rendered_and_predicted_values(make_record):
     recs = [make_record(i) for i in range(3)]
     s = sm.draw_samples(recs, frame_step=1, samples_per_frame=200, seed=0)
     assert len(s) == 3 * 36  # all valid cells when there are fewer than asked
@@ -106,14 +81,14 @@ def test_samples_carry_rendered_and_predicted_values():
     assert len(cells) == len(s) and not hasattr(cells, "descriptors")
 
 
-def test_frames_with_features_are_the_sampled_ones():
+def test_frames_with_features_are_the_sampled_ones(make_record):
     recs = [make_record(i, features=(i % 3 == 1)) for i in range(9)]
     assert sm.select_sample_frames(recs, 5) == [1, 4, 7]
     recs = [make_record(i, features=False) for i in range(9)]
     assert sm.select_sample_frames(recs, 4) == [0, 4, 8]
 
 
-def test_bad_input():
+def test_bad_input(make_record):
     with pytest.raises(sm.SamplingError, match="no frame records"):
         sm.draw_samples([])
     with pytest.raises(sm.SamplingError, match="frame_step"):
@@ -124,7 +99,7 @@ def test_bad_input():
         sm.frame_cells(r)
 
 
-def test_frame_without_any_hit_gives_no_samples():
+def test_frame_without_any_hit_gives_no_samples(make_record):
     r = make_record(0)
     r.rendering.voxel_ids[:] = -1
     s = sm.draw_samples([r], frame_step=1)

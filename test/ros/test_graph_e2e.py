@@ -14,7 +14,7 @@ discovery. The shipped model's weights are fixed, so its run does not depend on 
 
 Knobs for investigating: ``SCIM_E2E_MODEL`` / ``SCIM_E2E_DEFAULT_MODEL`` (another checkpoint for the
 small-model / the default-model run), ``SCIM_E2E_CALLS`` (optimisation calls, default 40) and
-``SCIM_E2E_SEED`` (discovery seed, default 0), e.g. ``SCIM_E2E_SEED=s pytest test/test_graph_e2e.py -k
+``SCIM_E2E_SEED`` (discovery seed, default 0), e.g. ``SCIM_E2E_SEED=s pytest test/ros/test_graph_e2e.py -k
 "default_model and novel"`` to see the margin over discovery seeds.
 """
 
@@ -38,7 +38,7 @@ rclpy = pytest.importorskip("rclpy")
 from scim_ros.data import conversions as cv  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 N_FRAMES = 20
 # the two models the graph runs with, each at the resolution it was trained for: the suite's small test
 # model (trained by the suite) and the shipped default model (when cached: ./scim.sh demo trains it, and

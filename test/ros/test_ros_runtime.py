@@ -15,7 +15,7 @@ from scim_ros.ros.qos import parse_qos
 from scim_ros.ros.runtime import BoundedQueue, Counters
 from scim_ros.ros.sync import StampSynchronizer
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 NODES = ["segmentation", "mapping", "rendering", "discovery", "trainer"]
 
 
