@@ -200,7 +200,8 @@ MAP_OVERRIDES = dict(voxel_size=0.05, block_count=2000, publish_period_s=0.2, st
 def start_mapping(h: Harness, **kw: Any):
     from geometry_msgs.msg import PoseStamped
 
-    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.map_store import MapStore
+    from scim_ros.ros.nodes.mapping_node import MappingNode
     from scim_ros.ros.nodes.rendering_node import RenderingNode
 
     store = MapStore()
@@ -297,7 +298,7 @@ def test_mapping_integrates_while_the_voxel_surface_is_extracted(h, monkeypatch)
     stalled) surface extraction for /scim/map/voxels runs on the copy."""
     from geometry_msgs.msg import PoseStamped
 
-    from scim_ros.mapping import semantic_map as core_mapping
+    from scim_ros.mapping import surface as map_surface
 
     store, mapping, _rendering, pubs = start_mapping(h, publish_period_s=0.0)
     keyframes = h.listen("/scim/map/keyframes", PoseStamped)
@@ -306,14 +307,14 @@ def test_mapping_integrates_while_the_voxel_surface_is_extracted(h, monkeypatch)
     send(pubs, frame_msgs(4_000_000_000))
     assert h.spin_until(lambda: len(keyframes) == 1, 30), mapping.counters.snapshot()
     started, release = threading.Event(), threading.Event()
-    extract = core_mapping.SurfaceSnapshot.surface
+    extract = map_surface.SurfaceSnapshot.surface
 
     def stalled(self):
         started.set()
         assert release.wait(60)
         return extract(self)
 
-    monkeypatch.setattr(core_mapping.SurfaceSnapshot, "surface", stalled)
+    monkeypatch.setattr(map_surface.SurfaceSnapshot, "surface", stalled)
     sent: list[int] = []
     th = threading.Thread(target=lambda: sent.append(mapping.publish_voxels(force=True)))
     th.start()
@@ -457,8 +458,9 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     from std_srvs.srv import Trigger
 
     from scim_ros.perception import segmentation as seg
+    from scim_ros.ros.map_store import MapStore
     from scim_ros.ros.nodes.discovery_node import DiscoveryNode
-    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.nodes.mapping_node import MappingNode
     from scim_ros.ros.nodes.rendering_node import RenderingNode
 
     segmenter = seg.load_checkpoint(tiny_checkpoint)
@@ -540,7 +542,8 @@ def test_mapping_accepts_odometry_poses_auto_typed(h):
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry
 
-    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.map_store import MapStore
+    from scim_ros.ros.nodes.mapping_node import MappingNode
 
     store = MapStore()
     odom = h.pub("/camera/pose", Odometry)  # advertised first: pose_type auto finds Odometry in the graph
@@ -564,7 +567,8 @@ def test_mapping_accepts_odometry_poses_auto_typed(h):
 
 def test_pose_source_tf_without_tf2_fails_clearly(h):
     from scim_ros.ros.common import tf2_available
-    from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+    from scim_ros.ros.map_store import MapStore
+    from scim_ros.ros.nodes.mapping_node import MappingNode
 
     if tf2_available():
         pytest.skip("tf2_ros is installed here")

@@ -424,6 +424,7 @@ def _run_mapping_on_tf(camera_frame: str) -> None:
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import CameraInfo, Image
 
+    from scim_ros.ros.map_store import MapStore
     from scim_ros.ros.nodes import mapping_node as mn
 
     ctx = rclpy.Context()
@@ -434,7 +435,7 @@ def _run_mapping_on_tf(camera_frame: str) -> None:
     try:
         params = dict(voxel_size=0.05, block_count=2000, publish_period_s=0.0, status_period_s=0.5,
                       sync_timeout_s=1.0, threads=1, pose_source="tf", camera_frame=camera_frame)
-        store = mn.MapStore()
+        store = MapStore()
         mapping = mn.MappingNode(store, context=ctx,
                                  parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
         ex.add_node(probe)

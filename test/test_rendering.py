@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 from test_mapping import K_SMALL, LABEL_BOX, BoxScene, H, W, box_map, look_at, orbit_poses, same_render
 
-from scim_ros.mapping.rendering import Rendering, frustum_blocks, render, render_many
-from scim_ros.mapping.semantic_map import MAX_VOXEL_ID, MapInputError, SemanticMap
+from scim_ros.mapping.errors import MapInputError
+from scim_ros.mapping.mesh_cast import mesh_cast, pixel_rays
+from scim_ros.mapping.pixel_voxels import ViewBlocks, fast_values, pixel_values
+from scim_ros.mapping.raycast import raycast
+from scim_ros.mapping.rendering import Rendering, frustum_blocks
+from scim_ros.mapping.semantic_map import SemanticMap
+from scim_ros.mapping.voxels import MAX_VOXEL_ID
 
 
 @pytest.fixture(scope="module")
@@ -102,12 +107,12 @@ def test_deterministic_and_tiling_agrees(boxmap):
     a = m.render(K_SMALL, T, W, H, method="raycast")
     b = m.render(K_SMALL, T, W, H, method="raycast")
     assert same_render(a, b)
-    cap = m._frag_capacity
+    cap = m.volume.fragment_capacity
     try:
-        m._frag_capacity = 40  # pretend the fragment buffer is tiny: the view is split into tiles
+        m.volume.fragment_capacity = 40  # pretend the fragment buffer is tiny: the view is split into tiles
         t = m.render(K_SMALL, T, W, H, method="raycast")
     finally:
-        m._frag_capacity = cap
+        m.volume.fragment_capacity = cap
     assert np.array_equal(a.valid, t.valid)
     assert (a.voxel_ids == t.voxel_ids).mean() > 0.97
     d, _ = scene.frame(T, K_SMALL, W, H)
@@ -117,10 +122,10 @@ def test_deterministic_and_tiling_agrees(boxmap):
 
 def test_render_many_and_ids(boxmap):
     m, _, poses = boxmap
-    rs = list(render_many(m, K_SMALL, poses[:3], W, H))
+    rs = list(m.render_many(K_SMALL, poses[:3], W, H))
     assert len(rs) == 3
     for r, T in zip(rs, poses[:3]):
-        assert same_render(r, render(m, K_SMALL, T, W, H))
+        assert same_render(r, m.render(K_SMALL, T, W, H))
         assert r.voxel_ids.max() <= MAX_VOXEL_ID
     # the box is seen from every pose with the same ids (global, not per frame)
     box_ids = [set(np.unique(r.voxel_ids[r.labels == LABEL_BOX]).tolist()) for r in rs]
@@ -129,7 +134,7 @@ def test_render_many_and_ids(boxmap):
 
 def test_frustum_blocks_subset(boxmap):
     m, _, poses = boxmap
-    fb = frustum_blocks(m, K_SMALL, poses[0], W, H).numpy()
+    fb = frustum_blocks(m.volume, K_SMALL, poses[0], W, H).numpy()
     allk = m.active_block_keys()
     assert 0 < len(fb) < len(allk)
     assert set(map(tuple, fb)) <= set(map(tuple, allk))
@@ -165,12 +170,12 @@ def _reference_values(m: SemanticMap, depth: np.ndarray, K: np.ndarray, pose: np
     pc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
     xv = torch.from_numpy((pc @ pose[:3, :3].T + pose[:3, 3]) / m.voxel_size)
     weight = torch.from_dlpack(m.grid.attribute("weight").to_dlpack()).reshape(-1)
-    lin = m._linear_of_cells(torch.floor(xv).to(torch.int64))
+    lin = m.volume.linear_of_cells(torch.floor(xv).to(torch.int64))
     bad = (lin < 0) | (weight[lin.clamp(min=0)] <= 0)
     for i in torch.nonzero(bad).reshape(-1).tolist():
         base = torch.floor(xv[i] - 0.5).to(torch.int64)
-        cand = m._linear_of_cells(torch.stack([base + torch.tensor([k & 1, (k >> 1) & 1, (k >> 2) & 1])
-                                               for k in range(8)]))
+        cand = m.volume.linear_of_cells(torch.stack([base + torch.tensor([k & 1, (k >> 1) & 1, (k >> 2) & 1])
+                                                      for k in range(8)]))
         good = [int(c) for c in cand if c >= 0 and weight[c] > 0]
         lin[i] = good[0] if good else -1
     ok = (lin >= 0).numpy()
@@ -182,12 +187,10 @@ def _reference_values(m: SemanticMap, depth: np.ndarray, K: np.ndarray, pose: np
 
 
 def _raw_depth(m: SemanticMap, T: np.ndarray, w: int = W, h: int = H, method: str = "raycast") -> np.ndarray:
-    from scim_ros.mapping.rendering import _mesh_cast, _raycast
-
     if method == "mesh":
-        return _mesh_cast(m, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"].numpy().copy()
-    blocks = frustum_blocks(m, K_SMALL, T, w, h)
-    return _raycast(m, blocks, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"][:h, :w].numpy().copy()
+        return mesh_cast(m.volume, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"].numpy().copy()
+    blocks = frustum_blocks(m.volume, K_SMALL, T, w, h)
+    return raycast(m.volume, blocks, K_SMALL, T, w, h, m.render_weight_threshold, False)["depth"][:h, :w].numpy().copy()
 
 
 def _assert_matches_reference(m: SemanticMap, T: np.ndarray, method: str = "raycast") -> int:
@@ -196,7 +199,7 @@ def _assert_matches_reference(m: SemanticMap, T: np.ndarray, method: str = "rayc
     raw = _raw_depth(m, T, method=method)
     lab, ids, unc = _reference_values(m, raw, K_SMALL, T)
     for fast in (True, False):
-        r = render(m, K_SMALL, T, W, H, fast=fast, method=method)
+        r = m.render(K_SMALL, T, W, H, fast=fast, method=method)
         np.testing.assert_array_equal(r.voxel_ids, ids)
         np.testing.assert_array_equal(r.labels, lab)
         np.testing.assert_array_equal(r.uncertainty, unc)  # NaN == NaN here
@@ -227,15 +230,13 @@ def test_fast_path_equals_reference_with_unobserved_voxels():
     m, _, poses = _few_frames_map(2, 0.04)
     import torch
 
-    from scim_ros.mapping.rendering import _fast_values, _ViewBlocks
-
     invalid = 0
     for T in (poses[1], poses[3], look_at((2.9, 1.5, 1.4), (0.0, 1.5, 1.4))):
         _assert_matches_reference(m, T, "mesh")
         invalid += _assert_matches_reference(m, T)
         raw = _raw_depth(m, T)
-        vb = _ViewBlocks(m, frustum_blocks(m, K_SMALL, T, W, H))
-        lab, _, _ = _fast_values(m, vb, torch.from_numpy(raw), K_SMALL, T)
+        vb = ViewBlocks(m.volume, frustum_blocks(m.volume, K_SMALL, T, W, H))
+        lab, _, _ = fast_values(m.volume, vb, torch.from_numpy(raw), K_SMALL, T)
         assert 0 < int((lab < 0).sum()) < 0.05 * (raw > 0).sum()  # a few pixels go the float64 way
     assert invalid > 0  # hits with no observed voxel around: invalid pixels, depth 0
 
@@ -245,13 +246,11 @@ def test_float32_cells_decide_like_float64(boxmap):
     every pixel gets the float64 cell's voxel (undecided ones go the float64 way)."""
     import torch
 
-    from scim_ros.mapping.rendering import _pixel_values
-
     m, _, poses = boxmap
     rng = np.random.default_rng(0)
     T = poses[5]
     raw = _raw_depth(m, T)
-    blocks = frustum_blocks(m, K_SMALL, T, W, H)
+    blocks = frustum_blocks(m.volume, K_SMALL, T, W, H)
     hit = raw > 0
     for trial in range(4):
         d = raw * (1 + rng.uniform(-1e-3, 1e-3, raw.shape)).astype(np.float32)
@@ -266,11 +265,9 @@ def test_float32_cells_decide_like_float64(boxmap):
             d = np.where(snap, ((face - T[2, 3]) / ray_z).astype(np.float32), d)
         d = np.where(hit, d, 0).astype(np.float32)
         if trial >= 2:
-            from scim_ros.mapping.rendering import _fast_values, _ViewBlocks
-
-            lab, _, _ = _fast_values(m, _ViewBlocks(m, blocks), torch.from_numpy(d), K_SMALL, T)
+            lab, _, _ = fast_values(m.volume, ViewBlocks(m.volume, blocks), torch.from_numpy(d), K_SMALL, T)
             assert int((lab < 0).sum()) > 0.3 * snap.sum()  # points on a face are left to float64
-        fast = _pixel_values(m, blocks, torch.from_numpy(d), K_SMALL, T, True)
+        fast = pixel_values(m.volume, blocks, torch.from_numpy(d), K_SMALL, T, True)
         ref = _reference_values(m, d, K_SMALL, T)
         np.testing.assert_array_equal(fast[1].numpy().reshape(H, W), ref[1])
         np.testing.assert_array_equal(fast[0].numpy().view(np.uint16).reshape(H, W), ref[0])
@@ -285,7 +282,7 @@ def test_labels_with_large_and_tied_counts():
         m, _, poses = box_map(voxel_size=0.08, counts_dtype=counts_dtype)
         T = poses[0]
         r = m.render(K_SMALL, T, W, H)
-        lin = m._linear_of_coords(torch.as_tensor(m.voxel_coords_of(np.unique(r.voxel_ids[r.valid]))))
+        lin = m.volume.linear_of_coords(torch.as_tensor(m.voxel_coords_of(np.unique(r.voxel_ids[r.valid]))))
         cnt = torch.from_dlpack(m.grid.attribute("counts").to_dlpack()).reshape(-1, m.num_classes)
         rng = np.random.default_rng(1)
         pick = lin[torch.as_tensor(rng.random(lin.shape[0]) < 0.5)]
@@ -310,13 +307,13 @@ def test_thread_overrides(boxmap):
     m, _, poses = boxmap
     before = (torch.get_num_threads(), o3d.utility.get_max_threads())
     a = m.render(K_SMALL, poses[0], W, H)
-    b = render(m, K_SMALL, poses[0], W, H, o3d_threads=2, torch_threads=1)
+    b = m.render(K_SMALL, poses[0], W, H, o3d_threads=2, torch_threads=1)
     assert same_render(a, b)
     assert (torch.get_num_threads(), o3d.utility.get_max_threads()) == before
-    rs = list(render_many(m, K_SMALL, poses[:2], W, H, o3d_threads=2))
+    rs = list(m.render_many(K_SMALL, poses[:2], W, H, o3d_threads=2))
     assert same_render(rs[0], a)
     with pytest.raises(MapInputError):
-        render(m, K_SMALL, poses[0], W, H, o3d_threads=0)
+        m.render(K_SMALL, poses[0], W, H, o3d_threads=0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -361,10 +358,8 @@ def test_mesh_follows_the_map_and_its_copies(tmp_path):
 
 
 def test_mesh_rays_use_integer_pixel_centres():
-    from scim_ros.mapping.rendering import _pixel_rays
-
     T = look_at((0.3, -0.2, 1.0), (1.0, 2.0, 0.5))
-    rays = _pixel_rays(K_SMALL, T, W, H).numpy()
+    rays = pixel_rays(K_SMALL, T, W, H).numpy()
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     dirs = np.stack([(u - K_SMALL[0, 2]) / K_SMALL[0, 0], (v - K_SMALL[1, 2]) / K_SMALL[1, 1], np.ones((H, W))], -1)
     np.testing.assert_allclose(rays[..., 3:], dirs @ T[:3, :3].T, atol=1e-5)

@@ -69,7 +69,8 @@ def check_segmentation(model: Any, meta: dict[str, Any], rgb: np.ndarray, device
 def check_mapping(frames: list[Any], labels: list[np.ndarray], device: str) -> dict[str, Any]:
     """Integration on each device, then both renderers: the mesh one (surface pulled to the CPU) and
     Open3D's own ray cast on the grid's device, the path only a GPU run exercises."""
-    from scim_ros.mapping.semantic_map import RENDER_METHODS, SemanticMap
+    from scim_ros.mapping.rendering import RENDER_METHODS
+    from scim_ros.mapping.semantic_map import SemanticMap
 
     out: dict[str, Any] = {}
     maps = {}

@@ -1,7 +1,7 @@
 """Discovery node (paper steps 4-5) and the mapper process (mapping + rendering + discovery).
 
 ``python -m scim_ros.ros.nodes.discovery_node`` runs ONE process with three nodes that share one
-semantic map (:class:`~scim_ros.ros.nodes.mapping_node.MapStore`): ``mapping`` (integrates frames,
+semantic map (:class:`~scim_ros.ros.map_store.MapStore`): ``mapping`` (integrates frames,
 publishes ``/scim/map/voxels``), ``rendering`` (``/scim/render/*``) and ``discovery``. Keeping them
 together means the map, the renderings and the surface are never serialised between processes;
 the topic contract is still served by each node. Parameters: pass one params file per node
@@ -46,7 +46,8 @@ from std_srvs.srv import Trigger
 from scim_ros.data import conversions as cv
 from scim_ros.discovery.pipeline import DiscoveryConfig
 from scim_ros.ros import common
-from scim_ros.ros.nodes.mapping_node import MappingNode, MapStore
+from scim_ros.ros.map_store import MapStore
+from scim_ros.ros.nodes.mapping_node import MappingNode
 from scim_ros.ros.nodes.rendering_node import RenderingNode
 from scim_ros.ros.params import Param, declare
 

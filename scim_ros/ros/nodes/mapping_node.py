@@ -19,20 +19,15 @@ Services (std_srvs/Trigger): ``/scim/map/save`` and ``/scim/map/load`` write / r
 ``map_path`` parameter (read-only: fixed at launch, so nobody on the graph can point the save at another
 file); the keyframe list travels in ``<map_path>.keyframes.json`` beside it.
 
-The map lives in a :class:`MapStore` that the rendering and discovery nodes of the same process
-share (``discovery_node`` runs mapping + rendering + discovery in one process, so the map is never
-shipped between processes).
+The map lives in a :class:`~scim_ros.ros.map_store.MapStore` that the rendering and discovery nodes
+of the same process share (``discovery_node`` runs mapping + rendering + discovery in one process, so
+the map is never shipped between processes).
 """
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,7 +38,10 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from scim_ros.data import conversions as cv
+from scim_ros.mapping.errors import MapError, MapFullError
 from scim_ros.ros import common
+from scim_ros.ros.map_store import Keyframe, MapStore
+from scim_ros.ros.nodes.rendering_node import RenderingNode
 from scim_ros.ros.params import Param, declare
 
 NODE_NAME = "mapping"
@@ -58,7 +56,7 @@ SAVE_SERVICE = "/scim/map/save"
 LOAD_SERVICE = "/scim/map/load"
 
 PARAMS: list[Param] = [
-    # the map (core.mapping.SemanticMap)
+    # the map (scim_ros.mapping.semantic_map.SemanticMap)
     Param("voxel_size", 0.03, "voxel edge in metres (paper: 3 cm)"),
     Param("trunc_voxels", 3.0, "TSDF truncation in voxels"),
     Param("depth_min", 0.1, "closest valid depth in metres"),
@@ -89,87 +87,6 @@ PARAMS: list[Param] = [
     *common.POSE_PARAMS,
     *common.QOS_PARAMS,
 ]
-
-
-@dataclass
-class Keyframe:
-    """A frame that went into the map: what the finalize step needs to render it again."""
-
-    stamp_ns: int
-    frame_id: str
-    pose: np.ndarray  # 4x4 camera-to-world
-    K: np.ndarray     # 3x3
-    width: int
-    height: int
-
-    def to_json(self) -> dict:
-        d = asdict(self)
-        d["pose"] = self.pose.tolist()
-        d["K"] = self.K.tolist()
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict) -> Keyframe:
-        return cls(int(d["stamp_ns"]), str(d["frame_id"]), np.asarray(d["pose"], np.float64),
-                   np.asarray(d["K"], np.float64), int(d["width"]), int(d["height"]))
-
-
-class MapStore:
-    """The semantic map of a process and its keyframes, shared by the mapping, rendering and
-    discovery nodes; every access holds :attr:`lock` (integration, rendering and the voxel
-    publisher run in different threads)."""
-
-    def __init__(self, semantic_map: Any = None) -> None:
-        self.map = semantic_map
-        self.keyframes: list[Keyframe] = []
-        self.lock = threading.RLock()
-        self.version = 0  # bumped on every change (voxel publisher publishes only changed maps)
-
-    def add_keyframe(self, kf: Keyframe) -> None:
-        with self.lock:
-            self.keyframes.append(kf)
-            self.version += 1
-
-    def snapshot_keyframes(self) -> list[Keyframe]:
-        with self.lock:
-            return list(self.keyframes)
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Map to ``path`` and keyframes to ``<path>.keyframes.json`` (each atomically)."""
-        path = Path(path)
-        with self.lock:
-            if self.map is None:
-                raise RuntimeError("there is no map to save")
-            self.map.save(path)
-            doc = {"keyframes": [k.to_json() for k in self.keyframes]}
-        kf_path = Path(str(path) + ".keyframes.json")
-        fd, tmp = tempfile.mkstemp(prefix=f".{kf_path.name}.", suffix=".tmp", dir=kf_path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(doc, f)
-            os.replace(tmp, kf_path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
-
-    def load(self, path: str | os.PathLike, device: str = "CPU:0") -> int:
-        """Replace map and keyframes by the saved ones; returns the number of keyframes."""
-        from scim_ros.mapping.semantic_map import SemanticMap
-
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"map file {path} does not exist")
-        new_map = SemanticMap.load(path, device=device)
-        kf_path = Path(str(path) + ".keyframes.json")
-        kfs = []
-        if kf_path.is_file():
-            kfs = [Keyframe.from_json(d) for d in json.loads(kf_path.read_text())["keyframes"]]
-        with self.lock:
-            self.map = new_map
-            self.keyframes = kfs
-            self.version += 1
-        return len(kfs)
 
 
 def map_kwargs(v: dict[str, Any]) -> dict[str, Any]:
@@ -317,8 +234,6 @@ class MappingNode(Node):
 
     def integrate_group(self, g: common.SyncGroup) -> bool:
         """Convert one synchronised frame and integrate it; False (and counted) when it was dropped."""
-        from scim_ros.mapping.semantic_map import MapError, MapFullError
-
         header = g["depth"].header
         try:
             depth = depth_to_metres(g["depth"])
@@ -445,7 +360,6 @@ class MappingNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Mapping + rendering in one process (the rendering node shares the map)."""
-    from scim_ros.ros.nodes.rendering_node import RenderingNode
 
     def make() -> list[Node]:
         store = MapStore()

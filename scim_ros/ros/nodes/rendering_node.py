@@ -4,7 +4,7 @@ Publishes ``/scim/render/depth`` (32FC1 m, 0 = no hit), ``/scim/render/labels`` 
 ``/scim/render/uncertainty`` (32FC1, NaN = no hit) and ``/scim/render/voxel_ids`` (32SC1, -1 = no
 hit), each with the header (stamp, frame_id) of the frame whose pose was rendered.
 
-It shares the map of its process (:class:`scim_ros.ros.nodes.mapping_node.MapStore`): ``mapping_node``
+It shares the map of its process (:class:`scim_ros.ros.map_store.MapStore`): ``mapping_node``
 and ``discovery_node`` start it beside the mapping node. Renders happen
 
 * for the finalize step (the discovery node calls :meth:`RenderingNode.render_keyframe` for every
@@ -33,10 +33,11 @@ from std_srvs.srv import Trigger
 
 from scim_ros.data import conversions as cv
 from scim_ros.ros import common
-from scim_ros.ros.nodes.mapping_node import INFO_TOPIC, Keyframe, MapStore
+from scim_ros.ros.map_store import Keyframe, MapStore
 from scim_ros.ros.params import Param, declare
 
 NODE_NAME = "rendering"
+INFO_TOPIC = "/camera/color/camera_info"
 RENDER_TOPICS = {"depth": "/scim/render/depth", "labels": "/scim/render/labels",
                  "uncertainty": "/scim/render/uncertainty", "voxel_ids": "/scim/render/voxel_ids"}
 KEYFRAMES_SERVICE = "/scim/render/keyframes"
@@ -54,7 +55,7 @@ PARAMS: list[Param] = [
 
 
 class RenderingNode(Node):
-    """Thin shell around ``SemanticMap.render`` (``core.rendering.render``)."""
+    """Thin shell around ``SemanticMap.render`` (``scim_ros.mapping.rendering``)."""
 
     def __init__(self, store: MapStore | None = None, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
@@ -86,7 +87,7 @@ class RenderingNode(Node):
 
     # ------------------------------------------------------------------ API (any thread)
     def render(self, K: np.ndarray, pose: np.ndarray, width: int, height: int) -> Any:
-        """``core.rendering.Rendering`` of the shared map (holds the map lock while ray-casting)."""
+        """``scim_ros.mapping.rendering.Rendering`` of the shared map (holds the map lock while ray-casting)."""
         with self.store.lock:
             if self.store.map is None:
                 raise RuntimeError("no map to render")

@@ -1,0 +1,192 @@
+"""Fusing one RGB-D frame into the volume: block allocation (bounded by ``block_count``, optionally
+clearing blocks beyond ``clear_radius``), then one vectorised torch pass over the frame's voxels
+for TSDF, weight and colour and for the semantic votes (``semantics.fuse``).
+
+Open3D's own ``VoxelBlockGrid.integrate`` is not used: it grows the hash map behind the uid table
+and would put voxel ``i`` at ``i * voxel_size``; here the frame is integrated in a frame shifted by
+half a voxel, so voxel ``i`` holds the field at its cell centre (see ``semantic_map``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import torch
+
+from scim_ros.mapping import semantics
+from scim_ros.mapping.errors import MapError, MapFullError
+from scim_ros.mapping.inputs import check_frame
+from scim_ros.mapping.tensors import from_numpy, to_o3d, to_torch
+from scim_ros.mapping.volume import TsdfVolume
+from scim_ros.mapping.voxels import MAX_VOXEL_ID
+
+__all__ = ["MapCounters", "integrate"]
+
+
+@dataclass
+class MapCounters:
+    """What integration counted over the map's life (saved with the map, ``extra`` excepted)."""
+
+    frames_integrated: int = 0
+    frames_rejected: int = 0
+    invalid_depth_pixels: int = 0
+    dropped_nonfinite_uncertainty: int = 0
+    label_votes: int = 0
+    blocks_cleared: int = 0
+    last_integrate_ms: float = 0.0
+    last_semantic_ms: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def integrate(volume: TsdfVolume, counters: MapCounters, depth: np.ndarray, K: np.ndarray, pose: np.ndarray,
+              labels: np.ndarray | None, uncertainty: np.ndarray | None, color: np.ndarray | None, *,
+              clear_radius: float | None, semantic_band_voxels: float | None) -> None:
+    """Fuse one frame (depth m, 3x3 K, 4x4 camera-to-world pose, optional labels/uncertainty/colour).
+
+    Raises ``MapInputError`` / ``MapFullError`` (counted as rejected) without touching the volume."""
+    t0 = time.perf_counter()
+    try:
+        d, K, pose, labels, uncertainty, color, n_bad = check_frame(
+            depth, K, pose, labels, uncertainty, color, num_classes=volume.num_classes,
+            depth_min=volume.depth_min, depth_max=volume.depth_max)
+        Kt, E, E_np = _shifted(volume, K, pose)
+        dev = volume.device
+        dimg = o3d.t.geometry.Image(o3c.Tensor(d).to(dev))
+        hm = volume.grid.hashmap()
+        bc = volume.grid.compute_unique_block_coordinates(dimg, Kt, E, 1.0, volume.depth_max, volume.trunc_voxels)
+        far = None
+        if clear_radius is not None:
+            # the map keeps only blocks within the radius: drop the others, integrate none beyond
+            bc = _within_radius(volume, bc, pose, clear_radius)
+            far = _far_blocks(volume, pose, clear_radius)
+        n_far = 0 if far is None else int(far.shape[0])
+        n_new = 0
+        if bc.shape[0] > 0:
+            _, found = hm.find(bc)
+            new_keys = bc[found.logical_not()]
+            n_new = int(new_keys.shape[0])
+        need = int(hm.size()) - n_far + n_new
+        if need > volume.block_count:
+            raise MapFullError(
+                f"semantic map is full: this frame needs {need} voxel blocks but block_count = "
+                f"{volume.block_count} ({volume.block_count * volume.bytes_per_block() / 1e6:.0f} MB); "
+                "construct SemanticMap with a larger block_count or set clear_radius")
+        if volume.next_uid + n_new > (MAX_VOXEL_ID + 1) // volume.res3:
+            raise MapFullError("voxel id space (int32) exhausted: too many blocks allocated over the map's life")
+    except MapError:
+        counters.frames_rejected += 1
+        raise
+    # ---- from here on the frame is accepted and the grid is modified
+    if n_far:
+        hm.erase(far)
+        counters.blocks_cleared += n_far
+    if n_new:
+        volume.ensure_capacity(int(hm.size()) + n_new)
+        volume.activate(new_keys)
+    volume.sync_uids()  # open3d may have grown the map by itself
+    sem_s = 0.0
+    if bc.shape[0] > 0:
+        sem_s = _fuse_frame(volume, counters, bc, d, K, E_np, labels, uncertainty, color, semantic_band_voxels)
+    t2 = time.perf_counter()
+    volume.revision += 1
+    counters.frames_integrated += 1
+    counters.invalid_depth_pixels += n_bad
+    counters.last_integrate_ms = (t2 - t0) * 1e3
+    counters.last_semantic_ms = sem_s * 1e3
+
+
+def _shifted(volume: TsdfVolume, K: np.ndarray, pose: np.ndarray) -> tuple[o3c.Tensor, o3c.Tensor, np.ndarray]:
+    """Intrinsic and grid-frame extrinsic: grid coordinate ``i * voxel_size`` is world
+    ``(i + 0.5) * voxel_size`` (cell centres, as the ray caster samples them)."""
+    shift = np.eye(4)
+    shift[:3, 3] = 0.5 * volume.voxel_size
+    E = np.linalg.inv(pose) @ shift  # grid frame -> camera
+    return o3c.Tensor(K), o3c.Tensor(E), E
+
+
+def _within_radius(volume: TsdfVolume, bc: o3c.Tensor, pose: np.ndarray, radius: float) -> o3c.Tensor:
+    if bc.shape[0] == 0:
+        return bc
+    keys = to_torch(bc).to(torch.float64)
+    bsize = volume.voxel_size * volume.block_resolution
+    cam = torch.as_tensor(pose[:3, 3], dtype=torch.float64, device=volume.tdev)
+    near = torch.linalg.norm((keys + 0.5) * bsize - cam, dim=1) <= radius
+    return to_o3d(to_torch(bc)[near].clone())
+
+
+def _far_blocks(volume: TsdfVolume, pose: np.ndarray, radius: float) -> o3c.Tensor | None:
+    hm = volume.grid.hashmap()
+    if hm.size() == 0:
+        return None
+    keys = to_torch(hm.key_tensor()[hm.active_buf_indices().to(o3c.int64)]).to(torch.float64)
+    bsize = volume.voxel_size * volume.block_resolution
+    centres = (keys + 0.5) * bsize
+    cam = torch.as_tensor(pose[:3, 3], dtype=torch.float64, device=volume.tdev)
+    far = torch.linalg.norm(centres - cam, dim=1) > radius
+    if not bool(far.any()):
+        return None
+    return to_o3d(keys[far].round().to(torch.int32))
+
+
+def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np.ndarray, K: np.ndarray,
+                E: np.ndarray, labels: np.ndarray | None, uncertainty: np.ndarray | None,
+                color: np.ndarray | None, semantic_band_voxels: float | None) -> float:
+    """One vectorised pass over the voxels of the frame's blocks: TSDF, weight and colour
+    (as Open3D's integrator: projective sdf, truncated, running mean) and the semantic votes.
+    Returns the seconds spent on the semantic part."""
+    tdev = volume.tdev
+    hm = volume.grid.hashmap()
+    buf, found = hm.find(bc)
+    found_t = to_torch(found)
+    buf_t = to_torch(buf).to(torch.int64)
+    keys = to_torch(bc).to(torch.float32)
+    if not bool(found_t.all()):  # cannot happen (all frame blocks were activated); never write blindly
+        buf_t, keys = buf_t[found_t], keys[found_t]
+    r, vs, res3 = volume.block_resolution, volume.voxel_size, volume.res3
+    R = torch.as_tensor(E[:3, :3], dtype=torch.float32, device=tdev)
+    t = torch.as_tensor(E[:3, 3], dtype=torch.float32, device=tdev)
+    # camera coordinates = R (key * r * vs) + t  +  R (local * vs): per block + per local offset
+    blk = (keys * (r * vs)) @ R.T + t                                   # (M, 3)
+    loc = (volume.local.to(torch.float32) * vs) @ R.T                   # (res3, 3)
+    cam = (blk[:, None, :] + loc[None, :, :]).reshape(-1, 3)           # (M * res3, 3)
+    z = cam[:, 2]
+    H, W = d.shape
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    front = z > 1e-6
+    inv_z = torch.where(front, 1.0 / z, torch.zeros_like(z))
+    u = torch.floor(cam[:, 0] * inv_z * fx + (cx + 0.5))  # nearest pixel (pixel centres at integers)
+    v = torch.floor(cam[:, 1] * inv_z * fy + (cy + 0.5))
+    inb = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    sel = inb.nonzero().squeeze(1)                                      # flat voxel rows in view
+    pix = v[sel].to(torch.int64) * W + u[sel].to(torch.int64)
+    depth_t = torch.from_numpy(d).to(tdev).reshape(-1)
+    dz = depth_t[pix]
+    sdf = dz - z[sel]
+    trunc = volume.trunc
+    upd = (dz > 0) & (sdf >= -trunc)
+    k = upd.nonzero().squeeze(1)
+    sel, pix, sdf = sel[k], pix[k], sdf[k]
+    lin = buf_t[torch.div(sel, res3, rounding_mode="floor")] * res3 + sel % res3
+    # TSDF + colour (weight 1 per observation)
+    tsdf_a = volume.attr("tsdf").reshape(-1)
+    w_a = volume.attr("weight").reshape(-1)
+    w = w_a[lin]
+    inv = 1.0 / (w + 1.0)
+    tsdf_a[lin] = (tsdf_a[lin] * w + torch.clamp(sdf, max=trunc) / trunc) * inv
+    if color is not None:
+        col_a = volume.attr("color").reshape(-1, 3)
+        cin = from_numpy(color).reshape(-1, 3).to(tdev)[pix].to(torch.float32)
+        col_a[lin] = (col_a[lin] * w[:, None] + cin) * inv[:, None]
+    w_a[lin] = w + 1.0
+    if labels is None and uncertainty is None:
+        return 0.0
+    t_sem = time.perf_counter()
+    band = (semantic_band_voxels if semantic_band_voxels is not None else volume.trunc_voxels) * vs
+    dropped, votes = semantics.fuse(volume, lin, pix, sdf, band, labels, uncertainty)
+    counters.dropped_nonfinite_uncertainty += dropped
+    counters.label_votes += votes
+    return time.perf_counter() - t_sem

@@ -1,0 +1,59 @@
+"""Open3D <-> torch interop for the map: zero-copy views and device names.
+
+The map keeps its voxels in an Open3D ``VoxelBlockGrid`` and does all arithmetic in torch on the
+grid's own memory; these helpers are the one place that crosses between the two libraries.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import open3d.core as o3c
+import torch
+import torch.utils.dlpack as tdl
+
+from scim_ros.mapping.errors import MapInputError
+
+__all__ = ["from_numpy", "o3d_device", "to_o3d", "to_torch", "torch_device", "writable"]
+
+
+def to_torch(t: o3c.Tensor) -> torch.Tensor:
+    """Zero-copy torch view of an Open3D tensor (same device)."""
+    return tdl.from_dlpack(t.to_dlpack())
+
+
+def writable(t: torch.Tensor) -> torch.Tensor:
+    """Same memory, a dtype torch can write (uint16 -> int16 bit view)."""
+    return t.view(torch.int16) if t.dtype == torch.uint16 else t
+
+
+def to_o3d(t: torch.Tensor) -> o3c.Tensor:
+    """Zero-copy Open3D view of a contiguous torch tensor."""
+    return o3c.Tensor.from_dlpack(tdl.to_dlpack(t.contiguous()))
+
+
+def o3d_device(device: str | o3c.Device) -> o3c.Device:
+    """Open3D device from either spelling, Open3D's ('CUDA:0') or torch's ('cuda', 'cuda:1'): one
+    ``device`` setting serves the network and the map, whichever library's names a user writes."""
+    if isinstance(device, o3c.Device):
+        return device
+    typ, _, idx = str(device).strip().partition(":")
+    if typ.upper() not in ("CPU", "CUDA") or not (idx == "" or idx.isdigit()):
+        raise MapInputError(f"device must be 'CPU:0', 'CUDA:<n>', 'cpu', 'cuda' or 'cuda:<n>', got {device!r}")
+    return o3c.Device(f"{typ.upper()}:{int(idx or 0)}")
+
+
+def torch_device(device: o3c.Device) -> torch.device:
+    """The torch device of an Open3D device."""
+    if device.get_type() == o3c.Device.DeviceType.CUDA:
+        return torch.device("cuda", device.get_id())
+    return torch.device("cpu")
+
+
+def from_numpy(a: np.ndarray, dtype: Any = None) -> torch.Tensor:
+    """torch view of a numpy array (copied when read-only or non-contiguous, or to convert)."""
+    a = np.asarray(a) if dtype is None else np.asarray(a, dtype=dtype)
+    if not (a.flags.writeable and a.flags.c_contiguous):
+        a = np.array(a, order="C")
+    return torch.from_numpy(a)
