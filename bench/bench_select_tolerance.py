@@ -39,10 +39,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from scim_ros.cli.benchmark import parse_scenes, resolve_model
     from scim_ros.data.scene import Scene
     from scim_ros.discovery import pipeline as dc
     from scim_ros.experiments import reporting as experiment
+    from scim_ros.experiments.benchmark_config import parse_scenes, resolve_model
     from scim_ros.mapping.semantic_map import SemanticMap
     from scim_ros.perception import segmentation as seg
     from scim_ros.synth import generator as synth

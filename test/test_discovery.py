@@ -264,10 +264,11 @@ def test_select_tolerance_defaults_agree():
     """One value behind every entry point: core, the discovery node, ``scim discover``, ``scim benchmark``."""
     from scim_ros.cli import benchmark, discover
     from scim_ros.discovery.pipeline import SELECT_TOLERANCE, DiscoveryConfig
+    from scim_ros.experiments.benchmark_config import BenchConfig
     from scim_ros.ros.nodes import discovery_node
 
     node = {p.name: p.default for p in discovery_node.PARAMS}["select_tolerance"]
     cli = discover.build_parser().parse_args(["bag", "-o", "out"]).select_tolerance
     bench = benchmark.build_parser().parse_args([]).select_tolerance
     assert DiscoveryConfig().select_tolerance == SELECT_TOLERANCE == node == cli == bench
-    assert benchmark.BenchConfig().select_tolerance == SELECT_TOLERANCE
+    assert BenchConfig().select_tolerance == SELECT_TOLERANCE

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+from dataclasses import asdict
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from scim_ros.cli import benchmark as bm
+from scim_ros.cli.main import main as scim
 from scim_ros.data.classes import FIRST_NOVEL_ID
+from scim_ros.experiments import benchmark_config as bc
+from scim_ros.experiments import benchmark_report as br
+from scim_ros.experiments import compile_clusters as cc
 from scim_ros.experiments import reporting as ex
 
 TV = 25
@@ -175,13 +180,13 @@ def test_predict_labels_matches_segmenter_predict() -> None:
 
 
 def test_parse_scenes() -> None:
-    specs = bm.parse_scenes("0:television, 1:23,2:towel")
+    specs = bc.parse_scenes("0:television, 1:23,2:towel")
     assert [(s.seed, s.novel) for s in specs] == [(0, 25), (1, 23), (2, 27)]
     assert specs[0].name == "synth_0_television"
     for bad, msg in (("0", "SEED:NOVEL"), ("x:25", "not an integer"), ("0:chair", "not one of the outlier"),
                      ("0:sofax", "unknown NYU40"), ("1000:25", "evaluation seeds"), ("", "empty")):
-        with pytest.raises(bm.BenchmarkError, match=msg):
-            bm.parse_scenes(bad)
+        with pytest.raises(bc.BenchmarkError, match=msg):
+            bc.parse_scenes(bad)
 
 
 def test_compile_from_clusters_uses_scim_rules() -> None:
@@ -196,11 +201,11 @@ def test_compile_from_clusters_uses_scim_rules() -> None:
     clusters[:, 6:] = 2
     rec = SimpleNamespace(rendering=SimpleNamespace(labels=labels, uncertainty=unc,
                                                     voxel_ids=np.arange(H * W).reshape(H, W)))
-    out, table = bm.compile_from_clusters([rec, rec], [clusters, clusters], delta=1.0, min_novel_pixels=4)
+    out, table = cc.compile_from_clusters([rec, rec], [clusters, clusters], delta=1.0, min_novel_pixels=4)
     assert table[41]["kind"] == "novel"
     assert np.all(out[0][:, :4] == 1) and np.all(out[0][:, 4:6] == 2) and np.all(out[0][:, 6:] == 41)
     with pytest.raises(ValueError, match="2 records but 1 cluster frames"):
-        bm.compile_from_clusters([rec, rec], [clusters], delta=1.0)
+        cc.compile_from_clusters([rec, rec], [clusters], delta=1.0)
 
 
 def test_uncertain_cluster_rule_keeps_an_uncertain_cluster_out_of_a_known_class() -> None:
@@ -216,23 +221,23 @@ def test_uncertain_cluster_rule_keeps_an_uncertain_cluster_out_of_a_known_class(
     clusters[:, 4:] = 1                    # floor and object: one cluster, IoU 1 with floor
     rec = SimpleNamespace(rendering=SimpleNamespace(labels=labels, uncertainty=unc,
                                                     voxel_ids=np.arange(H * W).reshape(H, W)))
-    paper, t_paper = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4)
+    paper, t_paper = cc.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4)
     assert 41 not in t_paper and np.all(paper[0][:, 4:] == 2)             # merged: the object is lost
     # the cluster is 15/32 uncertain: below a share of 0.6 it still merges
-    same, t_same = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4,
+    same, t_same = cc.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4,
                                             keep_uncertain_novel=0.6)
-    assert bm.same_pseudolabels(same, t_same, paper, t_paper)
+    assert cc.same_pseudolabels(same, t_same, paper, t_paper)
     clusters[:, 4:6] = 2                   # floor alone; the object alone in cluster 1 ...
     labels[:, 6:] = 3                      # ... rendered as cabinet: IoU 1 with cabinet, merges under the paper's rule
-    paper, t_paper = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4)
+    paper, t_paper = cc.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4)
     assert 41 not in t_paper and np.all(paper[0][:, 6:] == 3)
-    kept, t_kept = bm.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4,
+    kept, t_kept = cc.compile_from_clusters([rec], [clusters], delta=1.0, min_novel_pixels=4,
                                             keep_uncertain_novel=0.6)
     assert t_kept[41]["kind"] == "novel" and t_kept[41]["cluster"] == 1
     assert np.all(kept[0][1:, 6:] == 41) and kept[0][0, 6] == 3             # the confident pixel keeps its class
     assert np.all(kept[0][:, :6] == paper[0][:, :6])                          # nothing else changes
-    assert not bm.same_pseudolabels(kept, t_kept, paper, t_paper)
-    _, lab = bm.compile_labeler([rec], [clusters], delta=1.0, min_novel_pixels=4, keep_uncertain_novel=0.6)
+    assert not cc.same_pseudolabels(kept, t_kept, paper, t_paper)
+    _, lab = cc.compile_labeler([rec], [clusters], delta=1.0, min_novel_pixels=4, keep_uncertain_novel=0.6)
     assert 1 not in lab.merged and lab.novel == {1: 41}
 
 
@@ -256,9 +261,9 @@ def test_uncertain_cluster_rule_recompiles_the_clusters_of_a_discovery_run() -> 
         min_novel_pixels=50, seed=0))
     assert res.n_novel == 0                                     # the paper's rule folds the object into cabinet
     n = int(res.params["n_clusters"])
-    same, t_same = bm.compile_from_clusters(recs, res.clusters, 1.0, 50, n_clusters=n)
-    assert bm.same_pseudolabels(same, t_same, res.pseudolabels, res.classes)
-    kept, t_kept = bm.compile_from_clusters(recs, res.clusters, 1.0, 50, keep_uncertain_novel=0.6, n_clusters=n)
+    same, t_same = cc.compile_from_clusters(recs, res.clusters, 1.0, 50, n_clusters=n)
+    assert cc.same_pseudolabels(same, t_same, res.pseudolabels, res.classes)
+    kept, t_kept = cc.compile_from_clusters(recs, res.clusters, 1.0, 50, keep_uncertain_novel=0.6, n_clusters=n)
     assert [k for k, v in t_kept.items() if v["kind"] == "novel"] == [41]
     P = np.stack(kept)
     assert np.mean(P[:, :, 32:] == 41) > 0.95 and np.all(P[:, :, :32] == np.stack(res.pseudolabels)[:, :, :32])
@@ -269,17 +274,17 @@ def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None)
     r = {"miou": 0.6, "out_iou": 0.5, "v_measure": 0.6, "per_class_iou": per}
     base = {"miou": 0.5, "out_iou": 0.0, "v_measure": 0.5, "per_class_iou": {**per, str(TV): 0.0}}
     weak = {"miou": 0.3, "out_iou": 0.1, "v_measure": 0.4, "per_class_iou": per}
-    adaptation = {bm.M_BASE: {"training": base, "new": base},
-                  bm.M_SCIM: {"training": r, "new": {**r, "miou": scim_new}},
-                  bm.M_SCIM_NOFM: {"training": r, "new": {**r, "miou": scim_new}, "same_as": bm.M_SCIM}}
-    for m in bm.BASELINES:
+    adaptation = {bc.M_BASE: {"training": base, "new": base},
+                  bc.M_SCIM: {"training": r, "new": {**r, "miou": scim_new}},
+                  bc.M_SCIM_NOFM: {"training": r, "new": {**r, "miou": scim_new}, "same_as": bc.M_SCIM}}
+    for m in bc.BASELINES:
         adaptation[m] = {"training": weak, "new": weak}
     ablation = {"base model": {"info": {"3D": "-"}, "result": base},
                 "clustering: seg + geom": {"info": {"3D": "-", "seg": "0.70", "geom": "0.30"}, "result": weak},
                 "pseudo-labels: seg + geom": {"info": {"3D": "yes", "seg": "0.70", "geom": "0.30"}, "result": r}}
     if rule is not None:     # the beyond-the-paper row
-        adaptation[bm.M_SCIM_UNC] = {"training": rule, "new": rule}
-        ablation["pseudo-labels: seg + geom" + bm.UNC_SUFFIX] = {
+        adaptation[bc.M_SCIM_UNC] = {"training": rule, "new": rule}
+        ablation["pseudo-labels: seg + geom" + bc.UNC_SUFFIX] = {
             "info": {"3D": "yes", "seg": "0.70", "geom": "0.30"}, "keep_uncertain_novel": 0.6, "result": rule}
     return {"name": name, "seed": seed, "novel": TV, "novel_name": "television", "novel_pixels_training": 1234,
             "class_pixels": {"1": 100, "2": 50, str(TV): 10}, "adaptation": adaptation, "ablation": ablation,
@@ -289,9 +294,9 @@ def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None)
 
 
 def test_report_and_goals_from_hand_made_scene_results(tmp_path: Path) -> None:
-    cfg = bm.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
+    cfg = bc.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
     good = [_fake_scene("synth_0_television", 0, 0.55), _fake_scene("synth_1_television", 1, 0.58)]
-    report = bm.write_report(tmp_path, cfg, good, seconds=12.0)
+    report = br.write_report(tmp_path, cfg, good, seconds=12.0)
     text = report.read_text()
     assert "## Adaptation (the paper's Table 1)" in text and "## Ablation" in text and "## Goals" in text
     assert "No foundation-model weights were given" in text
@@ -300,31 +305,31 @@ def test_report_and_goals_from_hand_made_scene_results(tmp_path: Path) -> None:
     assert "| variant | 3D | seg | geom | wall | floor | television* | mIoU | V |" in text
     res = json.loads((tmp_path / "results.json").read_text())
     assert [g["met"] for g in res["goals"]] == [True, True, True]
-    assert "Beyond the paper" not in text and bm.M_SCIM_UNC not in text and res["beyond_paper"] is None
+    assert "Beyond the paper" not in text and bc.M_SCIM_UNC not in text and res["beyond_paper"] is None
     # SCIM worse than the base model on one new trajectory: the first goal fails and says where
     bad = [good[0], _fake_scene("synth_1_television", 1, 0.45)]
-    gl = bm.goals(bad, ex.average_results([{m: sc["adaptation"][m] for m in sc["adaptation"]} for sc in bad]))
+    gl = br.goals(bad, ex.average_results([{m: sc["adaptation"][m] for m in sc["adaptation"]} for sc in bad]))
     assert not gl[0]["met"] and "synth_1_television new: 45.0 vs 50.0" in gl[0]["detail"]
 
 
 def test_report_adds_the_uncertain_cluster_row_but_judges_the_papers_scim(tmp_path: Path) -> None:
-    cfg = bm.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
+    cfg = bc.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
     awful = {"miou": 0.1, "out_iou": 0.0, "v_measure": 0.1, "per_class_iou": {"1": 0.1, "2": 0.1, str(TV): 0.0}}
     great = {"miou": 0.9, "out_iou": 0.8, "v_measure": 0.9, "per_class_iou": {"1": 0.9, "2": 0.9, str(TV): 0.8}}
     for variant, n_met in ((awful, 3), (great, 3)):
         scenes = [_fake_scene("synth_0_television", 0, 0.55, variant),
                   _fake_scene("synth_1_television", 1, 0.57, variant)]
-        text = bm.write_report(tmp_path, cfg, scenes, seconds=1.0).read_text()
+        text = br.write_report(tmp_path, cfg, scenes, seconds=1.0).read_text()
         assert text.count("**met**") == n_met                   # the variant never changes a goal
         table = text.split("## Adaptation (the paper's Table 1)")[1].split("## Goals")[0]
         lines = [ln for ln in table.splitlines() if ln.startswith("|")]
-        assert lines[-2] == f"|  | {bm.M_SCIM_NOFM} | 50 | 60 | 50 | 56 |"      # the paper's rows come first
+        assert lines[-2] == f"|  | {bc.M_SCIM_NOFM} | 50 | 60 | 50 | 56 |"      # the paper's rows come first
         v = f"{100 * variant['out_iou']:.0f} | {100 * variant['miou']:.0f}"
-        assert lines[-1] == f"|  | {bm.M_SCIM_UNC} | {v} | {v} |"
-        assert sum(bm.M_SCIM_UNC in ln for ln in lines) == 3    # two scenes and the average
+        assert lines[-1] == f"|  | {bc.M_SCIM_UNC} | {v} | {v} |"
+        assert sum(bc.M_SCIM_UNC in ln for ln in lines) == 3    # two scenes and the average
         assert "**Beyond the paper:**" in text and "not the paper's method" in text and "60% of the pixels" in text
-        assert f"The goals judge the paper's method, the row '{bm.M_SCIM}'" in text
-        assert ("_not a goal (beyond the paper)_ — " + bm.M_SCIM_UNC + ", share 0.6, on average: training: out IoU "
+        assert f"The goals judge the paper's method, the row '{bc.M_SCIM}'" in text
+        assert ("_not a goal (beyond the paper)_ — " + bc.M_SCIM_UNC + ", share 0.6, on average: training: out IoU "
                 f"{100 * variant['out_iou']:.1f} (SCIM 50.0)") in text
         assert "| pseudo-labels: seg + geom + uncertain-cluster rule | yes | 0.70 | 0.30 |" in text
         res = json.loads((tmp_path / "results.json").read_text())
@@ -334,30 +339,41 @@ def test_report_adds_the_uncertain_cluster_row_but_judges_the_papers_scim(tmp_pa
 
 
 def test_keep_uncertain_novel_option_and_cache_key() -> None:
-    ap = bm.build_parser()
-    cfg, _ = bm.config_from_args(ap.parse_args(["--quick"]))
-    assert cfg.keep_uncertain_novel == bm.DEFAULT_KEEP_UNCERTAIN == 0.6
-    off, _ = bm.config_from_args(ap.parse_args(["--quick", "--keep-uncertain-novel", "0"]))
+    cfg, _ = bc.configure(quick=True)
+    assert cfg.keep_uncertain_novel == bc.DEFAULT_KEEP_UNCERTAIN == 0.6
+    off, _ = bc.configure(quick=True, keep_uncertain_novel=0)
     assert off.keep_uncertain_novel == 0 and off.key() != cfg.key()
     # off: the key of a configuration without the variant, so scene.json files from before it are reused
-    d = {k: v for k, v in bm.asdict(off).items() if k not in ("threads", "opt_points", "keep_uncertain_novel")}
-    assert off.key() == bm.hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    d = {k: v for k, v in asdict(off).items() if k not in ("threads", "opt_points", "keep_uncertain_novel")}
+    assert off.key() == hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
     for bad in ("1.5", "-0.1", "nan"):
-        with pytest.raises(bm.BenchmarkError, match="--keep-uncertain-novel"):
-            bm.config_from_args(ap.parse_args(["--quick", "--keep-uncertain-novel", bad]))
+        with pytest.raises(bc.BenchmarkError, match="--keep-uncertain-novel"):
+            bc.configure(quick=True, keep_uncertain_novel=float(bad))
 
 
 def test_distill_option_defaults_to_the_trainer_and_changes_the_cache_key() -> None:
     from scim_ros.adaptation.training import TrainConfig
 
-    ap = bm.build_parser()
-    cfg, _ = bm.config_from_args(ap.parse_args([]))
+    cfg, _ = bc.configure()
     assert cfg.distill == TrainConfig().distill == 1.0 and cfg.epochs == TrainConfig().epochs
-    off, _ = bm.config_from_args(ap.parse_args(["--distill", "0"]))
+    off, _ = bc.configure(distill=0)
     assert off.distill == 0 and off.key() != cfg.key()
     for bad in ("-1", "nan"):
-        with pytest.raises(bm.BenchmarkError, match="--distill"):
-            bm.config_from_args(ap.parse_args(["--distill", bad]))
+        with pytest.raises(bc.BenchmarkError, match="--distill"):
+            bc.configure(distill=float(bad))
+
+
+def test_bench_config_defaults_are_the_ones_that_run() -> None:
+    """The dataclass is the one source: the trainer's fine-tuning defaults, the command line's defaults."""
+    from scim_ros.adaptation.training import TrainConfig
+    from scim_ros.cli import benchmark as bench_cli
+
+    d, t = bc.BenchConfig(), TrainConfig()
+    assert (d.epochs, d.lr, d.distill, d.train_backbone) == (t.epochs, t.lr, t.distill, t.train_backbone) == (8, 1e-3, 1.0, False)
+    cfg, scenes = bench_cli.config_from_args(bench_cli.build_parser().parse_args([]))
+    assert cfg == bc.configure()[0] == d and [s.name for s in scenes] == [s.name for s in bc.parse_scenes(bc.DEFAULT_SCENES)]
+    quick, _ = bc.configure(quick=True)
+    assert (quick.frames, quick.width, quick.height, quick.n_calls, quick.nakajima_calls, quick.epochs) == (16, 160, 120, 8, 6, 1)
 
 
 @pytest.mark.slow
@@ -367,13 +383,13 @@ def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
 
     model = cached_base_model("test")
     out = tmp_path / "report.md"
-    rc = bm.main(["--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
+    rc = scim(["benchmark", "--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
                   "--size", "128x96", "--n-calls", "6", "--nakajima-calls", "4", "--epochs", "1",
                   "--ablation", "segmentation,geometric,visual", "--out", str(out), "--quiet"])
     assert rc == 0
     text = out.read_text()
     assert "## Adaptation (the paper's Table 1)" in text and "## Ablation" in text and "## Goals" in text
-    for method in bm.METHODS:
+    for method in bc.METHODS:
         assert f"| {method} |" in text
     assert "pseudo-labels: seg + geom + visual" in text and "clustering: seg + geom + visual" in text
     assert "| pseudo-labels: seg + geom + visual + uncertain-cluster rule | yes |" in text
@@ -384,19 +400,19 @@ def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
         assert f"scenes/synth_0_television/{pic}" in text
     res = json.loads((tmp_path / "results.json").read_text())
     sc = res["scenes"][0]
-    assert sc["adaptation"][bm.M_SCIM_NOFM]["same_as"] == bm.M_SCIM
-    unc = sc["discovery"]["seg + geom + visual" + bm.UNC_SUFFIX]
+    assert sc["adaptation"][bc.M_SCIM_NOFM]["same_as"] == bc.M_SCIM
+    unc = sc["discovery"]["seg + geom + visual" + bc.UNC_SUFFIX]
     assert unc["keep_uncertain_novel"] == 0.6
     # the rule either changed a merge (own fine-tuned model) or changed nothing (SCIM's model reused)
     if unc["same_as_scim"]:
-        assert sc["adaptation"][bm.M_SCIM_UNC]["same_as"] == bm.M_SCIM and not unc["unmerged_clusters"]
+        assert sc["adaptation"][bc.M_SCIM_UNC]["same_as"] == bc.M_SCIM and not unc["unmerged_clusters"]
     else:
-        assert Path(sc["adaptation"][bm.M_SCIM_UNC]["checkpoint"]).is_file()
-    assert 0.0 <= sc["adaptation"][bm.M_SCIM_UNC]["new"]["miou"] <= 1.0
-    assert 0.0 <= sc["adaptation"][bm.M_BASE]["training"]["miou"] <= 1.0
+        assert Path(sc["adaptation"][bc.M_SCIM_UNC]["checkpoint"]).is_file()
+    assert 0.0 <= sc["adaptation"][bc.M_SCIM_UNC]["new"]["miou"] <= 1.0
+    assert 0.0 <= sc["adaptation"][bc.M_BASE]["training"]["miou"] <= 1.0
     assert len(sc["optimisation"]["call"]) >= 3
     # a re-run with the same configuration reuses the finished scene
-    rc = bm.main(["--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
+    rc = scim(["benchmark", "--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
                   "--size", "128x96", "--n-calls", "6", "--nakajima-calls", "4", "--epochs", "1",
                   "--ablation", "segmentation,geometric,visual", "--out", str(out), "--quiet"])
     assert rc == 0

@@ -80,14 +80,15 @@ def test_label_map_keeps_last_duplicate_and_missing_tsv_is_an_error(synth_scene,
     raw = np.asarray(Image.open(scene / "label-filt" / "0.png"))
     np.testing.assert_array_equal(f.labels, np.where(raw == 1, 1, np.where(raw == 5, 7, 0)))
     # the commands take it too (ScanNet keeps the tsv at the dataset root, not beside each scene)
-    from scim_ros.cli import convert, evaluate
+    from scim_ros.cli import convert
+    from scim_ros.evaluation.sources import iter_gt
 
     assert convert.main([str(scene), "-o", str(tmp_path / "nomap"), "--max-frames", "2"]) == 1
     assert not (tmp_path / "nomap").exists()
     assert convert.main([str(scene), "-o", str(tmp_path / "bag"), "--max-frames", "2", "--label-map", str(tsv)]) == 0
-    gt = [g.labels for g in evaluate.iter_gt(tmp_path / "bag")]
+    gt = [g.labels for g in iter_gt(tmp_path / "bag")]
     np.testing.assert_array_equal(gt[0], f.labels)
-    assert [g.labels.tolist() for g in evaluate.iter_gt(scene, max_frames=1, label_map=tsv)] == [f.labels.tolist()]
+    assert [g.labels.tolist() for g in iter_gt(scene, max_frames=1, label_map=tsv)] == [f.labels.tolist()]
     with pytest.raises(SceneError, match="does not exist"):   # a given map that is not there is never ignored
         Scene.open(scene, label_map=tmp_path / "typo.tsv")
     # found in the parent folder too

@@ -58,6 +58,7 @@ import torch
 import torch.nn.functional as F
 
 from scim_ros.data import classes
+from scim_ros.evaluation import metrics
 from scim_ros.perception import manifest, precision
 from scim_ros.perception import segmentation as seg
 from scim_ros.perception import uncertainty as unc
@@ -467,10 +468,9 @@ def miou_known(conf: np.ndarray) -> dict[str, Any]:
     """mIoU over known classes present in the ground truth (novel channels are ignored targets)."""
     tp = np.diag(conf).astype(np.float64)
     gt = conf.sum(1).astype(np.float64)
-    pr = conf.sum(0).astype(np.float64)
-    present = gt > 0
-    iou = np.where(present, tp / np.maximum(gt + pr - tp, 1), np.nan)
-    return {"miou": float(np.nanmean(iou)) if present.any() else 0.0,
+    iou = metrics.class_iou(conf)
+    present = ~np.isnan(iou)
+    return {"miou": metrics.mean_iou(iou, empty=0.0),
             "pixel_acc": float(tp.sum() / max(gt.sum(), 1)), "classes_present": int(present.sum()),
             "iou": {int(i + 1): round(float(v), 4) for i, v in enumerate(iou) if present[i]}}
 

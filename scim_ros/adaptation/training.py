@@ -57,7 +57,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from scim_ros.data.classes import FIRST_NOVEL_ID, class_name
-from scim_ros.evaluation.metrics import Evaluator
+from scim_ros.evaluation.metrics import Evaluator, mean_iou
 from scim_ros.perception import segmentation as seg
 
 __all__ = [
@@ -633,7 +633,7 @@ class Trainer:
                 for (_, t), p in zip(g, pred):
                     ev.update(np.asarray(t, np.int64), p)
         res = ev.result(novel_class_ids=self.novel_ids)
-        return {"miou": res["miou"] if res["per_class_iou"] else 0.0,
+        return {"miou": mean_iou(res["per_class_iou"], empty=0.0),
                 "novel_iou": res["out_iou"] if res["out_iou"] is not None else float("nan"),
                 "loss": float(np.mean(losses)) if losses else float("nan")}
 

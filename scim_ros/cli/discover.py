@@ -13,13 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
-from pathlib import Path
+
+from scim_ros.data.bag import BagError
+from scim_ros.discovery.descriptors import DescriptorSettings
+from scim_ros.discovery.offline import discover_bag
+from scim_ros.discovery.pipeline import DiscoveryConfig
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from scim_ros.discovery.pipeline import DiscoveryConfig
-
     d = DiscoveryConfig()   # one default per setting: the node's and the benchmark's too
     ap = argparse.ArgumentParser(prog="scim discover", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -64,82 +65,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    from scim_ros.data.bag import BagError, bag_info
-    from scim_ros.discovery import descriptors as ds
-    from scim_ros.discovery import pipeline as dc
-
-    out = Path(args.out)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
-    t_start = time.perf_counter()
     try:
-        info = bag_info(args.bag)
-        missing = [t for t in dc.BAG_TOPICS.values() if t not in info.topics]
-        if missing:
-            raise BagError(f"bag {args.bag} lacks topic(s) {missing} (has {sorted(info.topics)})")
-        if (out / "pseudolabels_bag").exists() and not args.force and not args.no_bag:
-            raise BagError(f"{out / 'pseudolabels_bag'} exists; pass --force to replace it")
         names = tuple(n.strip() for n in args.descriptors.split(",") if n.strip())
-        ds.check_names(names)
-        config_kw = dict(frame_step=args.frame_step, samples_per_frame=args.samples_per_frame, descriptors=names,
-                         n_calls=args.n_calls, max_novel=args.max_novel, min_novel_pixels=args.min_novel_pixels,
-                         seed=args.seed, select_tolerance=args.select_tolerance, n_neighbors=args.n_neighbors,
-                         descriptor_settings=ds.DescriptorSettings(dino_weights=args.dino_weights,
-                                                                   resnet_weights=args.resnet_weights,
-                                                                   resnet_arch=args.resnet_arch))
-
-        from scim_ros.mapping.semantic_map import SemanticMap
-        from scim_ros.perception import segmentation as seg
-
-        seg.set_threads(args.threads)
-        segmenter = seg.load_checkpoint(args.model, device=args.device)
-        delta = args.delta if args.delta is not None else segmenter.delta
-        if delta is None:
-            raise ValueError(f"checkpoint {args.model or seg.default_checkpoint_path()} has no calibrated delta "
-                             "(meta['uncertainty']['delta']); pass --delta")
-        config = dc.DiscoveryConfig(delta=float(delta), **config_kw)
-        config.validate()
-        n_color = info.topics[dc.BAG_TOPICS["color"]][1]
-        n_frames = min(n_color, args.max_frames) if args.max_frames else n_color
-        feature_step = 1
-        if args.keep_features == "sampled" or (args.keep_features == "auto" and n_frames > 0):
-            # features are 1/8 of the image, F channels float32
-            first = next(dc.bag_frames(args.bag, max_frames=1), None)
-            if first is None:
-                raise BagError(f"bag {args.bag} has no complete frame (colour + depth + pose + camera info)")
-            h, w = -(-first.color.shape[0] // 8), -(-first.color.shape[1] // 8)
-            need = n_frames * 256 * h * w * 4
-            if args.keep_features == "sampled" or need > (1 << 30):
-                feature_step = args.frame_step
-        smap = SemanticMap(voxel_size=args.voxel_size, depth_max=args.depth_max, num_classes=max(segmenter.class_ids),
-                           o3d_threads=args.threads, torch_threads=args.threads, render_method=args.render_method)
-        last = {"stage": None, "t": 0.0}
-
-        def progress(ev: dict) -> None:
-            now = time.perf_counter()
-            done, total = ev.get("done", 0), ev.get("total", 0)
-            if ev["stage"] != last["stage"] or now - last["t"] > 5 or (total and done == total):
-                extra = f" best={ev['best']:.3f}" if "best" in ev else ""
-                log(f"[{now - t_start:7.1f}s] {ev['stage']}: {done}/{total or '?'}{extra}")
-                last.update(stage=ev["stage"], t=now)
-
-        stats: dict[str, int] = {}
-        frames = dc.bag_frames(args.bag, max_frames=args.max_frames, stats=stats)
-        records = dc.build_records(frames, segmenter, smap, feature_step=feature_step, batch_size=args.batch_size,
-                                   progress=progress)
-        if stats.get("incomplete") or stats.get("bad"):
-            log(f"skipped frames: {stats}")
-        log(f"map: {len(records)} frames, {smap.stats().get('blocks_used', '?')} blocks")
-        surface = smap.surface()
-        features_fn = dc.segmenter_features_fn(segmenter) if feature_step > 1 else None
-        result = dc.run_discovery(records, surface, config, progress=progress, out_dir=out, features_fn=features_fn)
-        rep = dc.write_outputs(result, records, out, storage=args.storage, force=args.force,
-                               write_bag=not args.no_bag)
+        config = DiscoveryConfig(frame_step=args.frame_step, samples_per_frame=args.samples_per_frame,
+                                 descriptors=names, n_calls=args.n_calls, max_novel=args.max_novel,
+                                 min_novel_pixels=args.min_novel_pixels, seed=args.seed,
+                                 select_tolerance=args.select_tolerance, n_neighbors=args.n_neighbors,
+                                 descriptor_settings=DescriptorSettings(dino_weights=args.dino_weights,
+                                                                        resnet_weights=args.resnet_weights,
+                                                                        resnet_arch=args.resnet_arch))
+        summary = discover_bag(args.bag, args.out, config, model=args.model, delta=args.delta,
+                               voxel_size=args.voxel_size, depth_max=args.depth_max,
+                               render_method=args.render_method, keep_features=args.keep_features,
+                               batch_size=args.batch_size, device=args.device, storage=args.storage,
+                               max_frames=args.max_frames, threads=args.threads, write_bag=not args.no_bag,
+                               force=args.force, log=log)
     except (BagError, FileNotFoundError, ValueError) as exc:
         print(f"scim discover: {exc}", file=sys.stderr)
         return 1
-    novel = {k: v for k, v in result.classes.items() if v["kind"] == "novel"}
-    print(json.dumps({"frames": len(records), "samples": len(result.samples), "novel": len(novel),
-                      "classes": {str(k): v["name"] for k, v in sorted(result.classes.items())},
-                      "objective": result.params.get("objective"), "weights": result.weights,
-                      "seconds": round(time.perf_counter() - t_start, 1), **rep}, sort_keys=True))
+    print(json.dumps(summary, sort_keys=True))
     return 0

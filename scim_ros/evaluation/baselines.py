@@ -34,7 +34,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
 from scim_ros.data.classes import FIRST_NOVEL_ID, NUM_CLASSES, class_name
-from scim_ros.evaluation.metrics import iou_from_matching, locked_hungarian
+from scim_ros.evaluation.metrics import iou_from_matching, locked_hungarian, mean_iou
 
 __all__ = [
     "BaselineError", "markov_cluster", "normalised_entropy", "nakajima_embedding", "nakajima_distance",
@@ -239,7 +239,7 @@ def matched_miou_fallback(clusters: np.ndarray, labels: np.ndarray) -> float:
     conf = np.bincount(labels * nc + clusters + 1, minlength=nl * nc).reshape(nl, nc)
     match = locked_hungarian(conf, supervised_ids=(), ignore_gt=(0,), ignore_pred=(0,))
     iou = iou_from_matching(conf, match, ignore_gt=(0,))
-    return float(np.mean(list(iou.values()))) if iou else 0.0
+    return mean_iou(iou, empty=0.0)
 
 
 def _objective_fn() -> Callable[[np.ndarray, np.ndarray], float]:

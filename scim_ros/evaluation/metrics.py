@@ -15,7 +15,7 @@ id 0 means "no prediction": it is never matched, so such pixels count as misses.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,8 +24,8 @@ from scipy.optimize import linear_sum_assignment
 from scim_ros.data.classes import NOVEL_CLASS_IDS, NUM_CLASSES, class_name
 
 __all__ = [
-    "EvaluationError", "Evaluator", "confusion_matrix", "locked_hungarian", "iou_from_matching",
-    "v_measure_from_contingency", "format_table",
+    "EvaluationError", "Evaluator", "confusion_matrix", "locked_hungarian", "iou_from_matching", "class_iou",
+    "mean_iou", "v_measure_from_contingency", "format_table",
 ]
 
 
@@ -112,6 +112,34 @@ def iou_from_matching(conf: np.ndarray, matching: dict[int, int],
         if row_sum[k] > 0:
             out[g] = float(tp[k] / (row_sum[k] + fp[k]))   # = tp / (tp + fn + fp)
     return out
+
+
+def class_iou(conf: np.ndarray) -> np.ndarray:
+    """IoU per class of a square confusion matrix (column ``c`` predicts class ``c``); NaN where a class is
+    absent from the ground truth (an empty row). Every row counts: leave ignored pixels out of ``conf``."""
+    conf = np.asarray(conf)
+    if conf.ndim != 2 or conf.shape[0] != conf.shape[1]:
+        raise EvaluationError(f"class_iou needs a square confusion matrix, got shape {conf.shape}")
+    n = conf.shape[0]
+    out = np.full(n, np.nan)
+    for g, v in iou_from_matching(conf, {c: c for c in range(n)}, ignore_gt=()).items():
+        out[g] = v
+    return out
+
+
+def mean_iou(iou: Mapping[int, float] | Iterable[float], empty: float = float("nan")) -> float:
+    """mIoU: the mean IoU over the classes present.
+
+    ``iou`` is ``{class: iou}`` of the classes present (:func:`iou_from_matching`) or IoUs with NaN for
+    absent classes (:func:`class_iou`); NaN entries are skipped. ``empty`` is the value when no class is
+    present: NaN for the paper's evaluation (nothing to score), 0.0 where the value is a score that is
+    maximised (held-out mIoU of training, clustering objectives).
+    """
+    values = iou.values() if isinstance(iou, Mapping) else iou
+    v = np.asarray(values if isinstance(values, np.ndarray) else list(values), dtype=np.float64)
+    if not (~np.isnan(v)).any():
+        return float(empty)
+    return float(np.nanmean(v))
 
 
 def _entropy(counts: np.ndarray) -> float:
@@ -201,7 +229,7 @@ class Evaluator:
         used = labelled.sum(axis=0) > 0
         vm = v_measure_from_contingency(labelled[:, used] if used.any() else labelled)
         return {
-            "miou": float(np.mean(list(per_class.values()))) if per_class else float("nan"),
+            "miou": mean_iou(per_class),
             "out_iou": float(np.mean([per_class[g] for g in novel])) if novel else None,
             "per_class_iou": per_class,
             "v_measure": vm["v_measure"],

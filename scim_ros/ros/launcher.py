@@ -78,7 +78,9 @@ class LaunchConfig:
     grace_period_s: float = 5.0
 
 
-def _find_file(name: str, base: Path) -> Path:
+def find_file(name: str, base: Path) -> Path:
+    """The config lookup: ``name`` as given when absolute, else the first that exists of ``base / name``,
+    ``./name`` and the package's config folder (``base / name`` when none does)."""
     p = Path(os.path.expanduser(name))
     if p.is_absolute():
         return p
@@ -189,7 +191,7 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
                                       f"ros_nodes {ros_nodes}, got keys {sorted(p)}")
                 params.append(dict(p))
             elif isinstance(p, str):
-                f = _find_file(p, base)
+                f = find_file(p, base)
                 if not f.exists() and n.get("enabled", True):
                     raise LaunchError(f"{where}: parameter file {p!r} not found (looked next to {path})")
                 params.append(f)
@@ -250,7 +252,7 @@ def graph_env(cfg: LaunchConfig, base: dict[str, str] | None = None) -> dict[str
         env["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 101))
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     if cfg.transport == "shm":
-        prof = str(_find_file(SHM_PROFILE, cfg.path.resolve().parent))
+        prof = str(find_file(SHM_PROFILE, cfg.path.resolve().parent))
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = prof
         env["FASTDDS_DEFAULT_PROFILES_FILE"] = prof
     else:

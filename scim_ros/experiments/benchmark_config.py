@@ -1,0 +1,250 @@
+"""What a run of the comparison study is: its scenes, its settings (the cache key) and its method names.
+
+Why one module: the settings change the numbers, so they live in one dataclass (:class:`BenchConfig`,
+whose defaults are the ones that run, taken from the trainer's and discovery's own configs) that is
+stored in ``results.json`` and in each finished scene's cache key; ``scim benchmark`` and the bench
+scripts build it through :func:`configure` (the ``--quick`` preset, sizes, checks).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from scim_ros.adaptation import pretrain
+from scim_ros.adaptation.training import TrainConfig
+from scim_ros.data import classes
+from scim_ros.discovery import descriptors as ds
+from scim_ros.discovery.pipeline import DiscoveryConfig
+from scim_ros.perception import segmentation as seg
+
+NAMES_SHORT = {"segmentation": "seg", "geometric": "geom", "visual": "visual", "dino": "dino", "imagenet": "imgn"}
+BASE_DESCRIPTORS = ("segmentation", "geometric", "visual")
+DEFAULT_SCENES = "0:television,1:books,2:towel"
+
+# method names of Table 1 (row order)
+M_BASE = "base model"
+M_NAK_GEOM = "adapted Nakajima: seg + geom"
+M_NAK_SEG = "adapted Nakajima: seg only"
+M_UHL = "adapted Uhlemeyer"
+M_UHL_MAP = "adapted Uhlemeyer + map"
+M_SCIM = "SCIM (all descriptors)"
+M_SCIM_NOFM = "SCIM without foundation features"
+M_SCIM_UNC = "SCIM + uncertain-cluster rule (beyond the paper)"
+BASELINES = (M_NAK_GEOM, M_NAK_SEG, M_UHL, M_UHL_MAP)
+METHODS = (M_BASE, M_NAK_GEOM, M_NAK_SEG, M_UHL, M_UHL_MAP, M_SCIM, M_SCIM_NOFM, M_SCIM_UNC)   # Table 1 order
+METHOD_SLUGS = {M_NAK_GEOM: "nakajima_seg_geom", M_NAK_SEG: "nakajima_seg", M_UHL: "uhlemeyer",
+                M_UHL_MAP: "uhlemeyer_map", M_SCIM: "scim", M_SCIM_NOFM: "scim_no_foundation",
+                M_SCIM_UNC: "scim_uncertain_rule"}
+UNC_SUFFIX = " + uncertain-cluster rule"   # ablation line of the variant: "pseudo-labels: <SCIM set>" + this
+DEFAULT_KEEP_UNCERTAIN = 0.6
+QUICK_ABLATION = "segmentation;segmentation,geometric,visual"
+
+
+class BenchmarkError(ValueError):
+    """Bad benchmark arguments (scene list, sizes, weights)."""
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """One benchmark scene: a synthetic room (``seed``) with one novel object (NYU40 id ``novel``)."""
+
+    seed: int
+    novel: int
+
+    @property
+    def name(self) -> str:
+        return f"synth_{self.seed}_{classes.class_name(self.novel).replace(' ', '_')}"
+
+
+def parse_scenes(text: str) -> list[SceneSpec]:
+    """``"0:25,1:books,2:towel"`` -> scene specs (novel by NYU40 id or name)."""
+    out = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        seed_s, sep, novel_s = part.partition(":")
+        if not sep:
+            raise BenchmarkError(f"--scenes entry {part!r} must be SEED:NOVEL (e.g. 0:television or 0:25)")
+        try:
+            seed = int(seed_s)
+        except ValueError:
+            raise BenchmarkError(f"--scenes entry {part!r}: seed {seed_s!r} is not an integer") from None
+        try:
+            novel = int(novel_s) if novel_s.strip().isdigit() else classes.nyu40_id(novel_s.strip())
+        except KeyError as e:
+            raise BenchmarkError(f"--scenes entry {part!r}: {e}") from None
+        if novel not in classes.NOVEL_CLASS_IDS:
+            raise BenchmarkError(f"--scenes entry {part!r}: novel class {novel} is not one of the outlier classes "
+                                 f"{classes.NOVEL_CLASS_IDS} (television, books, towel)")
+        if not 0 <= seed < 100:
+            raise BenchmarkError(f"--scenes entry {part!r}: evaluation seeds are 0..99 (others are pretraining "
+                                 f"or validation scenes the base model may have seen)")
+        out.append(SceneSpec(seed, novel))
+    if not out:
+        raise BenchmarkError("--scenes is empty")
+    return out
+
+
+def discovery_default(name: str) -> Any:
+    """A default of :class:`DiscoveryConfig` (the graph's and ``scim discover``'s too)."""
+    return getattr(DiscoveryConfig(), name)
+
+
+def trainer_default(name: str) -> Any:
+    """A default of the trainer's :class:`TrainConfig` (one place for the fine-tuning defaults)."""
+    return getattr(TrainConfig(), name)
+
+
+@dataclass
+class BenchConfig:
+    """Everything that changes the numbers (stored in results.json and in each scene's cache key).
+
+    The defaults are the default benchmark's settings; the fine-tuning ones (``epochs``, ``lr``,
+    ``distill``, ``train_backbone``) are the trainer's and ``select_tolerance`` is discovery's.
+    """
+
+    frames: int = 60
+    width: int = 320
+    height: int = 240
+    n_calls: int = 100
+    epochs: int = field(default_factory=lambda: trainer_default("epochs"))
+    seed: int = 0
+    frame_step: int = 5
+    samples_per_frame: int = 100
+    nakajima_calls: int = 50
+    nakajima_frame_step: int = 20
+    voxel_size: float = 0.03
+    lr: float = field(default_factory=lambda: trainer_default("lr"))
+    batch_size: int = 8
+    # beyond the paper: the trainer's distillation weight on unlabelled pixels (0 = the paper's fine-tuning)
+    distill: float = field(default_factory=lambda: trainer_default("distill"))
+    # beyond the paper: the trainer's choice of fine-tuning the backbone too (False = the heads only)
+    train_backbone: bool = field(default_factory=lambda: trainer_default("train_backbone"))
+    threads: int = 2
+    ablation: tuple[tuple[str, ...], ...] = (("segmentation",), ("segmentation", "geometric"),
+                                             ("segmentation", "visual"), BASE_DESCRIPTORS)
+    foundation: tuple[str, ...] = ()
+    dino_weights: str | None = None
+    imagenet_weights: str | None = None
+    resnet_arch: str = "resnet101"
+    min_novel_pixels: int = 1000
+    opt_points: int = 40             # traced calls re-evaluated for the optimisation figure
+    # beyond the paper: share of uncertain pixels from which a SCIM cluster never merges (0 = no such row)
+    keep_uncertain_novel: float = DEFAULT_KEEP_UNCERTAIN
+    # beyond the paper: SCIM keeps the fewest-clusters call within this of the best objective (0 = argmax)
+    select_tolerance: float = field(default_factory=lambda: discovery_default("select_tolerance"))
+    model: str = ""
+    model_digest: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def scim_descriptors(self) -> tuple[str, ...]:
+        return BASE_DESCRIPTORS + tuple(self.foundation)
+
+    def variants(self) -> list[tuple[str, ...]]:
+        """Descriptor sets to run: the ablation plus SCIM's (with and without foundation features)."""
+        out: list[tuple[str, ...]] = []
+        for v in [*self.ablation, BASE_DESCRIPTORS, self.scim_descriptors]:
+            if tuple(v) not in out:
+                out.append(tuple(v))
+        return out
+
+    def key(self) -> str:
+        d = asdict(self)
+        d.pop("threads")
+        d.pop("opt_points")
+        if not d["keep_uncertain_novel"]:   # variant off: the key of a configuration without it (old caches)
+            d.pop("keep_uncertain_novel")
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def configure(scenes: str | None = None, *, quick: bool = False, frames: int | None = None, size: str | None = None,
+              n_calls: int | None = None, nakajima_calls: int | None = None, epochs: int | None = None,
+              distill: float | None = None, train_backbone: bool = False, lr: float | None = None,
+              dino: str | None = None, imagenet: str | None = None, resnet_arch: str | None = None,
+              ablation: str | None = None, keep_uncertain_novel: float | None = None,
+              select_tolerance: float | None = None, seed: int | None = None, threads: int | None = None
+              ) -> tuple[BenchConfig, list[SceneSpec]]:
+    """A checked configuration and its scenes; ``None`` = :class:`BenchConfig`'s default (or the quick preset's).
+
+    ``quick``: the smoke-test preset (16 frames at 160x120, 8 + 6 optimisation calls, 1 epoch, two
+    ablation sets). ``size`` is ``WxH``; ``ablation`` ``;``-separated sets of ``,``-separated descriptor
+    names; ``dino`` / ``imagenet`` weight files add those descriptors to SCIM. The sampling step and the
+    smallest novel class follow the frame count and size.
+    """
+    defaults = BenchConfig()
+    size = size or ("160x120" if quick else f"{defaults.width}x{defaults.height}")
+    try:
+        width, height = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise BenchmarkError(f"--size {size!r} must be WxH, e.g. 320x240") from None
+    if width < 32 or height < 32:
+        raise BenchmarkError(f"--size {size!r}: frames must be at least 32x32")
+    frames = frames if frames is not None else (16 if quick else defaults.frames)
+    if frames < 8:
+        raise BenchmarkError(f"--frames {frames}: need at least 8 frames per trajectory")
+    ablation_text = ablation or (QUICK_ABLATION if quick else None)
+    kw: dict[str, Any] = {}
+    if ablation_text:
+        sets = tuple(tuple(n.strip() for n in s.split(",") if n.strip()) for s in ablation_text.split(";") if s.strip())
+        for s in sets:
+            ds.check_names(s)
+        kw["ablation"] = sets
+    foundation = tuple(n for n, w in (("dino", dino), ("imagenet", imagenet)) if w)
+    for flag, w in (("--dino", dino), ("--imagenet", imagenet)):
+        if w and not Path(w).is_file():
+            raise BenchmarkError(f"{flag} {w}: no such weights file")
+    given = {"n_calls": n_calls if n_calls is not None else (8 if quick else None),
+             "nakajima_calls": nakajima_calls if nakajima_calls is not None else (6 if quick else None),
+             "epochs": epochs if epochs is not None else (1 if quick else None),
+             "opt_points": 10 if quick else None, "distill": distill, "lr": lr, "seed": seed, "threads": threads,
+             "resnet_arch": resnet_arch, "train_backbone": True if train_backbone else None,
+             "keep_uncertain_novel": None if keep_uncertain_novel is None else float(keep_uncertain_novel),
+             "select_tolerance": None if select_tolerance is None else float(select_tolerance)}
+    kw.update({k: v for k, v in given.items() if v is not None})
+    cfg = BenchConfig(
+        frames=frames, width=width, height=height, foundation=foundation, dino_weights=dino, imagenet_weights=imagenet,
+        frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250, **kw)
+    if cfg.select_tolerance < 0:
+        raise BenchmarkError(f"--select-tolerance {cfg.select_tolerance:g} must be >= 0")
+    if not 0.0 <= cfg.keep_uncertain_novel <= 1.0:
+        raise BenchmarkError(f"--keep-uncertain-novel {cfg.keep_uncertain_novel:g}: a share in 0..1 (0 = off)")
+    if not cfg.distill >= 0:
+        raise BenchmarkError(f"--distill {cfg.distill:g} must be >= 0 (0 = off)")
+    if cfg.n_calls < 1 or cfg.nakajima_calls < 1 or cfg.epochs < 1:
+        raise BenchmarkError("--n-calls, --nakajima-calls and --epochs must be >= 1")
+    return cfg, parse_scenes(scenes or DEFAULT_SCENES)
+
+
+def variant_label(names: Sequence[str]) -> str:
+    """A descriptor set in the report's words (``seg + geom + visual``)."""
+    return " + ".join(NAMES_SHORT.get(n, n) for n in names)
+
+
+def variant_slug(names: Sequence[str]) -> str:
+    """A descriptor set as a folder name (``seg_geom_visual``)."""
+    return "_".join(NAMES_SHORT.get(n, n) for n in names)
+
+
+def resolve_model(model: str | None) -> Path:
+    """The base checkpoint: a path, a pretraining config name, or ``default`` / None (``$SCIM_MODEL``, else shipped)."""
+    name = model or "default"
+    if name == "default":   # $SCIM_MODEL, else the shipped model
+        return seg.default_checkpoint_path()
+    if name in pretrain.CONFIGS:
+        return pretrain.cached_base_model(name, progress=True)
+    p = Path(name)
+    if not p.is_file():
+        raise BenchmarkError(f"--model {name}: no such checkpoint (or pretraining config: {sorted(pretrain.CONFIGS)})")
+    return p
+
+
+def model_digest(path: Path) -> str:
+    """Size and modification time of a checkpoint: part of the cache key, cheaper than a hash."""
+    st = path.stat()
+    return f"{st.st_size}-{int(st.st_mtime)}"
