@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from scim_ros.discovery import clustering
+from scim_ros.discovery.graph import FusedGraph
+from scim_ros.discovery.search import matched_miou
 
 
 def objective_vs_truth(result: Any, gts: Sequence[np.ndarray], points: int = 40, seed: int = 0,
@@ -28,7 +29,7 @@ def objective_vs_truth(result: Any, gts: Sequence[np.ndarray], points: int = 40,
     lab = np.asarray(s.rendered_label, np.int64)
     unc = np.asarray(s.rendered_uncertainty, np.float64)
     confident = np.isfinite(unc) & (unc < result.delta) & (lab > 0)
-    graph = clustering.FusedGraph(s.descriptors, result.alphas, n_neighbors=n_neighbors, seed=seed)
+    graph = FusedGraph(s.descriptors, result.alphas, n_neighbors=n_neighbors, seed=seed)
     names = list(s.descriptors)
     trace = result.trace
     every = max(1, len(trace) // max(1, points))
@@ -39,8 +40,8 @@ def objective_vs_truth(result: Any, gts: Sequence[np.ndarray], points: int = 40,
         w = {k: v / tot for k, v in w.items()}
         c = graph.cluster(w, int(row["min_cluster_size"]), int(row["min_samples"]), mst_neighbors)
         calls.append(int(row["call"]))
-        obj.append(float(clustering.matched_miou(c, lab, confident)))
-        truth.append(float(clustering.matched_miou(c, gt_s, gt_s > 0)))
+        obj.append(float(matched_miou(c, lab, confident)))
+        truth.append(float(matched_miou(c, gt_s, gt_s > 0)))
         recorded.append(float(row["objective"]))
     return {"call": calls, "objective": obj, "true_miou": truth, "traced_objective": recorded}
 
