@@ -4,9 +4,8 @@
 semantic map (:class:`~scim_ros.ros.map_store.MapStore`): ``mapping`` (integrates frames,
 publishes ``/scim/map/voxels``), ``rendering`` (``/scim/render/*``) and ``discovery``. Keeping them
 together means the map, the renderings and the surface are never serialised between processes;
-the topic contract is still served by each node. Parameters: pass one params file per node
-(``--params-file config/mapping.yaml --params-file config/rendering.yaml --params-file
-config/discovery.yaml``; each is keyed by its node name); a node without a file uses its defaults.
+the topic contract is still served by each node. Parameters: a params file keyed by the node names
+(``mapping``, ``rendering``, ``discovery``) overrides the settings' defaults (docs/parameters.md).
 
 The discovery node keeps, per stamp, what the finalize step needs from the stream: colour
 (``/camera/color/image_raw``), single-frame labels (``/scim/semantics/labels``) and the features

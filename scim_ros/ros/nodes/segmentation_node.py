@@ -9,7 +9,7 @@ the checkpoint, 41.. for novel classes of an adapted checkpoint).
 Inference runs in a worker thread fed by a bounded queue (``queue_size``; a full queue drops its
 oldest frame and counts it), so the executor never blocks. Counters go to ``/scim/status``.
 
-Run: ``python -m scim_ros.ros.nodes.segmentation_node --ros-args --params-file config/segmentation.yaml``.
+Run: ``python -m scim_ros.ros.nodes.segmentation_node --ros-args -p model_path:=CKPT`` (parameters: docs/parameters.md).
 """
 
 from __future__ import annotations
