@@ -28,6 +28,7 @@ from typing import BinaryIO
 import numpy as np
 from PIL import Image
 
+from scim_ros.data.atomic import atomic_write, atomic_write_bytes
 from scim_ros.data.classes import NUM_CLASSES, NYU40_NAMES
 from scim_ros.data.images import depth_to_metres, depth_to_mm
 
@@ -211,28 +212,7 @@ def write_identity_label_map(path: Path) -> None:
     lines = ["id\traw_category\tcategory\tcount\tnyu40id\teigen13id\tnyuClass\tnyu40class"]
     for i, name in enumerate(NYU40_NAMES, start=1):
         lines.append(f"{i}\t{name}\t{name}\t1\t{i}\t0\t{name}\t{name}")
-    _atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with _suppress():
-            os.unlink(tmp)
-        raise
-
-
-class _suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return exc[0] is not None and issubclass(exc[0], OSError)
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
 
 
 def _numbered(folder: Path, suffix: str) -> dict[int, Path]:
@@ -658,35 +638,30 @@ def write_sens(path: str | os.PathLike, frames: Iterable[Frame], K_color: np.nda
     path = Path(path)
     K_depth = K_color if K_depth is None else K_depth
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w+b") as f:
-            it = iter(frames)
-            first = next(it, None)
-            if first is None:
-                raise ValueError(f"{path}: write_sens needs at least one frame")
-            ch, cw = first.color.shape[:2]
-            if color_size is not None:
-                cw, ch = color_size
-            dh, dw = first.depth.shape
-            name = sensor_name.encode()
-            f.write(struct.pack("<IQ", SENS_VERSION, len(name)) + name)
-            for M in (_mat4(K_color), np.eye(4), _mat4(K_depth), np.eye(4)):
-                f.write(struct.pack("<16f", *M.astype(np.float32).ravel()))
-            f.write(struct.pack("<iiIIIIf", COLOR_JPEG, DEPTH_ZLIB_USHORT, cw, ch, dw, dh, depth_shift))
-            count_at = f.tell()
-            f.write(struct.pack("<Q", 0))
-            n = 0
-            for fr in (first, *it):
-                n += _write_sens_frame(f, fr, (cw, ch), (dw, dh), depth_shift, jpeg_quality, path)
-            f.write(struct.pack("<Q", 0))  # IMU frames
-            f.seek(count_at)
-            f.write(struct.pack("<Q", n))
-        os.replace(tmp, path)
-    except BaseException:
-        with _suppress():
-            os.unlink(tmp)
-        raise
+
+    def write(f: BinaryIO) -> None:
+        it = iter(frames)
+        first = next(it, None)
+        if first is None:
+            raise ValueError(f"{path}: write_sens needs at least one frame")
+        ch, cw = first.color.shape[:2]
+        if color_size is not None:
+            cw, ch = color_size
+        dh, dw = first.depth.shape
+        name = sensor_name.encode()
+        f.write(struct.pack("<IQ", SENS_VERSION, len(name)) + name)
+        for M in (_mat4(K_color), np.eye(4), _mat4(K_depth), np.eye(4)):
+            f.write(struct.pack("<16f", *M.astype(np.float32).ravel()))
+        f.write(struct.pack("<iiIIIIf", COLOR_JPEG, DEPTH_ZLIB_USHORT, cw, ch, dw, dh, depth_shift))
+        count_at = f.tell()
+        f.write(struct.pack("<Q", 0))
+        n = 0
+        for fr in (first, *it):
+            n += _write_sens_frame(f, fr, (cw, ch), (dw, dh), depth_shift, jpeg_quality, path)
+        f.write(struct.pack("<Q", 0))  # IMU frames
+        f.seek(count_at)
+        f.write(struct.pack("<Q", n))
+    atomic_write(path, write, mode="w+b")
     return path
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -36,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from scim_ros.data import conversions as cv
-from scim_ros.data.atomic import atomic_write_text
+from scim_ros.data.atomic import atomic_save_png, atomic_write_text
 from scim_ros.data.bag import BagWriter, default_qos, read_messages
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery import pseudolabels as pl
@@ -469,20 +468,6 @@ class SimpleFrame:
     labels: np.ndarray | None = None
 
 
-def _atomic_png(path: Path, arr: np.ndarray) -> None:
-    from PIL import Image
-
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        Image.fromarray(np.ascontiguousarray(arr)).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def read_pseudolabel_png(path: str | os.PathLike) -> np.ndarray:
     """A pseudo-label PNG back as ``H x W`` uint16."""
     from PIL import Image
@@ -504,7 +489,7 @@ def write_outputs(result: DiscoveryResult, records: Sequence[FrameRecord], out_d
     if len(records) != len(result.pseudolabels):
         raise DiscoveryError(f"{len(records)} records but {len(result.pseudolabels)} pseudo-labels")
     for rec, p in zip(records, result.pseudolabels):
-        _atomic_png(pdir / f"{int(rec.stamp_ns)}.png", p.astype(np.uint16))
+        atomic_save_png(pdir / f"{int(rec.stamp_ns)}.png", p.astype(np.uint16))
     _atomic_write_text(out / "classes.json", json.dumps({str(k): v for k, v in sorted(result.classes.items())},
                                                         indent=1, sort_keys=True))
     report: dict[str, Any] = {"pngs": len(records), "pseudolabels_dir": str(pdir)}

@@ -16,7 +16,6 @@ import copy
 import csv
 import math
 import os
-import tempfile
 import time
 import typing
 from collections import OrderedDict
@@ -26,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from scim_ros.data.atomic import atomic_write
+from scim_ros.data.atomic import atomic_save_figure, atomic_write
 from scim_ros.discovery.distance import (
     ClusteringInputError,
     FusedDistance,
@@ -348,7 +347,7 @@ class ClusterSearch:
 
 
 def write_trace_csv(rows: list[dict], path: str | os.PathLike) -> None:
-    """Atomic CSV write (temp file in the same folder + ``os.replace``)."""
+    """The search trace as CSV (one row per call), written atomically."""
     def write(fh: typing.IO[str]) -> None:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
@@ -376,16 +375,4 @@ def plot_trace(trace: Sequence[Mapping], path: str | os.PathLike) -> None:
     ax.set_ylabel("mIoU vs confident predictions")
     ax.legend(loc="lower right")
     fig.tight_layout()
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    ext = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(prefix=".plot-", suffix=ext, dir=folder)
-    os.close(fd)
-    try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_save_figure(fig, path)

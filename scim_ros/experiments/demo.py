@@ -24,6 +24,7 @@ from scim_ros.adaptation import training
 from scim_ros.data import bag as bagmod
 from scim_ros.data import classes
 from scim_ros.data import conversions as cv
+from scim_ros.data.atomic import atomic_write_text
 from scim_ros.evaluation.metrics import result_to_json
 from scim_ros.experiments import reporting as experiment
 from scim_ros.perception import segmentation
@@ -180,11 +181,11 @@ def run_demo(out: Path, config: DemoConfig) -> DemoResult:
             for t, traj in (("training", trajs[0]), ("new", trajs[1]))]
     trace_png = out / "discovery" / "trace.png"
     report = out / "results.md"
-    report.write_text(f"# scim demo (seed {config.seed}, novel {classes.class_name(novel_id)})\n\n{table}\n\n"
+    atomic_write_text(report, f"# scim demo (seed {config.seed}, novel {classes.class_name(novel_id)})\n\n{table}\n\n"
                       f"Values in percent; out IoU = IoU of the {classes.class_name(novel_id)} after the paper's "
                       f"matching.\n\n" + "".join(f"![{p.stem}]({p.name})\n" for p in pics)
                       + (f"![optimisation](discovery/{trace_png.name})\n" if trace_png.exists() else ""))
-    (out / "results.json").write_text(json.dumps(
+    atomic_write_text(out / "results.json", json.dumps(
         {"results": {m: {t: result_to_json(v) for t, v in r.items()} for m, r in results.items()},
          "pseudolabels": result_to_json(pl_res), "seconds": time.time() - t_start}, indent=1))
     if trace_png.exists():

@@ -7,7 +7,6 @@ evaluate and picture results the same way; one implementation keeps their number
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from scim_ros.data import classes
-from scim_ros.data.atomic import atomic_save_figure
+from scim_ros.data.atomic import atomic_save_figure, atomic_save_png
 from scim_ros.data.scene import Frame, Scene
 from scim_ros.evaluation.metrics import Evaluator
 
@@ -142,19 +141,7 @@ def heat(values: np.ndarray, lo: float | None = None, hi: float | None = None) -
 
 def save_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     """Write an RGB image atomically."""
-    from PIL import Image
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        Image.fromarray(np.ascontiguousarray(rgb)).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_save_png(path, rgb)
 
 
 def side_by_side(rows: Sequence[Sequence[np.ndarray]], titles: Sequence[str] | None = None) -> np.ndarray:

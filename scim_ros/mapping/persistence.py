@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 import open3d.core as o3c
 import torch
 
+from scim_ros.data.atomic import atomic_write
 from scim_ros.mapping.errors import MapInputError
 from scim_ros.mapping.tensors import to_torch, writable
 from scim_ros.mapping.volume import ATTRIBUTES, TsdfVolume
@@ -44,14 +44,8 @@ def save_map(path: str | os.PathLike, volume: TsdfVolume, config: dict, counters
     }
     for a in ATTRIBUTES:
         arrays[f"attr_{a}"] = volume.attr(a)[buf].cpu().numpy()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            (np.savez_compressed if compress else np.savez)(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, lambda f: (np.savez_compressed if compress else np.savez)(f, **arrays), mode="wb",
+                 suffix=".tmp.npz")
     return path
 
 

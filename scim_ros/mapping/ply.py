@@ -7,13 +7,13 @@ Written atomically (temp file in the same folder, then ``os.replace``).
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
+from scim_ros.data.atomic import atomic_path
 from scim_ros.data.classes import palette
 from scim_ros.mapping.surface import Surface
 
@@ -32,13 +32,7 @@ def write_ply(surface: Surface, path: str | os.PathLike, num_classes: int) -> Pa
     pc.point.uncertainty = o3c.Tensor(s.uncertainty[:, None])
     pc.point.weight = o3c.Tensor(s.weight[:, None])
     pc.point.voxel_id = o3c.Tensor(s.voxel_ids.astype(np.int32)[:, None])  # PLY has no int64; ids < 2**31
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.ply", dir=path.parent)
-    os.close(fd)
-    try:
-        if not o3d.t.io.write_point_cloud(tmp, pc, write_ascii=False):
+    with atomic_path(path, ".tmp.ply") as tmp:
+        if not o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False):
             raise OSError(f"open3d could not write {path}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

@@ -36,7 +36,6 @@ inference stays NCHW by default.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from scim_ros.data import classes
+from scim_ros.data.atomic import atomic_path
 from scim_ros.perception import manifest
 
 ARCHS: tuple[str, ...] = ("deeplabv3", "deeplabv3plus")
@@ -609,18 +609,9 @@ def set_torch_rng_state(st: Any) -> None:
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
     """``torch.save`` to a temp file in the same folder, then rename: a killed run leaves no half file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return Path(path)
 
 
 def default_checkpoint_path() -> Path:

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from scim_ros.data.atomic import atomic_write_text
 
 __all__ = ["Keyframe", "MapStore"]
 
@@ -73,14 +74,7 @@ class MapStore:
             self.map.save(path)
             doc = {"keyframes": [k.to_json() for k in self.keyframes]}
         kf_path = Path(str(path) + ".keyframes.json")
-        fd, tmp = tempfile.mkstemp(prefix=f".{kf_path.name}.", suffix=".tmp", dir=kf_path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(doc, f)
-            os.replace(tmp, kf_path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write_text(kf_path, json.dumps(doc))
         return path
 
     def load(self, path: str | os.PathLike, device: str = "CPU:0") -> int:
