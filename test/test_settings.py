@@ -108,3 +108,21 @@ def test_a_launch_config_dict_with_an_unknown_parameter_is_an_error(tmp_path):
                                               "parameters": [{"batch_sise": 2}]}]}))
     with pytest.raises(launcher.LaunchError, match="no parameter 'batch_sise' .did you mean 'batch_size'"):
         launcher.load_config(cfg)
+
+
+def test_one_default_for_the_map():
+    """The mapping node, ``scim discover`` and ``SemanticMap`` itself take the map's defaults from MapConfig."""
+    import inspect
+
+    from scim_ros.mapping.config import MapConfig
+    from scim_ros.mapping.semantic_map import SemanticMap
+
+    node = {s.name: s.default for s in node_settings("mapping")}
+    assert all(node[s.name] == s.default for s in settings.settings_of(MapConfig))
+    args = discover.build_parser().parse_args(["bag", "-o", "out"])
+    assert settings.from_args(MapConfig, args) == MapConfig()
+    sig = inspect.signature(SemanticMap).parameters
+    kwargs = MapConfig().map_kwargs()
+    for name in ("voxel_size", "trunc_voxels", "depth_min", "depth_max", "block_resolution", "block_count",
+                 "num_classes", "device", "render_method"):
+        assert sig[name].default == kwargs[name], name

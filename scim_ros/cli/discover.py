@@ -19,6 +19,7 @@ from scim_ros.data.bag import BagError
 from scim_ros.discovery.descriptors import DescriptorSettings
 from scim_ros.discovery.offline import discover_bag
 from scim_ros.discovery.pipeline import DiscoveryConfig
+from scim_ros.mapping.config import MapConfig
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,10 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--resnet-weights", default=None, help="ImageNet ResNet state dict (for the imagenet descriptor)")
     ap.add_argument("--resnet-arch", default="resnet101", choices=("resnet50", "resnet101"))
     settings.add_arguments(ap, DiscoveryConfig)  # the graph's discovery node declares the same settings
-    ap.add_argument("--voxel-size", type=float, default=0.03, help="map voxel size in metres (paper: 0.03)")
-    ap.add_argument("--depth-max", type=float, default=5.0)
-    ap.add_argument("--render-method", choices=("mesh", "raycast"), default="mesh",
-                    help="how the map is rendered into each pose (see core.rendering)")
+    # the map's settings as the mapping node declares them (num_classes comes from the model, threads below)
+    settings.add_arguments(ap, MapConfig, exclude=("num_classes", "threads"))
     ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the bag")
     ap.add_argument("--keep-features", choices=("auto", "all", "sampled"), default="auto",
                     help="keep segmentation features of all frames (fast) or only of sampled ones and recompute "
@@ -61,8 +60,7 @@ def main(argv: list[str]) -> int:
                                                                            resnet_weights=args.resnet_weights,
                                                                            resnet_arch=args.resnet_arch))
         summary = discover_bag(args.bag, args.out, config, model=args.model, delta=args.delta,
-                               voxel_size=args.voxel_size, depth_max=args.depth_max,
-                               render_method=args.render_method, keep_features=args.keep_features,
+                               map_config=settings.from_args(MapConfig, args), keep_features=args.keep_features,
                                batch_size=args.batch_size, device=args.device, storage=args.storage,
                                max_frames=args.max_frames, threads=args.threads, write_bag=not args.no_bag,
                                force=args.force, log=log)

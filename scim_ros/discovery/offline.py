@@ -18,6 +18,7 @@ from typing import Any
 from scim_ros.data.bag import BagError, bag_info
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery import pipeline as dc
+from scim_ros.mapping.config import MapConfig
 from scim_ros.mapping.semantic_map import SemanticMap
 from scim_ros.perception import segmentation as seg
 
@@ -25,8 +26,8 @@ FEATURE_BUDGET = 1 << 30   # keep every frame's features below this many bytes (
 
 
 def discover_bag(bag: str | os.PathLike, out: str | os.PathLike, config: dc.DiscoveryConfig, *,
-                 model: str | os.PathLike | None, delta: float | None, voxel_size: float, depth_max: float,
-                 render_method: str, keep_features: str, batch_size: int, device: str, storage: str,
+                 model: str | os.PathLike | None, delta: float | None, map_config: MapConfig, keep_features: str,
+                 batch_size: int, device: str, storage: str,
                  max_frames: int | None = None, threads: int | None = None, write_bag: bool = True,
                  force: bool = False, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Discovery over the frames of ``bag``; writes into ``out`` and returns a JSON-able summary.
@@ -68,8 +69,9 @@ def discover_bag(bag: str | os.PathLike, out: str | os.PathLike, config: dc.Disc
         need = n_frames * 256 * h * w * 4
         if keep_features == "sampled" or need > FEATURE_BUDGET:
             feature_step = config.frame_step
-    smap = SemanticMap(voxel_size=voxel_size, depth_max=depth_max, num_classes=max(segmenter.class_ids),
-                       o3d_threads=threads, torch_threads=threads, render_method=render_method)
+    kwargs = {**map_config.map_kwargs(), "num_classes": max(segmenter.class_ids), "o3d_threads": threads,
+              "torch_threads": threads}
+    smap = SemanticMap(**kwargs)
     last: dict[str, Any] = {"stage": None, "t": 0.0}
 
     def progress(ev: dict) -> None:

@@ -49,6 +49,7 @@ import open3d.core as o3c
 import torch
 
 from scim_ros.mapping import integration, persistence, rendering, semantics
+from scim_ros.mapping.config import DEFAULTS
 from scim_ros.mapping.errors import MapInputError
 from scim_ros.mapping.integration import MapCounters
 from scim_ros.mapping.ply import write_ply
@@ -80,14 +81,14 @@ class SemanticMap:
 
     def __init__(
         self,
-        voxel_size: float = 0.03,
-        trunc_voxels: float = 3.0,
-        depth_min: float = 0.1,
-        depth_max: float = 5.0,
-        block_resolution: int = 8,
-        block_count: int = 50000,
-        num_classes: int = 40,
-        device: str = "CPU:0",
+        voxel_size: float = DEFAULTS.voxel_size,
+        trunc_voxels: float = DEFAULTS.trunc_voxels,
+        depth_min: float = DEFAULTS.depth_min,
+        depth_max: float = DEFAULTS.depth_max,
+        block_resolution: int = DEFAULTS.block_resolution,
+        block_count: int = DEFAULTS.block_count,
+        num_classes: int = DEFAULTS.num_classes,
+        device: str = DEFAULTS.map_device,
         clear_radius: float | None = None,
         o3d_threads: int | None = None,
         *,
@@ -96,7 +97,7 @@ class SemanticMap:
         counts_dtype: str = "uint16",
         semantic_band_voxels: float | None = None,
         render_weight_threshold: float = 1.0,
-        render_method: str = "mesh",
+        render_method: str = DEFAULTS.render_method,
     ) -> None:
         if not (voxel_size > 0 and math.isfinite(voxel_size)):
             raise MapInputError(f"voxel_size must be > 0, got {voxel_size}")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from scim_ros.adaptation.training import TrainConfig
 from scim_ros.discovery.pipeline import DiscoveryConfig
 from scim_ros.errors import SettingsError
+from scim_ros.mapping.config import MapConfig
 from scim_ros.ros.poses import PoseSettings
 from scim_ros.ros.qos import QosSettings
 from scim_ros.settings import Setting, markdown_table, setting, settings_of
@@ -87,18 +88,8 @@ class SegmentationNodeSettings:
 
 @dataclass
 class MappingNodeSettings:
-    """The mapping node: the map, frame synchronisation and its outputs."""
+    """The mapping node's own settings: frame synchronisation and its outputs (the map's are MapConfig's)."""
 
-    voxel_size: float = setting(0.03, 'voxel edge in metres (paper: 3 cm)')
-    trunc_voxels: float = setting(3.0, 'TSDF truncation in voxels')
-    depth_min: float = setting(0.1, 'closest valid depth in metres')
-    depth_max: float = setting(5.0, 'farthest integrated depth in metres')
-    block_resolution: int = setting(8, 'voxels per block edge (4, 8 or 16)')
-    block_count: int = setting(50000, 'most voxel blocks (bounds memory; a frame needing more is dropped as map_full)')
-    num_classes: int = setting(40, 'class-count slots per voxel; label ids above it do not vote (counted)')
-    map_device: str = setting('CPU:0', "device of the map ('CPU:0', 'CUDA:0'; torch's 'cpu', 'cuda' too)")
-    clear_radius: float = setting(0.0, 'drop blocks farther than this (m) from the camera before each frame; 0 = never')
-    threads: int = setting(2, 'Open3D / torch threads of the map (0 = library default)')
     integrate_color: bool = setting(False, 'also synchronise /camera/color/image_raw and integrate colour')
     sync_timeout_s: float = setting(10.0, 'seconds (wall clock) a frame waits for its other parts before it is dropped')
     sync_max_pending: int = setting(60, 'most frames waiting for their other parts (oldest dropped first)')
@@ -107,7 +98,6 @@ class MappingNodeSettings:
     publish_period_s: float = setting(1.0, 'seconds between /scim/map/voxels messages (0 = never)')
     voxels_weight_threshold: float = setting(1.0, 'TSDF weight a voxel needs to be published')
     voxels_max_duty: float = setting(0.1, 'most share of the time spent on /scim/map/voxels (the extraction takes CPU from integration): after a message that took t s the next waits at least t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit')
-    render_method: str = setting('mesh', "how renders find the surface: 'mesh' (marching cubes once per map state + Embree, faster and sub-voxel accurate) or 'raycast' (open3d's TSDF ray caster)")
     map_path: str = setting('', 'file of the save / load services (.npz); empty = the services answer failure', read_only=True)
     frame_id: str = setting('map', 'frame of /scim/map/voxels')
     status_period_s: float = setting(2.0, 'seconds between /scim/status messages')
@@ -155,7 +145,7 @@ NODES: dict[str, tuple[type, ...]] = {
     "player": (PlayerSettings,),
     "recorder": (RecorderSettings,),
     "segmentation": (SegmentationNodeSettings, QosSettings),
-    "mapping": (MappingNodeSettings, PoseSettings, QosSettings),
+    "mapping": (MapConfig, MappingNodeSettings, PoseSettings, QosSettings),
     "rendering": (RenderingNodeSettings, QosSettings),
     "discovery": (DiscoveryNodeSettings, DiscoveryConfig, QosSettings),
     "trainer": (TrainerNodeSettings, TrainConfig),

@@ -37,7 +37,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
+from scim_ros import settings
 from scim_ros.data import conversions as cv
+from scim_ros.mapping.config import MapConfig
 from scim_ros.mapping.errors import MapError, MapFullError
 from scim_ros.ros import poses, runtime, sync
 from scim_ros.ros.map_store import Keyframe, MapStore
@@ -61,14 +63,8 @@ PARAMS = node_settings(NODE_NAME)
 
 
 def map_kwargs(v: dict[str, Any]) -> dict[str, Any]:
-    """``SemanticMap`` constructor arguments from the node parameters."""
-    threads = int(v["threads"]) or None
-    return dict(voxel_size=float(v["voxel_size"]), trunc_voxels=float(v["trunc_voxels"]),
-                depth_min=float(v["depth_min"]), depth_max=float(v["depth_max"]),
-                block_resolution=int(v["block_resolution"]), block_count=int(v["block_count"]),
-                num_classes=int(v["num_classes"]), device=str(v["map_device"]),
-                clear_radius=float(v["clear_radius"]) or None, o3d_threads=threads, torch_threads=threads,
-                render_method=str(v["render_method"]))
+    """``SemanticMap`` constructor arguments from the node parameters (the node declares MapConfig's settings)."""
+    return settings.build(MapConfig, v).map_kwargs()
 
 
 class MappingNode(Node):
