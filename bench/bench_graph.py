@@ -71,8 +71,7 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
 
     def params(node: str, **kw) -> Path:
-        doc = yaml.safe_load((REPO / "config" / f"{node}.yaml").read_text())
-        doc[node]["ros__parameters"].update(kw)
+        doc = {node: {"ros__parameters": dict(kw)}}
         p = tmp / f"{node}.yaml"
         p.write_text(yaml.safe_dump(doc))
         return p

@@ -36,6 +36,7 @@ import yaml
 rclpy = pytest.importorskip("rclpy")
 
 from scim_ros.data import conversions as cv  # noqa: E402
+from scim_ros.ros.settings import node_settings  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[2]
@@ -46,25 +47,22 @@ N_FRAMES = 20
 MODELS = {"test_model": (160, 120), "default_model": (320, 240)}
 NOVEL_ID_GT = 25  # television
 
-# per-node overrides for a small, fast run (on top of config/<node>.yaml)
+# per-node overrides of the settings' defaults for a small, fast run
 OVERRIDES = {
     "segmentation": {"threads": 1, "feature_every": 2, "status_period_s": 0.5},
     "mapping": {"voxel_size": 0.05, "threads": 1, "publish_period_s": 0.5, "status_period_s": 0.5},
-    "rendering": {},
+    "rendering": {"ack_timeout_s": 2.0},   # the default: a params file needs one entry
     "discovery": {"threads": 1, "frame_step": 2, "samples_per_frame": 60, "n_calls": int(os.environ.get("SCIM_E2E_CALLS", "40")),
                   "seed": int(os.environ.get("SCIM_E2E_SEED", "0")), "min_novel_pixels": 200, "out_dir": ""},
 }
 
 
 def write_params(path: Path, node: str, model: Path, **extra: Any) -> Path:
-    """config/<node>.yaml + the overrides above, in the ros__parameters layout."""
-    doc = yaml.safe_load((REPO / "config" / f"{node}.yaml").read_text())
-    params = doc[node]["ros__parameters"]
-    params.update(OVERRIDES[node])
-    params.update(extra)
-    if "model_path" in params:
+    """The overrides above, in the ros__parameters layout; ``model_path`` for the nodes that load a model."""
+    params = {**OVERRIDES[node], **extra}
+    if "model_path" in {s.name for s in node_settings(node)}:
         params["model_path"] = str(model)
-    path.write_text(yaml.safe_dump(doc))
+    path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}))
     return path
 
 
