@@ -15,9 +15,9 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
-        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        ("share/" + package_name + "/config", glob("scim_ros/config/*.yaml") + glob("scim_ros/config/*.xml")),
     ],
-    package_data={"scim_ros": ["models/*.pt", "models/*.json"]},
+    package_data={"scim_ros": ["models/*.pt", "models/*.json", "config/*.yaml", "config/*.xml"]},
     include_package_data=True,
     python_requires=">=3.10",
     install_requires=[

@@ -65,7 +65,7 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
 
     # the environment `scim launch` gives its nodes (LOCALHOST discovery, the transport, passive OpenMP
     # waiting), so the figure is the one users get; --transport default measures without shared memory
-    env = graph_env(LaunchConfig(path=REPO / "config" / "graph_online.yaml", nodes=[], transport=transport,
+    env = graph_env(LaunchConfig(path=REPO / "scim_ros" / "config" / "graph_online.yaml", nodes=[], transport=transport,
                                  domain_id=int(os.environ.get("ROS_DOMAIN_ID", str(200 + os.getpid() % 30)))),
                     dict(os.environ, OMP_NUM_THREADS=str(threads)))
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})

@@ -77,7 +77,7 @@ def main() -> None:
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_player_"))
     env = dict(os.environ, ROS_DOMAIN_ID=str(205 + os.getpid() % 25), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTRTPS_DEFAULT_PROFILES_FILE=str(Path(__file__).resolve().parents[1] / "config" / "fastdds_shm.xml"))
+               FASTRTPS_DEFAULT_PROFILES_FILE=str(Path(__file__).resolve().parents[1] / "scim_ros" / "config" / "fastdds_shm.xml"))
     try:
         b = tmp / "b"
         bag.convert_scene(MemScene(a.frames, a.width, a.height), b)

@@ -91,7 +91,7 @@ def run_pair(transport: str, rate: float, seconds: float, w: int, h: int, domain
     env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
     env.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
     if transport == "shm":
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_shm.xml")
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "scim_ros" / "config" / "fastdds_shm.xml")
     me = [sys.executable, __file__]
     sub = subprocess.Popen([*me, "--role", "sub", "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True, env=env)
     assert sub.stdout.readline().strip() == "ready"

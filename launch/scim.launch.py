@@ -51,13 +51,13 @@ PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE
 
 
 def config_dir() -> Path:
-    """Installed share/scim_ros/config, else the config/ beside this file (source tree or share/)."""
+    """Installed share/scim_ros/config, else the package's config folder in the source tree."""
     try:
         from ament_index_python.packages import get_package_share_directory
 
         return Path(get_package_share_directory(PACKAGE)) / "config"
     except Exception:
-        return Path(__file__).resolve().parents[1] / "config"
+        return Path(__file__).resolve().parents[1] / "scim_ros" / "config"
 
 
 def _resolve(name: str, base: Path) -> str:

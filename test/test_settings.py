@@ -76,7 +76,7 @@ def test_parameters_doc_is_current():
 
 def test_launch_configs_hold_only_overrides():
     """A value equal to the default in a launch config would be a second place for that default."""
-    for path in sorted((REPO / "config").glob("graph_*.yaml")):
+    for path in sorted((REPO / "scim_ros" / "config").glob("graph_*.yaml")):
         for n in yaml.safe_load(path.read_text())["nodes"]:
             module = str(n.get("module", ""))
             known = launcher.known_parameters(module, list(n.get("ros_nodes") or []))
@@ -89,7 +89,7 @@ def test_launch_configs_hold_only_overrides():
                     for k, v in values.items():
                         d = list(defaults[k]) if isinstance(defaults[k], tuple) else defaults[k]
                         assert v != d, f"{path.name}: {node}.{k}: {v!r} is the default"
-    assert not [p.name for p in (REPO / "config").glob("*.yaml") if not p.name.startswith("graph_")]
+    assert not [p.name for p in (REPO / "scim_ros" / "config").glob("*.yaml") if not p.name.startswith("graph_")]
 
 
 def test_the_graph_and_scim_discover_run_the_same_discovery():

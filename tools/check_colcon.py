@@ -37,6 +37,12 @@ SKIP_DIRS = {".venv", "cache", "runs", "bags", "build", "install", "log", "__pyc
              ".ruff_cache"}
 
 results: list[tuple[bool | None, str]] = []
+# the shipped launch configs resolve by name inside the installed package, and graph_online.yaml loads
+CONFIG_CODE = ("try:\n    from pathlib import Path\n    from scim_ros.ros import launcher as _l\n"
+               "    _c = _l.load_config(_l.find_file('graph_online.yaml', Path('/nonexistent')))\n"
+               "    _x = _l.find_file(_l.SHM_PROFILE, Path('/nonexistent'))\n"
+               "    out['config'] = 'OK ' + str(_c.path) + ';' + str(_x)\n"
+               "except Exception as exc:\n    out['config'] = 'ERROR ' + repr(exc)\n")
 # run in the installed package: the default base model resolves inside it and loads with its manifest checked
 MODEL_CODE = ("import os\nos.environ.pop('SCIM_MODEL', None)\ntry:\n"
               "    from scim_ros.perception import segmentation as _s\n    _p = _s.default_checkpoint_path()\n"
@@ -196,12 +202,17 @@ def check_pip_install(ws: Path, runpy_: str) -> None:
         return
     env = {k: v for k, v in os.environ.items() if k != "SCIM_MODEL"}
     env["PYTHONPATH"] = str(target)
-    code = "import json, scim_ros\nout = {'file': scim_ros.__file__}\n" + MODEL_CODE + "print(json.dumps(out))"
+    code = ("import json, scim_ros\nout = {'file': scim_ros.__file__}\n" + MODEL_CODE + CONFIG_CODE
+            + "print(json.dumps(out))")
     res = run([runpy_, "-c", code], ws / "pip_target", env)
     info = json.loads(res.stdout.strip().splitlines()[-1]) if res.returncode == 0 else {"file": "", "model": tail(res)}
     report(Path(info["file"]).resolve().is_relative_to(target.resolve()) and info["model"].startswith("OK ")
            and Path(info["model"][3:]).resolve().is_relative_to(target.resolve()),
            "the pip-installed package imports and loads its shipped model (sha256 checked)", json.dumps(info))
+    report(info.get("config", "").startswith("OK ")
+           and all(Path(f).resolve().is_relative_to(target.resolve()) for f in info["config"][3:].split(";")),
+           "the pip-installed package finds its launch configs and transport profile (package data)",
+           json.dumps(info))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,7 @@
 Steps (progress printed at each): base model (the one shipped in the package, or ``--model`` /
 ``$SCIM_MODEL``) → synthetic scene with a
 novel object (two trajectories) → rosbag2 of the training trajectory → ``scim launch`` of
-``config/graph_demo.yaml`` (lossless player, segmentation, mapper/discovery, recorder) → finalize →
+``graph_demo.yaml`` (lossless player, segmentation, mapper/discovery, recorder) → finalize →
 recorded ``/scim/pseudolabels`` → adapted model (``adaptation.training``) → evaluation of base vs
 adapted on both trajectories → table + pictures in the output folder (``scim_ros.experiments.demo``).
 """

@@ -3,7 +3,7 @@
 A launch config (the same file drives ``launch/scim.launch.py`` under a full ROS install)::
 
     launch:
-      transport: shm          # shm (Fast DDS shared memory only, config/fastdds_shm.xml) | default
+      transport: shm          # shm (Fast DDS shared memory only, fastdds_shm.xml) | default
       domain_id: null         # null: keep $ROS_DOMAIN_ID, else pick one for this launch
       discovery_range: LOCALHOST   # with shm the nodes get SYSTEM_DEFAULT: no socket at all (node_discovery_range)
       grace_period_s: 5.0
@@ -37,6 +37,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -44,7 +45,9 @@ import yaml
 
 from scim_ros.ros.settings import NODES, node_settings
 
-REPO_CONFIG = Path(__file__).resolve().parents[2] / "config"
+# the shipped launch configs and transport profile: package data, so a wheel, a colcon install and a source
+# checkout find them alike (colcon also installs them to share/scim_ros/config for `ros2 launch`)
+CONFIG_DIR = Path(os.fspath(resources.files("scim_ros") / "config"))
 SHM_PROFILE = "fastdds_shm.xml"
 
 
@@ -85,7 +88,7 @@ def find_file(name: str, base: Path) -> Path:
     p = Path(os.path.expanduser(name))
     if p.is_absolute():
         return p
-    for cand in (base / p, Path.cwd() / p, REPO_CONFIG / p):
+    for cand in (base / p, Path.cwd() / p, CONFIG_DIR / p):
         if cand.exists():
             return cand.resolve()
     return (base / p).resolve()
@@ -405,7 +408,7 @@ class Launcher:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="scim launch", description="start a scim_ros node graph (one process per node)")
-    ap.add_argument("config", help="launch config YAML (e.g. config/graph_online.yaml)")
+    ap.add_argument("config", help="launch config: a path, or the name of one shipped in the package (graph_online.yaml, graph_demo.yaml)")
     ap.add_argument("-p", "--param", action="append", default=[], metavar="NODE.PARAM=VALUE",
                     help="override a node parameter (VALUE is YAML), e.g. -p player.bag=bags/scene")
     ap.add_argument("--transport", choices=("shm", "default"), help="override launch.transport")
@@ -414,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="print the node commands and exit")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        cfg = load_config(args.config, args.param)
+        cfg = load_config(find_file(args.config, Path.cwd()), args.param)
     except LaunchError as exc:
         print(f"scim launch: {exc}", file=sys.stderr)
         return 2

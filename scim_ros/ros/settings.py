@@ -175,7 +175,7 @@ def parameters_markdown() -> str:
     parts = ["# Parameters", "",
              "Generated from the settings dataclasses (`scim_ros/ros/settings.py` lists which a node declares) by "
              "`python tools/gen_parameters.py`; a test checks that this file is current. The launch configs in "
-             "`config/` and `-p NODE.PARAM=VALUE` override these defaults; `scim discover` and `scim train` take "
+             "`scim_ros/config/` and `-p NODE.PARAM=VALUE` override these defaults; `scim discover` and `scim train` take "
              "the same settings of `DiscoveryConfig` and `TrainConfig` as options (`--name-with-dashes`).", ""]
     for node, classes in NODES.items():
         owners = ", ".join(f"`{c.__module__}.{c.__name__}`" for c in classes)

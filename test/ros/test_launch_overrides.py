@@ -9,7 +9,7 @@ import pytest
 from scim_ros.ros import launcher
 
 pytest.importorskip("rclpy")
-GRAPH = Path(__file__).resolve().parents[2] / "config" / "graph_demo.yaml"
+GRAPH = Path(__file__).resolve().parents[2] / "scim_ros" / "config" / "graph_demo.yaml"
 
 
 def test_known_overrides_reach_their_node() -> None:

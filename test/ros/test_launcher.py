@@ -120,13 +120,13 @@ def test_config_errors_and_overrides(tmp_path: Path) -> None:
     bad.write_text("nodes:\n  - {name: x, module: m}\n  - {name: x, module: m}\n")
     with pytest.raises(launcher.LaunchError, match="unique"):
         launcher.load_config(bad)
-    cfg = launcher.load_config(REPO / "config" / "graph_online.yaml", ["player.bag=bags/x", "player.rate=2.0"])
+    cfg = launcher.load_config(REPO / "scim_ros" / "config" / "graph_online.yaml", ["player.bag=bags/x", "player.rate=2.0"])
     player = next(n for n in cfg.nodes if n.name == "player")
     assert player.params[-1] == {"bag": "bags/x", "rate": 2.0}
     cmd = launcher.node_command(player, tmp_path)
     assert cmd[1:3] == ["-m", "scim_ros.ros.nodes.player_node"] and "__node:=player" in cmd
     with pytest.raises(launcher.LaunchError, match="unknown nodes"):
-        launcher.load_config(REPO / "config" / "graph_online.yaml", ["nobody.x=1"])
+        launcher.load_config(REPO / "scim_ros" / "config" / "graph_online.yaml", ["nobody.x=1"])
     assert _run(bad).returncode == 2
 
 
@@ -136,7 +136,7 @@ def test_shipped_graphs_record_what_the_trainer_reads(graph: str) -> None:
     their class table on the topics `scim train` reads by default."""
     from scim_ros.adaptation import training
 
-    cfg = launcher.load_config(REPO / "config" / graph, ["player.bag=bags/x"])
+    cfg = launcher.load_config(REPO / "scim_ros" / "config" / graph, ["player.bag=bags/x"])
     rec = next(n for n in cfg.nodes if n.name == "recorder")
     topics = {t.split(":")[0] for prm in rec.params if isinstance(prm, dict) for t in prm.get("topics", [])}
     assert {training.COLOR_TOPIC, training.LABEL_TOPIC, training.CLASSES_TOPIC} <= topics, topics
@@ -154,7 +154,7 @@ def test_ros2_launch_file_matches_yaml() -> None:
     tree = ast.parse(src)
     assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
     mod = _load_launch_file()  # imports without ros2 launch installed
-    path = REPO / "config" / "graph_online.yaml"
+    path = REPO / "scim_ros" / "config" / "graph_online.yaml"
     specs = mod.node_specs(path)
     cfg = launcher.load_config(path)
     enabled = [n for n in cfg.nodes if n.enabled]
@@ -207,7 +207,7 @@ def test_launch_player_and_recorder_over_shm(tmp_path: Path) -> None:
 
 def test_multi_node_process_is_not_renamed_and_params_are_keyed(tmp_path: Path) -> None:
     """The mapper process runs three rclpy nodes: no __node remap, overrides keyed by each node's name."""
-    cfg = launcher.load_config(REPO / "config" / "graph_online.yaml",
+    cfg = launcher.load_config(REPO / "scim_ros" / "config" / "graph_online.yaml",
                                ["mapping.voxel_size=0.05", "discovery.n_calls=7", "player.bag=bags/x"])
     mapper = next(n for n in cfg.nodes if n.name == "mapper")
     assert mapper.ros_nodes == ["mapping", "rendering", "discovery"]

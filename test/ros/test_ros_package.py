@@ -31,7 +31,7 @@ from scim_ros.ros import launcher
 REPO = Path(__file__).resolve().parents[2]
 PKG = "scim_ros"
 LAUNCH_FILE = REPO / "launch" / "scim.launch.py"
-GRAPHS = sorted(p.name for p in (REPO / "config").glob("graph_*.yaml"))
+GRAPHS = sorted(p.name for p in (REPO / "scim_ros" / "config").glob("graph_*.yaml"))
 
 
 # --------------------------------------------------------------------------- package metadata
@@ -83,10 +83,10 @@ def test_data_files_cover_share_tree() -> None:
     assert data[f"share/{PKG}"] == ["package.xml"]
     launch = sorted(str(p.relative_to(REPO)) for p in (REPO / "launch").glob("*.py"))
     assert launch and data[f"share/{PKG}/launch"] == launch
-    config = sorted(str(p.relative_to(REPO)) for p in (REPO / "config").iterdir()
+    config = sorted(str(p.relative_to(REPO)) for p in (REPO / "scim_ros" / "config").iterdir()
                     if p.suffix in (".yaml", ".yml", ".xml"))
     assert launch_config_names() <= {Path(c).name for c in config}
-    assert data[f"share/{PKG}/config"] == config, "every file in config/ must be installed to share/scim_ros/config"
+    assert data[f"share/{PKG}/config"] == config, "every file in scim_ros/config/ must be installed to share/scim_ros/config"
     assert {"scim_ros.ros", "scim_ros.ros.nodes", "scim_ros.data", "scim_ros.discovery", "scim_ros.cli"} <= set(kw["packages"])
 
 
@@ -94,7 +94,7 @@ def launch_config_names() -> set[str]:
     """Parameter/profile files that the shipped graphs reference."""
     names = {launcher.SHM_PROFILE}
     for g in GRAPHS:
-        for n in yaml.safe_load((REPO / "config" / g).read_text())["nodes"]:
+        for n in yaml.safe_load((REPO / "scim_ros" / "config" / g).read_text())["nodes"]:
             names |= {p for p in n.get("parameters") or [] if isinstance(p, str)}
     return names | set(GRAPHS)
 
@@ -421,12 +421,12 @@ def test_launch_file_starts_the_launcher_graph(graph: str, monkeypatch: pytest.M
     args = {} if graph == "graph_online.yaml" else {"config": graph}  # graph_online is the default
     launched = run_launch(mod, args, BASE_ENV)
     assert set(launched.arguments) == {"config", "params", "transport", "domain_id"}
-    path = REPO / "config" / graph
+    path = REPO / "scim_ros" / "config" / graph
     cfg = launcher.load_config(path)
     assert_same_graph(launched, cfg, tmp_path, BASE_ENV)
     env = launched.context.environment
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"   # LOCALHOST over the SHM-only profile
-    profile = REPO / "config" / "fastdds_shm.xml"
+    profile = REPO / "scim_ros" / "config" / "fastdds_shm.xml"
     assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == env["FASTDDS_DEFAULT_PROFILES_FILE"] == str(profile.resolve())
     assert env["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp" and env["ROS_DOMAIN_ID"] == "42"
     names = [n.node_name for n in launched.nodes]
@@ -436,16 +436,16 @@ def test_launch_file_starts_the_launcher_graph(graph: str, monkeypatch: pytest.M
     assert _params_docs(mapper.cmd()) == []   # the three nodes run on their defaults
     for node in launched.nodes:
         for p in node.parameters:
-            assert Path(p).parent in (REPO / "config", tmp_path) or Path(p).parent.name.startswith("scim_launch_")
+            assert Path(p).parent in (REPO / "scim_ros" / "config", tmp_path) or Path(p).parent.name.startswith("scim_launch_")
 
 
 def test_launch_arguments_override_like_scim_launch(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     mod = load_launch_file(monkeypatch, tmp_path)
     overrides = ["player.bag=bags/x", "player.rate=2.0", "mapping.voxel_size=0.05", "recorder.topics=[/a, /b]"]
     environ = {**BASE_ENV, "FASTRTPS_DEFAULT_PROFILES_FILE": "/old.xml", "RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
-    launched = run_launch(mod, {"config": str(REPO / "config" / "graph_demo.yaml"), "params": " ; ".join(overrides),
+    launched = run_launch(mod, {"config": str(REPO / "scim_ros" / "config" / "graph_demo.yaml"), "params": " ; ".join(overrides),
                                 "transport": "default", "domain_id": "7"}, environ)
-    cfg = launcher.load_config(REPO / "config" / "graph_demo.yaml", overrides)
+    cfg = launcher.load_config(REPO / "scim_ros" / "config" / "graph_demo.yaml", overrides)
     cfg.transport, cfg.domain_id = "default", 7
     assert_same_graph(launched, cfg, tmp_path, environ)
     env = launched.context.environment
@@ -467,7 +467,7 @@ def test_exit_handlers_follow_required_and_end(monkeypatch: pytest.MonkeyPatch, 
         {"name": "segmentation", "module": "scim_ros.ros.nodes.segmentation_node", "parameters": [{"batch_size": 2}]},
         {"name": "trainer", "module": "scim_ros.ros.nodes.trainer_node", "enabled": False},
         {"name": "recorder", "module": "scim_ros.ros.nodes.recorder_node", "parameters": [{"storage": "sqlite3"}], "end": True}]}))
-    shutil.copy(REPO / "config" / "fastdds_shm.xml", tmp_path / "elsewhere.xml")  # the profile comes from config/
+    shutil.copy(REPO / "scim_ros" / "config" / "fastdds_shm.xml", tmp_path / "elsewhere.xml")  # the profile comes from config/
     mod = load_launch_file(monkeypatch, tmp_path)
     launched = run_launch(mod, {"config": str(cfg)}, BASE_ENV)
     assert_same_graph(launched, launcher.load_config(cfg), tmp_path, BASE_ENV)
@@ -517,7 +517,7 @@ def check_install_tree(prefix: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: 
     for name in console_scripts():
         exe = prefix / "lib" / PKG / name
         assert exe.is_file() and os.access(exe, os.X_OK), f"ros2 run {PKG} {name}: {exe} missing or not executable"
-    for f in list((REPO / "config").iterdir()) + list((REPO / "launch").glob("*.py")):
+    for f in list((REPO / "scim_ros" / "config").iterdir()) + list((REPO / "launch").glob("*.py")):
         assert (share / f.parent.name / f.name).is_file(), f"{f.name} is not installed in {share / f.parent.name}"
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(prefix))
     mod = load_launch_file(monkeypatch, tmp_path, share / "launch" / LAUNCH_FILE.name)

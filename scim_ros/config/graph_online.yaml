@@ -1,5 +1,5 @@
 # The online SCIM graph: bag player -> pipeline nodes -> recorder.
-#   scim launch config/graph_online.yaml -p player.bag=bags/NAME -p recorder.bag=runs/NAME/outputs
+#   scim launch graph_online.yaml -p player.bag=bags/NAME -p recorder.bag=runs/NAME/outputs
 #   ros2 launch scim_ros scim.launch.py config:=graph_online.yaml params:="player.bag=bags/NAME;recorder.bag=runs/NAME/outputs"  (full ROS install)
 # Every node starts from its settings' defaults (docs/parameters.md); the dicts below override them and
 # `-p NODE.PARAM=VALUE` overrides those. Parameter files (names or paths) may be listed too.

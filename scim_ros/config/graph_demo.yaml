@@ -1,6 +1,6 @@
 # The demo graph (scim demo): lossless player -> segmentation -> mapper process (mapping, rendering,
 # discovery around one map) -> recorder of the pseudo-labels and colour frames for the trainer.
-#   scim launch config/graph_demo.yaml -p player.bag=BAG -p recorder.bag=OUT \
+#   scim launch graph_demo.yaml -p player.bag=BAG -p recorder.bag=OUT \
 #       -p segmentation.model_path=CKPT -p discovery.model_path=CKPT
 launch:
   transport: shm
