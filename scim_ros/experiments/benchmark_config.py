@@ -20,6 +20,7 @@ from scim_ros.adaptation.training import TrainConfig
 from scim_ros.data import classes
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery.pipeline import DiscoveryConfig
+from scim_ros.mapping.config import DEFAULTS as MAP_DEFAULTS
 from scim_ros.perception import segmentation as seg
 
 NAMES_SHORT = {"segmentation": "seg", "geometric": "geom", "visual": "visual", "dino": "dino", "imagenet": "imgn"}
@@ -104,8 +105,10 @@ def trainer_default(name: str) -> Any:
 class BenchConfig:
     """Everything that changes the numbers (stored in results.json and in each scene's cache key).
 
-    The defaults are the default benchmark's settings; the fine-tuning ones (``epochs``, ``lr``,
-    ``distill``, ``train_backbone``) are the trainer's and ``select_tolerance`` is discovery's.
+    The defaults are the default benchmark's settings. Those the graph has too come from its settings: the
+    fine-tuning ones (``epochs``, ``lr``, ``distill``, ``train_backbone``) from ``TrainConfig``, ``frame_step``,
+    ``samples_per_frame``, ``min_novel_pixels`` and ``select_tolerance`` from ``DiscoveryConfig``, ``voxel_size``
+    from ``MapConfig``; ``n_calls`` (100, the graph's 200) and the scene size are the benchmark's own.
     """
 
     frames: int = 60
@@ -114,11 +117,11 @@ class BenchConfig:
     n_calls: int = 100
     epochs: int = field(default_factory=lambda: trainer_default("epochs"))
     seed: int = 0
-    frame_step: int = 5
-    samples_per_frame: int = 100
+    frame_step: int = field(default_factory=lambda: discovery_default("frame_step"))
+    samples_per_frame: int = field(default_factory=lambda: discovery_default("samples_per_frame"))
     nakajima_calls: int = 50
     nakajima_frame_step: int = 20
-    voxel_size: float = 0.03
+    voxel_size: float = MAP_DEFAULTS.voxel_size
     lr: float = field(default_factory=lambda: trainer_default("lr"))
     batch_size: int = 8
     # beyond the paper: the trainer's distillation weight on unlabelled pixels (0 = the paper's fine-tuning)
@@ -132,7 +135,7 @@ class BenchConfig:
     dino_weights: str | None = None
     imagenet_weights: str | None = None
     resnet_arch: str = "resnet101"
-    min_novel_pixels: int = 1000
+    min_novel_pixels: int = field(default_factory=lambda: discovery_default("min_novel_pixels"))
     opt_points: int = 40             # traced calls re-evaluated for the optimisation figure
     # beyond the paper: share of uncertain pixels from which a SCIM cluster never merges (0 = no such row)
     keep_uncertain_novel: float = DEFAULT_KEEP_UNCERTAIN
