@@ -128,3 +128,14 @@ def test_no_private_names_of_other_modules():
 def test_each_subpackage_says_what_it_is_for(sub):
     init = PKG / sub / "__init__.py"
     assert init.is_file() and ast.get_docstring(ast.parse(init.read_text())), f"scim_ros/{sub}/__init__.py docstring"
+
+
+def test_one_errors_module():
+    """Every exception of the package is declared in scim_ros/errors.py and derives from ScimError."""
+    from scim_ros import errors
+
+    elsewhere = [f"{m}.{n.name}" for m, f in MODULES.items() if m != "scim_ros.errors"
+                 for n in ast.parse(f.read_text()).body if isinstance(n, ast.ClassDef) and n.name.endswith("Error")]
+    assert not elsewhere, elsewhere
+    classes = [v for v in vars(errors).values() if isinstance(v, type) and issubclass(v, Exception)]
+    assert len(classes) > 20 and all(issubclass(c, errors.ScimError) for c in classes)

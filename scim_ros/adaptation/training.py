@@ -57,6 +57,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from scim_ros.data.classes import FIRST_NOVEL_ID, class_name
+from scim_ros.errors import TrainingError
 from scim_ros.evaluation.metrics import Evaluator, mean_iou
 from scim_ros.perception import segmentation as seg
 from scim_ros.settings import setting
@@ -72,10 +73,6 @@ COLOR_TOPIC = "/camera/color/image_raw"
 CLASSES_TOPIC = "/scim/pseudolabels/classes"
 IGNORE_INDEX = -1
 MAX_LABEL_ID = 199   # pseudo-label ids 0..199 (the evaluation's 200 prediction columns)
-
-
-class TrainingError(ValueError):
-    """Training inputs are unusable: empty / mismatched data, incompatible checkpoint or state."""
 
 
 # =============================================================================================

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from scim_ros.data.images import depth_to_mm
+from scim_ros.errors import BagError, BagExistsError, IncompleteBagError
 
 __all__ = [
     "BagError", "IncompleteBagError", "BagExistsError", "STORAGES", "TOPICS", "typestore", "default_qos",
@@ -56,18 +57,6 @@ TOPICS = {
     "pose": ("/camera/pose", "geometry_msgs/msg/PoseStamped"),
     "labels": ("/scim/gt/labels", "sensor_msgs/msg/Image"),
 }
-
-
-class BagError(ValueError):
-    """A bag cannot be read or written; the message names the bag and what is wrong."""
-
-
-class IncompleteBagError(BagError):
-    """The bag is an interrupted recording (``<name>.partial``); see :func:`recover`."""
-
-
-class BagExistsError(BagError):
-    """The target bag exists and ``force`` was not given."""
 
 
 def typestore() -> Any:

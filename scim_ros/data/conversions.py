@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from scim_ros.data import images
+from scim_ros.errors import ConversionError
 
 __all__ = [
     "ConversionError", "msg_types", "stamp_to_ns", "ns_to_stamp", "make_header",
@@ -25,10 +26,6 @@ __all__ = [
     "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
     "pointcloud2_to_arrays", "arrays_to_pointcloud2", "IMAGE_ENCODINGS",
 ]
-
-
-class ConversionError(ValueError):
-    """A message cannot be converted: wrong encoding, size, step or an invalid pose."""
 
 
 # encoding -> (numpy dtype, channels); 32FC(n) / 32SC(n) are handled by pattern below.

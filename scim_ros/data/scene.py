@@ -31,6 +31,7 @@ from PIL import Image
 from scim_ros.data.atomic import atomic_write, atomic_write_bytes
 from scim_ros.data.classes import NUM_CLASSES, NYU40_NAMES
 from scim_ros.data.images import depth_to_metres, depth_to_mm
+from scim_ros.errors import SceneError, TruncatedSensError
 
 __all__ = [
     "Frame", "Scene", "SceneError", "TruncatedSensError", "read_label_map", "write_export", "write_sens",
@@ -43,21 +44,6 @@ SENS_VERSION = 4
 COLOR_JPEG = 2
 DEPTH_ZLIB_USHORT = 1
 _HEADER_FRAME = struct.Struct("<16fQQQQ")  # camera_to_world, timestamp_color, timestamp_depth, sizes
-
-
-class SceneError(ValueError):
-    """A scene file or folder is missing, malformed or inconsistent (the message names it)."""
-
-
-class TruncatedSensError(SceneError):
-    """A ``.sens`` file ends inside a frame; ``frame`` is the first broken one (0-based)."""
-
-    def __init__(self, path: Path, frame: int, num_frames: int, detail: str):
-        self.path, self.frame, self.num_frames = Path(path), frame, num_frames
-        super().__init__(
-            f"{path}: truncated .sens file, frame {frame} of {num_frames} is incomplete ({detail}); "
-            f"frames 0..{frame - 1} are intact (Scene.open(..., allow_truncated=True) reads them)"
-        )
 
 
 @dataclass

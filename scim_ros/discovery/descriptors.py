@@ -29,13 +29,10 @@ from typing import Any
 import numpy as np
 
 from scim_ros.discovery.samples import Cells, FrameRecord
+from scim_ros.errors import DescriptorError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class DescriptorError(ValueError):
-    """A descriptor cannot be computed (unknown name, missing input, non-finite values, bad weights)."""
 
 
 def l2_normalise(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:

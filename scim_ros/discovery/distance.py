@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scim_ros.errors import ClusteringInputError
+
 __all__ = [
     "BLOCK",
     "ClusteringInputError",
@@ -32,10 +34,6 @@ __all__ = [
 ]
 
 BLOCK = 512  # rows per block of dense distance computations (memory: BLOCK * n * 8 bytes per descriptor)
-
-
-class ClusteringInputError(ValueError):
-    """Bad input to the clustering stage (names the input and what is wrong)."""
 
 
 # --------------------------------------------------------------------------------------------- inputs

@@ -42,13 +42,10 @@ from scim_ros.discovery import pseudolabels as pl
 from scim_ros.discovery.distance import ClusteringInputError, assign_nearest
 from scim_ros.discovery.samples import FEATURE_STRIDE, FrameRecord, Samples, draw_samples, frame_cells, pixel_cells
 from scim_ros.discovery.search import ClusterSearch, plot_trace, write_trace_csv
+from scim_ros.errors import DiscoveryError
 from scim_ros.settings import setting
 
 Progress = Callable[[dict[str, Any]], None]
-
-
-class DiscoveryError(ValueError):
-    """Discovery cannot run on this input (no records, too few samples, missing delta, ...)."""
 
 
 # Beyond the paper: the search keeps the call with the fewest clusters among those whose objective is

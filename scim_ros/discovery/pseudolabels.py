@@ -28,16 +28,13 @@ from typing import Any
 import numpy as np
 
 from scim_ros.data.classes import FIRST_NOVEL_ID, IGNORE_ID, NUM_CLASSES, class_name
+from scim_ros.errors import PseudoLabelError
 
 __all__ = [
     "PseudoLabelError", "hit_mask", "contingency", "iou_table", "match_clusters", "select_novel",
     "cluster_label_lut", "pseudolabel_image", "class_table", "classes_json", "PseudoLabeler",
     "compile_pseudolabels", "IGNORE_ID", "FIRST_NOVEL_ID",
 ]
-
-
-class PseudoLabelError(ValueError):
-    """Inputs to pseudo-label compilation are inconsistent (shapes, ids)."""
 
 
 def hit_mask(labels: np.ndarray, uncertainty: np.ndarray, voxel_ids: np.ndarray | None = None) -> np.ndarray:

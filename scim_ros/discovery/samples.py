@@ -20,11 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from scim_ros.errors import SamplingError
+
 FEATURE_STRIDE = 8  # the DeepLab output stride: features are at 1/8 of the image
-
-
-class SamplingError(ValueError):
-    """The records cannot be subsampled (no frames, inconsistent shapes, ...)."""
 
 
 @dataclass

@@ -34,6 +34,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
 from scim_ros.data.classes import FIRST_NOVEL_ID, NUM_CLASSES, class_name
+from scim_ros.errors import BaselineError
 from scim_ros.evaluation.metrics import iou_from_matching, locked_hungarian, mean_iou
 
 __all__ = [
@@ -43,10 +44,6 @@ __all__ = [
     "Segments", "label_segments", "segment_features", "UhlemeyerResult", "uhlemeyer_pseudolabels",
     "uhlemeyer_from_records",
 ]
-
-
-class BaselineError(ValueError):
-    """Inputs to a baseline are inconsistent (shapes, empty data, bad parameters)."""
 
 
 # =============================================================================================

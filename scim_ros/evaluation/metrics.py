@@ -22,15 +22,12 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from scim_ros.data.classes import NOVEL_CLASS_IDS, NUM_CLASSES, class_name
+from scim_ros.errors import EvaluationError
 
 __all__ = [
     "EvaluationError", "Evaluator", "confusion_matrix", "locked_hungarian", "iou_from_matching", "class_iou",
     "mean_iou", "v_measure_from_contingency", "format_table",
 ]
-
-
-class EvaluationError(ValueError):
-    """Inputs to the evaluation are inconsistent (shapes, id ranges)."""
 
 
 def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_gt_ids: int = NUM_CLASSES + 1,

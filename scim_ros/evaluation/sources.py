@@ -24,14 +24,11 @@ from scim_ros.data import bag as bagio
 from scim_ros.data import conversions as cv
 from scim_ros.data.classes import NOVEL_CLASS_IDS
 from scim_ros.data.scene import Scene
+from scim_ros.errors import EvaluateError
 from scim_ros.evaluation.metrics import Evaluator, result_to_json
 
 GT_TOPIC = "/scim/gt/labels"
 COLOR_TOPIC = "/camera/color/image_raw"
-
-
-class EvaluateError(ValueError):
-    """Bad inputs to an evaluation (missing GT, unmatched sizes, unknown topics)."""
 
 
 @dataclass

@@ -20,6 +20,7 @@ from scim_ros.adaptation.training import TrainConfig
 from scim_ros.data import classes
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery.pipeline import DiscoveryConfig
+from scim_ros.errors import BenchmarkError
 from scim_ros.mapping.config import DEFAULTS as MAP_DEFAULTS
 from scim_ros.perception import segmentation as seg
 
@@ -44,10 +45,6 @@ METHOD_SLUGS = {M_NAK_GEOM: "nakajima_seg_geom", M_NAK_SEG: "nakajima_seg", M_UH
 UNC_SUFFIX = " + uncertain-cluster rule"   # ablation line of the variant: "pseudo-labels: <SCIM set>" + this
 DEFAULT_KEEP_UNCERTAIN = 0.6
 QUICK_ABLATION = "segmentation;segmentation,geometric,visual"
-
-
-class BenchmarkError(ValueError):
-    """Bad benchmark arguments (scene list, sizes, weights)."""
 
 
 @dataclass(frozen=True)

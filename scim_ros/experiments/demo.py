@@ -25,6 +25,7 @@ from scim_ros.data import bag as bagmod
 from scim_ros.data import classes
 from scim_ros.data import conversions as cv
 from scim_ros.data.atomic import atomic_write_text
+from scim_ros.errors import DemoError
 from scim_ros.evaluation.metrics import result_to_json
 from scim_ros.experiments import reporting as experiment
 from scim_ros.perception import segmentation
@@ -32,14 +33,6 @@ from scim_ros.ros import launcher
 from scim_ros.synth.cache import cached_scene
 
 GRAPH_CONFIG = "graph_demo.yaml"
-
-
-class DemoError(RuntimeError):
-    """The demo cannot go on (a missing or damaged checkpoint, a failed node graph); ``exit_code`` for the CLI."""
-
-    def __init__(self, message: str, exit_code: int = 1) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
 
 
 @dataclass

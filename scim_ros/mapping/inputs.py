@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 
 __all__ = ["CheckedFrame", "check_frame", "check_intrinsics", "check_pose"]
 

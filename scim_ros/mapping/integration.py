@@ -17,8 +17,8 @@ import open3d as o3d
 import open3d.core as o3c
 import torch
 
+from scim_ros.errors import MapError, MapFullError
 from scim_ros.mapping import semantics
-from scim_ros.mapping.errors import MapError, MapFullError
 from scim_ros.mapping.inputs import check_frame
 from scim_ros.mapping.tensors import from_numpy, to_o3d, to_torch
 from scim_ros.mapping.volume import TsdfVolume

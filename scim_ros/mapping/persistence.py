@@ -17,7 +17,7 @@ import open3d.core as o3c
 import torch
 
 from scim_ros.data.atomic import atomic_write
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 from scim_ros.mapping.tensors import to_torch, writable
 from scim_ros.mapping.volume import ATTRIBUTES, TsdfVolume
 

@@ -29,7 +29,7 @@ import numpy as np
 import open3d.core as o3c
 import torch
 
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 from scim_ros.mapping.inputs import check_intrinsics, check_pose
 from scim_ros.mapping.mesh_cast import mesh_cast
 from scim_ros.mapping.pixel_voxels import pixel_values

@@ -48,9 +48,9 @@ import open3d as o3d
 import open3d.core as o3c
 import torch
 
+from scim_ros.errors import MapInputError
 from scim_ros.mapping import integration, persistence, rendering, semantics
 from scim_ros.mapping.config import DEFAULTS
-from scim_ros.mapping.errors import MapInputError
 from scim_ros.mapping.integration import MapCounters
 from scim_ros.mapping.ply import write_ply
 from scim_ros.mapping.rendering import RENDER_METHODS, Rendering

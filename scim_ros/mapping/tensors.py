@@ -13,7 +13,7 @@ import open3d.core as o3c
 import torch
 import torch.utils.dlpack as tdl
 
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 
 __all__ = ["from_numpy", "o3d_device", "to_o3d", "to_torch", "torch_device", "writable"]
 

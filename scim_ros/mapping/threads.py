@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import open3d as o3d
 import torch
 
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 
 __all__ = ["check_thread_counts", "thread_limits"]
 

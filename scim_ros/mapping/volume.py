@@ -17,7 +17,7 @@ import open3d as o3d
 import open3d.core as o3c
 import torch
 
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 from scim_ros.mapping.tensors import to_o3d, to_torch, torch_device, writable
 from scim_ros.mapping.voxels import block_code, block_of_code, flat_index, local_coords, split_cells
 

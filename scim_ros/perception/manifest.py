@@ -20,13 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from scim_ros.data import atomic
+from scim_ros.errors import ManifestError
 
 SHIPPED_MODEL_FILE = "base_resnet18_v3plus.pt"
 SUFFIX = ".manifest.json"
-
-
-class ManifestError(ValueError):
-    """A checkpoint whose bytes do not match its manifest (damaged, truncated or replaced)."""
 
 
 def shipped_model_path() -> Path:

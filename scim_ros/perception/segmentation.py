@@ -48,6 +48,7 @@ from torch import nn
 
 from scim_ros.data import classes
 from scim_ros.data.atomic import atomic_path
+from scim_ros.errors import CheckpointError
 from scim_ros.perception import manifest
 
 ARCHS: tuple[str, ...] = ("deeplabv3", "deeplabv3plus")
@@ -61,10 +62,6 @@ BACKBONES: dict[str, tuple[str, tuple[int, int, int, int]]] = {
 # released SCIM convention: RGB / 256, no mean/std
 SCIM_INPUT: dict[str, Any] = {"scale": 1.0 / 256.0, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
 DEFAULT_MODEL_FILE = manifest.SHIPPED_MODEL_FILE
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that cannot be used (unreadable, bad meta, keys/shapes mismatch)."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -43,16 +43,13 @@ from typing import Any, TextIO
 
 import yaml
 
+from scim_ros.errors import LaunchError
 from scim_ros.ros.settings import NODES, node_settings
 
 # the shipped launch configs and transport profile: package data, so a wheel, a colcon install and a source
 # checkout find them alike (colcon also installs them to share/scim_ros/config for `ros2 launch`)
 CONFIG_DIR = Path(os.fspath(resources.files("scim_ros") / "config"))
 SHM_PROFILE = "fastdds_shm.xml"
-
-
-class LaunchError(ValueError):
-    """The launch config is invalid (names the file and the entry)."""
 
 
 @dataclass

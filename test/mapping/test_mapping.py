@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 from conftest import shared_path
 
-from scim_ros.mapping.errors import MapFullError, MapInputError
+from scim_ros.errors import MapFullError, MapInputError
 from scim_ros.mapping.semantic_map import SemanticMap
 from scim_ros.mapping.tensors import o3d_device
 from scim_ros.mapping.voxels import MAX_VOXEL_ID

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_mapping import K_SMALL, LABEL_BOX, BoxScene, H, W, box_map, look_at, orbit_poses, same_render
 
-from scim_ros.mapping.errors import MapInputError
+from scim_ros.errors import MapInputError
 from scim_ros.mapping.mesh_cast import mesh_cast, pixel_rays
 from scim_ros.mapping.pixel_voxels import ViewBlocks, fast_values, pixel_values
 from scim_ros.mapping.raycast import raycast

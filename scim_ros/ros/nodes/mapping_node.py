@@ -39,8 +39,8 @@ from std_srvs.srv import Trigger
 
 from scim_ros import settings
 from scim_ros.data import conversions as cv
+from scim_ros.errors import MapError, MapFullError
 from scim_ros.mapping.config import MapConfig
-from scim_ros.mapping.errors import MapError, MapFullError
 from scim_ros.ros import poses, runtime, sync
 from scim_ros.ros.map_store import Keyframe, MapStore
 from scim_ros.ros.nodes.rendering_node import RenderingNode
