@@ -101,9 +101,9 @@ def test_rclpy_only_in_ros():
     assert not bad, bad
 
 
-def test_no_private_names_of_other_modules():
+def private_uses(files: dict[str, Path]) -> list[str]:
     bad = []
-    for m, f in MODULES.items():
+    for m, f in files.items():
         aliases = {}
         tree = ast.parse(f.read_text())
         for target, names, line in imports(f):
@@ -121,6 +121,17 @@ def test_no_private_names_of_other_modules():
             if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
                     and node.attr.startswith("_") and not node.attr.startswith("__")):
                 bad.append(f"{m}:{node.lineno} uses {aliases[node.value.id]}.{node.attr}")
+    return bad
+
+
+def test_no_private_names_of_other_modules():
+    assert not private_uses(MODULES), "\n".join(private_uses(MODULES))
+
+
+def test_tests_benchmarks_and_tools_use_public_names_only():
+    root = PKG.parent
+    files = {str(f.relative_to(root)): f for d in ("test", "bench", "tools") for f in (root / d).rglob("*.py")}
+    bad = private_uses(files)
     assert not bad, "\n".join(bad)
 
 

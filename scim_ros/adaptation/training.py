@@ -490,7 +490,8 @@ class Trainer:
     def _iters_per_epoch(self) -> int:
         return len(self._batches(np.arange(len(self.train_idx))))
 
-    def _state(self) -> dict[str, Any]:
+    def resume_state(self) -> dict[str, Any]:
+        """What ``OUT.state`` holds: weights, optimiser, schedule, epoch, history and RNG states."""
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "epoch": self.epoch, "history": self.history,
                 "best_score": self.best_score, "best_epoch": self.best_epoch,
@@ -500,7 +501,7 @@ class Trainer:
 
     def save_state(self) -> Path:
         p = state_path(self.out)
-        seg.atomic_torch_save(self._state(), p)
+        seg.atomic_torch_save(self.resume_state(), p)
         return p
 
     def resume(self) -> bool:

@@ -257,7 +257,7 @@ def make_camera_info(K: np.ndarray, width: int, height: int, header: Any = None,
 
 # ---------------------------------------------------------------------------------------------
 # Poses
-def _quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
+def quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
@@ -265,7 +265,7 @@ def _quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
     ])
 
 
-def _rot_to_quat(R: np.ndarray) -> tuple[float, float, float, float]:
+def rot_to_quat(R: np.ndarray) -> tuple[float, float, float, float]:
     m = R
     tr = m[0, 0] + m[1, 1] + m[2, 2]
     if tr > 0:
@@ -326,7 +326,7 @@ def _rigid(p: Any, q: Any, what: str, rot_field: str) -> np.ndarray:
     if abs(n - 1.0) > 1e-3:
         raise ConversionError(f"{what} {rot_field} is not a unit quaternion (norm {n:.6f})")
     T = np.eye(4)
-    T[:3, :3] = _quat_to_rot(*(vals[3:] / n))
+    T[:3, :3] = quat_to_rot(*(vals[3:] / n))
     T[:3, 3] = vals[:3]
     return T
 
@@ -334,7 +334,7 @@ def _rigid(p: Any, q: Any, what: str, rot_field: str) -> np.ndarray:
 def _pose_msg(T: np.ndarray, backend: str) -> Any:
     t = msg_types(backend)
     T = check_pose_matrix(T)
-    x, y, z, w = _rot_to_quat(T[:3, :3])
+    x, y, z, w = rot_to_quat(T[:3, :3])
     return t.Pose(position=t.Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
                   orientation=t.Quaternion(x=x, y=y, z=z, w=w))
 

@@ -140,7 +140,7 @@ class PoseSource:
         self._cbg = callback_group
         self._sub = None
         self._timer = None
-        self._tf_buffer = None
+        self.tf_buffer = None   # tf2_ros.Buffer with pose_source 'tf' (public: a caller may add static transforms)
         self._tf_errors: tuple[type[BaseException], ...] = ()
         self._frames: collections.OrderedDict[int, str] = collections.OrderedDict()  # stamp -> image frame
         self._no_frame: collections.OrderedDict[int, None] = collections.OrderedDict()
@@ -164,8 +164,8 @@ class PoseSource:
             cache_s = float(values.get("tf_cache_s", 60.0))
             if not cache_s > 0:
                 raise ValueError(f"tf_cache_s must be > 0 seconds, got {cache_s}")
-            self._tf_buffer = tf2_ros.Buffer(cache_time=Duration(nanoseconds=int(cache_s * 1e9)))
-            self._tf_listener = tf2_ros.TransformListener(self._tf_buffer, node)
+            self.tf_buffer = tf2_ros.Buffer(cache_time=Duration(nanoseconds=int(cache_s * 1e9)))
+            self._tf_listener = tf2_ros.TransformListener(self.tf_buffer, node)
         elif self.pose_type == "auto":
             self._timer = node.create_timer(0.2, self._resolve_type, callback_group=callback_group)
             self._resolve_type()
@@ -222,10 +222,15 @@ class PoseSource:
         """Store a pose directly (tests, offline use)."""
         self.buffer.add(stamp_ns, pose)
 
+    def noted_stamps(self) -> list[int]:
+        """Stamps whose image frame id is remembered for a later TF lookup (bounded by ``pose_buffer``)."""
+        with self._frames_lock:
+            return list(self._frames)
+
     def note_frame(self, stamp_ns: int, frame_id: str) -> None:
         """Remember the frame of the image with this stamp, for a TF lookup by stamp alone (bounded
         like the pose buffer); a no-op for the topic source or an empty frame."""
-        if self._tf_buffer is None or not frame_id:
+        if self.tf_buffer is None or not frame_id:
             return
         with self._frames_lock:
             self._frames[int(stamp_ns)] = str(frame_id)
@@ -233,7 +238,7 @@ class PoseSource:
                 self._frames.popitem(last=False)
 
     def lookup(self, stamp_ns: int, frame_id: str = "") -> np.ndarray | None:
-        if self._tf_buffer is None:
+        if self.tf_buffer is None:
             return self.buffer.lookup(stamp_ns)
         from rclpy.duration import Duration
         from rclpy.time import Time
@@ -257,7 +262,7 @@ class PoseSource:
                         "header.frame_id", throttle_duration_sec=5.0)
                 return None
         try:
-            tf = self._tf_buffer.lookup_transform(self.world_frame, frame, Time(nanoseconds=s),
+            tf = self.tf_buffer.lookup_transform(self.world_frame, frame, Time(nanoseconds=s),
                                                   timeout=Duration(seconds=0.0))
         except self._tf_errors:  # not there (yet), or never will be: the synchroniser times the frame out
             return None

@@ -218,7 +218,7 @@ def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
     t = Trainer(good, PseudoLabelDataset(fr), tmp_path / "r.pt", TrainConfig(epochs=1, crop=16), progress=False,
                 log=None)
     other = seg.build_model(**{**TINY, "decoder_channels": 8})
-    st = t._state()
+    st = t.resume_state()
     st["model"] = other.state_dict()
     torch.save(st, state_path(tmp_path / "r.pt"))
     with pytest.raises(TrainingError, match="does not fit this model"):

@@ -37,7 +37,7 @@ def _rigid(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     T = np.eye(4)
-    T[:3, :3] = cv._quat_to_rot(*q)
+    T[:3, :3] = cv.quat_to_rot(*q)
     T[:3, 3] = rng.normal(size=3) * 3
     return T
 

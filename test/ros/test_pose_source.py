@@ -253,7 +253,7 @@ def test_tf_note_frame_is_bounded(fake_tf2, node):
     ps, _ = tf_source(node, pose_buffer=3)
     for s in range(10):
         ps.note_frame(s, "cam")
-    assert list(ps._frames) == [7, 8, 9]
+    assert ps.noted_stamps() == [7, 8, 9]
 
 
 def test_tf_missing_transform_is_none_then_counted_timeout_drop(fake_tf2, node):
@@ -355,7 +355,7 @@ def test_pose_source_is_case_insensitive(fake_tf2, node):
     ps, _ = tf_source(node)
     assert ps.source == "tf"
     ps = PoseSource(node, values(pose_source="TF"), make_qos(), Counters())
-    assert ps.source == "tf" and ps._tf_buffer is FAKE.buffers[-1]
+    assert ps.source == "tf" and ps.tf_buffer is FAKE.buffers[-1]
 
 
 # ------------------------------------------------------------------ topic source agrees with TF
@@ -445,7 +445,7 @@ def _run_mapping_on_tf(camera_frame: str) -> None:
         ex.add_node(probe)
         ex.add_node(mapping)
         buf = FAKE.buffers[-1]
-        assert mapping.pose_source._tf_buffer is buf and FAKE.listeners[-1] == (buf, mapping)
+        assert mapping.pose_source.tf_buffer is buf and FAKE.listeners[-1] == (buf, mapping)
         good, never, nan = 3_000_000_000, 3_100_000_000, 3_200_000_000
         q, t = known_poses(11)[STAMPS[0]]
         buf.set_transform(make_tf(good, "map", "camera", q, t), "test")
