@@ -57,6 +57,7 @@ def _run(cfg: Path, *extra: str, timeout: float = 60) -> subprocess.CompletedPro
                           text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_two_nodes_prefixed_and_end_node(tmp_path: Path) -> None:
     cfg = _config(tmp_path, [
         {"name": "alpha", "arguments": ["alpha", "wait", str(tmp_path / "alpha.stop")]},
@@ -73,6 +74,7 @@ def test_two_nodes_prefixed_and_end_node(tmp_path: Path) -> None:
     assert (tmp_path / "alpha.stop").read_text() == "SIGINT"  # the other node was stopped with SIGINT
 
 
+@pytest.mark.slow
 def test_failing_node_stops_the_others(tmp_path: Path) -> None:
     cfg = _config(tmp_path, [
         {"name": "survivor", "arguments": ["survivor", "wait", str(tmp_path / "s.stop")]},
@@ -89,6 +91,7 @@ def test_failing_node_stops_the_others(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 20
 
 
+@pytest.mark.slow
 def test_sigint_stops_all_and_escalates(tmp_path: Path) -> None:
     cfg = _config(tmp_path, [
         {"name": "n1", "arguments": ["n1", "wait", str(tmp_path / "n1.stop")]},
@@ -109,6 +112,7 @@ def test_sigint_stops_all_and_escalates(tmp_path: Path) -> None:
     assert "escalating" in out
 
 
+@pytest.mark.slow
 def test_config_errors_and_overrides(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("nodes:\n  - name: x\n")

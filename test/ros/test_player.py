@@ -129,6 +129,7 @@ def test_lossless_feeds_a_slow_node_every_frame(small_bag: Path, tmp_path: Path)
     assert "timeouts 0" in res.stdout + res.stderr
 
 
+@pytest.mark.slow
 def test_lossless_counts_timeouts_when_nothing_answers(small_bag: Path) -> None:
     t0 = time.monotonic()
     res = run_player(f"bag:={small_bag}", "mode:=lossless", "wait_for_topics:=['/nobody:sensor_msgs/msg/Image']",

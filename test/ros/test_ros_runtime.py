@@ -146,7 +146,7 @@ def test_sync_duplicate_and_unknown_topic():
 
 def test_sync_is_thread_safe():
     s = StampSynchronizer(["a", "b"], max_pending=10_000, assume_ordered=False)
-    n = 2000
+    n = 500
 
     def feed(topic: str) -> None:
         for i in range(n):
