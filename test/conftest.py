@@ -13,15 +13,6 @@ os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(os.environ.get("SCIM_SHARED_DATA", REPO.parent / "shared" / "data"))
-
-
-def shared_path(rel: str) -> Path:
-    """Path in ../shared/data, or skip the test with the reason when it is absent."""
-    p = SHARED_DATA / rel
-    if not p.exists():
-        pytest.skip(f"shared test data {p} is absent")
-    return p
 
 
 @pytest.fixture(scope="session")

@@ -25,9 +25,11 @@ from scim_ros.data import bag as bagmod
 from scim_ros.data import classes
 from scim_ros.data import conversions as cv
 from scim_ros.data.atomic import atomic_write_text
+from scim_ros.discovery.pipeline import DiscoveryConfig
 from scim_ros.errors import DemoError
 from scim_ros.evaluation.metrics import result_to_json
 from scim_ros.experiments import reporting as experiment
+from scim_ros.mapping.config import DEFAULTS as MAP_DEFAULTS
 from scim_ros.perception import segmentation
 from scim_ros.ros import launcher
 from scim_ros.synth.cache import cached_scene
@@ -44,8 +46,8 @@ class DemoConfig:
     frames: int = 150             # frames per trajectory
     width: int = 320
     height: int = 240
-    n_calls: int = 200            # clustering optimisation calls (paper: 200)
-    voxel_size: float = 0.03      # map voxel size in metres (paper: 0.03)
+    n_calls: int = DiscoveryConfig.n_calls      # the graph's discovery setting (paper: 200)
+    voxel_size: float = MAP_DEFAULTS.voxel_size  # the graph's map setting (paper: 0.03)
     epochs: int = 4               # fine-tuning epochs (4 keeps the demo short on 2 cores; the trainer's is 8)
     eval_every: int = 2           # evaluate every k-th frame of each trajectory
     model: str | None = None      # base checkpoint (None: $SCIM_MODEL, else the shipped base model)

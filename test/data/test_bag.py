@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import shared_path
+from shared_data import shared_path
 
 from scim_ros.data import bag
 from scim_ros.data import conversions as cv

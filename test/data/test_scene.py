@@ -7,8 +7,8 @@ import struct
 
 import numpy as np
 import pytest
-from conftest import shared_path
 from PIL import Image
+from shared_data import shared_path
 
 from scim_ros.data.scene import (
     LABEL_MAP_NAME,

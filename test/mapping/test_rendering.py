@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_mapping import K_SMALL, LABEL_BOX, BoxScene, H, W, box_map, look_at, orbit_poses, same_render
+from box_room import K_SMALL, LABEL_BOX, BoxScene, H, W, box_map, look_at, orbit_poses, same_render
 
 from scim_ros.errors import MapInputError
 from scim_ros.mapping.mesh_cast import mesh_cast, pixel_rays
