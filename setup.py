@@ -26,7 +26,7 @@ setup(
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy", "ros-jazzy-common-interfaces", "ros-jazzy-rmw-fastrtps-cpp"],
-        "dev": ["pytest", "ruff"],
+        "dev": ["pytest", "ruff", "mcap", "mcap-ros2-support"],
     },
     zip_safe=True,
     maintainer="scim_ros developers",

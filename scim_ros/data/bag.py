@@ -35,8 +35,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
+from scim_ros.data.atomic import atomic_write_text
 from scim_ros.data.images import depth_to_mm
+from scim_ros.data.stamps import absolute_stamp
 from scim_ros.errors import BagError, BagExistsError, IncompleteBagError
 
 __all__ = [
@@ -55,8 +58,24 @@ TOPICS = {
     "camera_info": ("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo"),
     "depth": ("/camera/depth/image_raw", "sensor_msgs/msg/Image"),
     "pose": ("/camera/pose", "geometry_msgs/msg/PoseStamped"),
+    "tf": ("/tf", "tf2_msgs/msg/TFMessage"),
     "labels": ("/scim/gt/labels", "sensor_msgs/msg/Image"),
 }
+
+
+ROS_DISTRO = "jazzy"
+
+
+def finish_metadata(bag_dir: Path) -> None:
+    """What ``ros2 bag`` of Jazzy writes where the writer library puts its own values: ``ros_distro`` and an
+    (empty) ``custom_data`` mapping rather than null."""
+    path = Path(bag_dir) / "metadata.yaml"
+    doc = yaml.safe_load(path.read_text())
+    info = doc["rosbag2_bagfile_information"]
+    info["ros_distro"] = ROS_DISTRO
+    if info.get("custom_data") is None:
+        info["custom_data"] = {}
+    atomic_write_text(path, yaml.safe_dump(doc, sort_keys=False))
 
 
 def typestore() -> Any:
@@ -235,6 +254,7 @@ class BagWriter:
                 self._writer.set_custom_data(str(k), str(v))
             self._writer.close()
             self._writer = None
+            finish_metadata(self._inner)
             self._install(self._inner)
             self._after_install()
         except BaseException:
@@ -563,7 +583,6 @@ def _open_reader(bag: Path) -> Any:
 
 def bag_info(bag: str | os.PathLike) -> BagInfo:
     """Summary of a bag (topics, counts, time span) and its raw ``metadata.yaml`` content."""
-    import yaml
 
     path = Path(bag)
     reader = _open_reader(path)
@@ -653,7 +672,8 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
 
     Topics follow the topic contract: colour ``rgb8``, camera info, depth ``16UC1`` (mm), pose
     (``PoseStamped`` in ``world_frame``) and, when the scene has labels, ``/scim/gt/labels``
-    (``mono16`` NYU40). Header and bag stamps are ``Frame.stamp_ns``. Frames that cannot be
+    (``mono16`` NYU40), and ``/tf`` (``world_frame`` -> ``frame_id`` of every pose, for tf2 and RViz). Header and
+    bag stamps are the frame's time (``scene.absolute_stamp``: never 0). Frames that cannot be
     converted are skipped and counted by reason (``report.skipped``), together with the frames the
     scene reader skipped for invalid poses.
     """
@@ -678,14 +698,15 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
     w = BagWriter(out, storage=storage, force=force,
                   custom_data={"scim.scene": str(getattr(scene, "name", "")), "scim.frame_id": frame_id}).open()
     try:
-        for name, typ in (TOPICS["color"], TOPICS["camera_info"], TOPICS["depth"], TOPICS["pose"]):
-            w.add_topic(name, typ)
+        for name, typ in (TOPICS["color"], TOPICS["camera_info"], TOPICS["depth"], TOPICS["pose"], TOPICS["tf"]):
+            w.add_topic(name, typ, qos=default_qos(100) if name == TOPICS["tf"][0] else None)
         for fr in scene.frames():
             if max_frames is not None and frames >= max_frames:
                 break
+            stamp = absolute_stamp(fr.stamp_ns)
             try:
-                hdr = cv.make_header(int(fr.stamp_ns), frame_id, backend="rosbags")
-                whdr = cv.make_header(int(fr.stamp_ns), world_frame, backend="rosbags")
+                hdr = cv.make_header(stamp, frame_id, backend="rosbags")
+                whdr = cv.make_header(stamp, world_frame, backend="rosbags")
                 pose = cv.matrix_to_pose_stamped(fr.pose, whdr, backend="rosbags")
                 color = np.asarray(fr.color)
                 if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
@@ -701,6 +722,7 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
                                                                    backend="rosbags")),
                     (TOPICS["depth"][0], cv.numpy_to_image(depth_to_mm(depth), "16UC1", hdr, backend="rosbags")),
                     (TOPICS["pose"][0], pose),
+                    (TOPICS["tf"][0], cv.matrix_to_tf_message(fr.pose, whdr, frame_id, backend="rosbags")),
                 ]
                 if getattr(fr, "labels", None) is not None:
                     msgs.append((TOPICS["labels"][0], cv.numpy_to_image(np.asarray(fr.labels, dtype=np.uint16),
@@ -709,13 +731,13 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
                 reason = type(exc).__name__ + ": " + str(exc).split(":")[0][:60]
                 skipped[reason] = skipped.get(reason, 0) + 1
                 continue
-            if len(msgs) == 5 and not has_labels:
+            if not has_labels and any(topic == TOPICS["labels"][0] for topic, _ in msgs):
                 w.add_topic(*TOPICS["labels"])
                 has_labels = True
             for topic, msg in msgs:
                 if topic == TOPICS["labels"][0] and not has_labels:
                     continue
-                w.write(topic, int(fr.stamp_ns), msg)
+                w.write(topic, stamp, msg)
             frames += 1
             if progress is not None:
                 progress(frames)

@@ -23,7 +23,7 @@ from scim_ros.errors import ConversionError
 __all__ = [
     "ConversionError", "msg_types", "stamp_to_ns", "ns_to_stamp", "make_header",
     "image_to_numpy", "image_to_rgb", "image_to_depth", "numpy_to_image", "camera_info_to_intrinsics", "make_camera_info",
-    "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
+    "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry", "matrix_to_tf_message",
     "pointcloud2_to_arrays", "arrays_to_pointcloud2", "IMAGE_ENCODINGS",
 ]
 
@@ -82,6 +82,9 @@ def _rosbags_types() -> types.SimpleNamespace:
         Quaternion=t["geometry_msgs/msg/Quaternion"],
         Odometry=t["nav_msgs/msg/Odometry"],
         String=t["std_msgs/msg/String"],
+        Transform=t["geometry_msgs/msg/Transform"],
+        TransformStamped=t["geometry_msgs/msg/TransformStamped"],
+        TFMessage=t["tf2_msgs/msg/TFMessage"],
     )
 
 
@@ -94,6 +97,8 @@ def _rclpy_types() -> types.SimpleNamespace:
         PoseStamped,
         PoseWithCovariance,
         Quaternion,
+        Transform,
+        TransformStamped,
         Twist,
         TwistWithCovariance,
         Vector3,
@@ -102,12 +107,17 @@ def _rclpy_types() -> types.SimpleNamespace:
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField, RegionOfInterest
     from std_msgs.msg import Header, String
 
+    try:  # geometry2's tf2_msgs: in every full ROS install, not among the PyPI wheels
+        from tf2_msgs.msg import TFMessage
+    except ImportError:
+        TFMessage = None
     return types.SimpleNamespace(
         typestore=None, Time=Time, Header=Header, Image=Image, CameraInfo=CameraInfo,
         RegionOfInterest=RegionOfInterest, PointField=PointField, PointCloud2=PointCloud2,
         Pose=Pose, PoseStamped=PoseStamped, PoseWithCovariance=PoseWithCovariance, Twist=Twist,
         TwistWithCovariance=TwistWithCovariance, Vector3=Vector3, Point=Point, Quaternion=Quaternion,
-        Odometry=Odometry, String=String,
+        Odometry=Odometry, String=String, Transform=Transform, TransformStamped=TransformStamped,
+        TFMessage=TFMessage,
     )
 
 
@@ -354,6 +364,17 @@ def matrix_to_odometry(T: np.ndarray, header: Any = None, child_frame_id: str = 
     return t.Odometry(header=_copy_header(header, backend), child_frame_id=child_frame_id,
                       pose=t.PoseWithCovariance(pose=_pose_msg(T, backend), covariance=cov),
                       twist=t.TwistWithCovariance(twist=t.Twist(linear=zero, angular=zero), covariance=cov))
+
+
+def matrix_to_tf_message(T: np.ndarray, header: Any, child_frame_id: str, backend: str = "auto") -> Any:
+    """``tf2_msgs/TFMessage`` with one transform ``header.frame_id`` -> ``child_frame_id`` (the camera pose)."""
+    t = msg_types(backend)
+    if t.TFMessage is None:
+        raise ConversionError("tf2_msgs is not installed (it comes with a full ROS 2 install)")
+    p = _pose_msg(T, backend)
+    tf = t.Transform(translation=t.Vector3(x=p.position.x, y=p.position.y, z=p.position.z), rotation=p.orientation)
+    return t.TFMessage(transforms=[t.TransformStamped(header=_copy_header(header, backend),
+                                                      child_frame_id=str(child_frame_id), transform=tf)])
 
 
 # ---------------------------------------------------------------------------------------------

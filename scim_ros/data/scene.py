@@ -31,15 +31,15 @@ from PIL import Image
 from scim_ros.data.atomic import atomic_write, atomic_write_bytes
 from scim_ros.data.classes import NUM_CLASSES, NYU40_NAMES
 from scim_ros.data.images import depth_to_metres, depth_to_mm
+from scim_ros.data.stamps import absolute_stamp, index_stamp
 from scim_ros.errors import SceneError, TruncatedSensError
 
 __all__ = [
     "Frame", "Scene", "SceneError", "TruncatedSensError", "read_label_map", "write_export", "write_sens",
-    "write_identity_label_map", "LABEL_MAP_NAME", "STAMP_HZ",
+    "write_identity_label_map", "LABEL_MAP_NAME",
 ]
 
 LABEL_MAP_NAME = "scannetv2-labels.combined.tsv"
-STAMP_HZ = 30.0  # stamp of frame i when a format has no timestamps: i / 30 s
 SENS_VERSION = 4
 COLOR_JPEG = 2
 DEPTH_ZLIB_USHORT = 1
@@ -61,10 +61,6 @@ class Frame:
 
 
 # --------------------------------------------------------------------------------------------- helpers
-
-def _index_stamp(index: int) -> int:
-    return int(round(index * 1e9 / STAMP_HZ))
-
 
 def scale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
     """Intrinsics of an image resized from ``src_wh`` to ``dst_wh`` (pixel-centre convention)."""
@@ -359,7 +355,8 @@ class _ExportScene(Scene):
             if self._inst_dir is not None:
                 inst = _read_index_png(self._inst_dir / f"{i}.png", "instance")
                 instances = _resize_nearest(inst, wh).astype(np.uint16)
-            yield Frame(index=i, stamp_ns=self._stamps.get(i, _index_stamp(i)), color=color,
+            yield Frame(index=i, stamp_ns=absolute_stamp(self._stamps[i]) if i in self._stamps else index_stamp(i),
+                        color=color,
                         depth=depth_to_metres(raw), pose=self._poses[i].copy(), K=self.K.copy(),
                         labels=labels, instances=instances)
 
@@ -401,7 +398,7 @@ class _SevenScenes(Scene):
         for i in self._indices:
             raw = _read_depth_png(self._depth[i])
             color = _resize_color(_read_color(self._file(i, "color.jpg")), wh)
-            yield Frame(index=i, stamp_ns=_index_stamp(i), color=color, depth=depth_to_metres(raw),
+            yield Frame(index=i, stamp_ns=index_stamp(i), color=color, depth=depth_to_metres(raw),
                         pose=self._poses[i].copy(), K=self.K.copy())
 
 
@@ -516,7 +513,7 @@ class _SensScene(Scene):
                     raise SceneError(f"{self.path}: frame {e.index}: depth has {len(draw)} bytes, expected "
                                      f"{2 * self.width * self.height}")
                 depth = np.frombuffer(draw, dtype="<u2").reshape(self.height, self.width)
-                stamp = e.stamp_us * 1000 if self._use_stamps else _index_stamp(e.index)
+                stamp = absolute_stamp(e.stamp_us * 1000) if self._use_stamps else index_stamp(e.index)
                 yield Frame(index=e.index, stamp_ns=int(stamp), color=_resize_color(im, wh),
                             depth=depth_to_metres(depth, self.depth_shift), pose=e.pose.copy(), K=self.K.copy())
 
@@ -605,8 +602,8 @@ def write_export(folder: str | os.PathLike, frames: Iterable[Frame], K_color: np
     try:
         for fr in frames:
             write_frame_files(tmp, fr, jpeg_quality)
-            if fr.stamp_ns != _index_stamp(fr.index):
-                stamps[fr.index] = int(fr.stamp_ns)
+            if absolute_stamp(fr.stamp_ns) != index_stamp(fr.index):
+                stamps[fr.index] = absolute_stamp(fr.stamp_ns)
         return finish_export(tmp, folder, K_color, K_depth, stamps, identity_label_map)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -17,6 +17,7 @@ from shared_data import shared_path
 from scim_ros.data import bag
 from scim_ros.data import conversions as cv
 from scim_ros.data.scene import Frame, Scene, write_export, write_sens
+from scim_ros.data.stamps import EPOCH_NS, absolute_stamp
 
 H, W, N = 48, 64, 12
 K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
@@ -50,11 +51,11 @@ class _ListScene:
 
 def _check_bag_equals_scene(path: Path, frames: list[Frame]) -> None:
     """Every message of the bag matches the scene frame with the same stamp."""
-    by_stamp = {f.stamp_ns: f for f in frames}
+    by_stamp = {absolute_stamp(f.stamp_ns): f for f in frames}
     seen: dict[str, int] = {}
     for topic, typ, stamp, msg in bag.read_messages(path):
         fr = by_stamp[stamp]
-        assert cv.stamp_to_ns(msg.header.stamp) == stamp
+        assert cv.stamp_to_ns((msg.transforms[0] if topic == "/tf" else msg).header.stamp) == stamp
         seen[topic] = seen.get(topic, 0) + 1
         if topic == "/camera/color/image_raw":
             assert msg.encoding == "rgb8" and msg.header.frame_id == "camera_color_optical_frame"
@@ -72,11 +73,15 @@ def _check_bag_equals_scene(path: Path, frames: list[Frame]) -> None:
         elif topic == "/scim/gt/labels":
             assert msg.encoding == "mono16"
             np.testing.assert_array_equal(cv.image_to_numpy(msg), fr.labels)
+        elif topic == "/tf":
+            (tf,) = msg.transforms
+            assert tf.header.frame_id == "map" and tf.child_frame_id == "camera_color_optical_frame"
+            np.testing.assert_allclose(cv.transform_to_matrix(tf.transform), fr.pose, atol=1e-5)
         else:
             raise AssertionError(f"unexpected topic {topic}")
     n = len(frames)
     want = {"/camera/color/image_raw": n, "/camera/depth/image_raw": n, "/camera/color/camera_info": n,
-            "/camera/pose": n}
+            "/camera/pose": n, "/tf": n}
     if frames[0].labels is not None:
         want["/scim/gt/labels"] = n
     assert seen == want
@@ -95,11 +100,12 @@ def test_convert_roundtrip_and_metadata(tmp_path: Path, storage: str) -> None:
                 "files", "custom_data", "ros_distro"):
         assert key in meta, key
     assert meta["version"] == 9 and meta["storage_identifier"] == storage
-    assert meta["message_count"] == 5 * N and meta["starting_time"]["nanoseconds_since_epoch"] == 5
+    assert meta["message_count"] == 6 * N and meta["starting_time"]["nanoseconds_since_epoch"] == EPOCH_NS + 5
+    assert meta["ros_distro"] == "jazzy" and meta["custom_data"]["scim.frames"] == str(N)
     assert meta["duration"]["nanoseconds"] == (N - 1) * 33_333_333
     ext = ".mcap" if storage == "mcap" else ".db3"
     assert meta["relative_file_paths"] == [f"b{ext}"] and (tmp_path / "b" / f"b{ext}").exists()
-    assert meta["files"][0]["path"] == f"b{ext}" and meta["files"][0]["message_count"] == 5 * N
+    assert meta["files"][0]["path"] == f"b{ext}" and meta["files"][0]["message_count"] == 6 * N
     for t in meta["topics_with_message_count"]:
         tm = t["topic_metadata"]
         assert t["message_count"] == N
@@ -271,3 +277,30 @@ def test_header_stamp_without_deserialising() -> None:
                             backend="rosbags")
     assert bag.header_stamp_ns(ts.serialize_cdr(msg, "sensor_msgs/msg/Image")) == 12_000_000_345
     assert bag.has_header("sensor_msgs/msg/Image") and not bag.has_header("std_msgs/msg/String")
+
+
+def test_converted_bag_reads_with_the_mcap_library(tmp_path: Path) -> None:
+    """An independent reader (mcap + mcap-ros2-support) sees every topic, real stamps and the camera TF."""
+    mcap_reader = pytest.importorskip("mcap.reader")
+    decoder = pytest.importorskip("mcap_ros2.decoder")
+    frames = _frames()
+    bag.convert_scene(_ListScene(frames), tmp_path / "b")
+    with open(tmp_path / "b" / "b.mcap", "rb") as f:
+        reader = mcap_reader.make_reader(f, decoder_factories=[decoder.DecoderFactory()])
+        summary = reader.get_summary()   # the seeking reader: summary, statistics and index are in place
+        assert summary is not None and summary.statistics.message_count == 6 * N
+        topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert topics["/tf"] == "tf2_msgs/msg/TFMessage" and topics["/camera/pose"] == "geometry_msgs/msg/PoseStamped"
+        seen: dict[str, list[int]] = {}
+        for _schema, channel, message, msg in reader.iter_decoded_messages():
+            header = msg.transforms[0].header if channel.topic == "/tf" else msg.header
+            stamp = header.stamp.sec * 10**9 + header.stamp.nanosec
+            assert stamp == message.log_time >= EPOCH_NS   # bag time = header time, never 0
+            seen.setdefault(channel.topic, []).append(stamp)
+            if channel.topic == "/tf":
+                tf = msg.transforms[0]
+                assert (tf.header.frame_id, tf.child_frame_id) == ("map", "camera_color_optical_frame")
+    assert all(len(v) == N for v in seen.values()) and len(seen) == 6
+    meta = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    stamps = seen["/camera/color/image_raw"]
+    assert meta["duration"]["nanoseconds"] == stamps[-1] - stamps[0] == (N - 1) * 33_333_333

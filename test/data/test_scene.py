@@ -20,6 +20,7 @@ from scim_ros.data.scene import (
     write_export,
     write_sens,
 )
+from scim_ros.data.stamps import EPOCH_NS, absolute_stamp
 from scim_ros.synth.cache import cached_scene
 
 
@@ -58,7 +59,7 @@ def test_export_round_trip_of_synthetic_scene(synth_scene, tmp_path):
         assert np.max(np.abs(a.depth - b.depth)) <= 0.0005 + 1e-6
         np.testing.assert_array_equal(a.depth == 0, b.depth == 0)
         np.testing.assert_allclose(a.pose, b.pose, atol=1e-8)
-        assert a.stamp_ns == b.stamp_ns == round(a.index * 1e9 / 30)
+        assert a.stamp_ns == b.stamp_ns == EPOCH_NS + round(a.index * 1e9 / 30)   # never time 0
         assert np.mean(np.abs(a.color.astype(int) - b.color.astype(int))) < 6  # jpeg twice
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
 
@@ -151,7 +152,7 @@ def test_sens_round_trip(tmp_path):
     np.testing.assert_allclose(sc.K, K, atol=1e-4)
     back = list(sc.frames())
     for a, b in zip(frames, back):
-        assert a.index == b.index and b.stamp_ns == a.stamp_ns  # microsecond stamps survive
+        assert a.index == b.index and b.stamp_ns == absolute_stamp(a.stamp_ns)  # microsecond stamps survive
         assert np.max(np.abs(a.depth - b.depth)) <= 0.0005 + 1e-6
         np.testing.assert_array_equal(b.depth[0, :5], 0)
         np.testing.assert_allclose(a.pose, b.pose, atol=1e-6)

@@ -73,12 +73,23 @@ class Player:
         unknown = [t for t in topics if t not in self.info.topics]
         if unknown:
             raise ValueError(f"bag {cfg['bag']} has no topic {unknown} (it has {sorted(self.info.topics)})")
-        self.topics = topics
         self.total_frames = self.info.topics.get(cfg["frame_topic"], ("", 0))[1]
         if cfg["max_frames"] > 0:
             self.total_frames = min(self.total_frames, int(cfg["max_frames"]))
         qos = make_qos("reliable", int(cfg["qos_depth"]))
-        self.pubs = {t: node.create_publisher(message_class(self.info.topics[t][0]), t, qos) for t in topics}
+        self.pubs: dict[str, Any] = {}
+        self.not_played: dict[str, str] = {}   # topic -> why (a type this install lacks, e.g. tf2_msgs)
+        for t in topics:
+            try:
+                cls = message_class(self.info.topics[t][0])
+            except ValueError as exc:
+                if cfg["topics"]:   # asked for by name: an error
+                    raise
+                self.not_played[t] = str(exc)
+                self.log.warning(f"not playing {t}: {exc}")
+                continue
+            self.pubs[t] = node.create_publisher(cls, t, qos)
+        self.topics = list(self.pubs)
         self.clock_pub = None
         if cfg["publish_clock"]:
             from rosgraph_msgs.msg import Clock
@@ -212,11 +223,11 @@ class Player:
     # -- reporting
     def status(self, state: str) -> dict[str, Any]:
         dt = max(1e-9, time.monotonic() - self.t_start)
-        # "stage" as every node's /scim/status (runtime.StatusPublisher); "state" kept for older readers
+        # "stage" as every node's /scim/status (runtime.StatusPublisher) and "state"
         return {"node": self.node.get_name(), "stage": state, "state": state, "mode": self.cfg["mode"],
                 "bag": str(self.cfg["bag"]), "frames": self.frames, "total_frames": self.total_frames, "acknowledged": self.acked,
                 "in_flight": len(self.pending), "timeouts": self.timeouts, "messages": self.messages,
-                "unacknowledged": sorted(self.unacknowledged),
+                "unacknowledged": sorted(self.unacknowledged), "not_played": sorted(self.not_played),
                 "fps": round(self.frames / dt, 3), "seconds": round(dt, 3)}
 
     def _publish_status(self, state: str) -> None:
