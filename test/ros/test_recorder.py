@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from scim_ros.data import bag
 from scim_ros.data import conversions as cv
@@ -110,6 +111,21 @@ def test_records_until_player_done(small_bag: Path, tmp_path: Path) -> None:
     info = bag.bag_info(out)
     assert info.topics["/camera/pose"][1] == N and info.topics["/scim/status"][1] >= 1, f"{info.topics}\n{logs}"
     assert not bag.partial_path(out).exists()
+    # the bag keeps the QoS its publishers offered: /scim/status is latched (a replay latches it again)
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    qos = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"][0]["durability"]
+           for t in meta["topics_with_message_count"]}
+    assert qos == {"/camera/color/image_raw": "volatile", "/camera/pose": "volatile",
+                   "/scim/status": "transient_local"}, qos
+    assert meta["ros_distro"] == "jazzy"
+    # an independent reader sees the same messages at the same stamps
+    mcap_reader = pytest.importorskip("mcap.reader")
+    decoder = pytest.importorskip("mcap_ros2.decoder")
+    with open(next(out.glob("*.mcap")), "rb") as f:
+        got_mcap = [(m.log_time, msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) for _s, c, m, msg in
+                    mcap_reader.make_reader(f, decoder_factories=[decoder.DecoderFactory()]).iter_decoded_messages(
+                        topics=["/camera/color/image_raw"])]
+    assert [a for a, _ in got_mcap] == [b for _, b in got_mcap] == [s for s, _ in want]
 
 
 @pytest.mark.slow

@@ -22,6 +22,7 @@ import threading
 import time
 from typing import Any
 
+from scim_ros.data.bag import default_qos
 from scim_ros.ros.nodes.player_node import message_class, split_topic_spec
 from scim_ros.ros.params import declare
 from scim_ros.ros.qos import make_qos, status_qos
@@ -69,6 +70,8 @@ class Recorder:
         self.writer = RecordingWriter(cfg["bag"], storage=cfg["storage"], force=bool(cfg["force"]), flush_every_s=0)
         self._opened = threading.Event()
         self.qos = make_qos("reliable", int(cfg["qos_depth"]))
+        self.latched_qos = make_qos("reliable", int(cfg["qos_depth"]), "transient_local")
+        self.added: set[str] = set()
         self.q: queue.Queue = queue.Queue(maxsize=max(1, int(cfg["queue_size"])))
         self.subs: dict[str, Any] = {}
         self.types: dict[str, str] = {}
@@ -107,10 +110,18 @@ class Recorder:
         self.types[topic] = typ
         self.counts.setdefault(topic, 0)
         header = self.cfg["timestamp"] == "header" and has_header(typ)
-        self.q.put(("add", topic, typ, 0, b""))
+        # a latched publisher (transient-local) is subscribed to as such, so its last message is recorded too
+        qos = self.latched_qos if self.offered_latched(topic) else self.qos
         self.subs[topic] = self.node.create_subscription(
-            cls, topic, lambda raw, t=topic, h=header: self._on_msg(t, h, raw), self.qos, raw=True)
+            cls, topic, lambda raw, t=topic, h=header: self._on_msg(t, h, raw), qos, raw=True)
         self.log.info(f"recording {topic} [{typ}]")
+
+    def offered_latched(self, topic: str) -> bool:
+        """Whether every publisher of ``topic`` offers transient-local durability (as the bag will say)."""
+        from rclpy.qos import DurabilityPolicy
+
+        infos = self.node.get_publishers_info_by_topic(topic)
+        return bool(infos) and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
 
     def _subscribe_known(self) -> None:
         for topic, typ in self.wanted.items():
@@ -143,6 +154,9 @@ class Recorder:
                 stamp = None
         if stamp is None:
             stamp = self.node.get_clock().now().nanoseconds
+        if topic not in self.added:   # the bag's topic keeps the QoS its publishers offer (known once one sent)
+            self.added.add(topic)
+            self.q.put(("add", topic, self.types[topic], int(self.offered_latched(topic)), b""))
         try:
             self.q.put(("msg", topic, self.types[topic], stamp, raw), timeout=float(self.cfg["queue_block_s"]))
         except queue.Full:
@@ -177,6 +191,7 @@ class Recorder:
     def _write_loop(self) -> None:
         period = float(self.cfg["flush_period_s"])
         last = time.monotonic()
+        written: set[str] = set()
         try:
             self.writer.open()
         except BaseException as exc:
@@ -192,10 +207,14 @@ class Recorder:
                     item = None
                 if item is not None:
                     if item[0] == "end":
+                        for topic, typ in self.types.items():   # subscribed, never heard: still in the bag
+                            if topic not in written:
+                                self.writer.add_topic(topic, typ)
                         break
                     kind, topic, typ, stamp, raw = item
-                    if kind == "add":
-                        self.writer.add_topic(topic, typ)
+                    if kind == "add":   # ``stamp`` holds whether the publishers are latched
+                        self.writer.add_topic(topic, typ, qos=default_qos(transient_local=bool(stamp)))
+                        written.add(topic)
                     else:
                         self.writer.write_raw(topic, stamp, raw, typ)
                 if period > 0 and time.monotonic() - last >= period:
