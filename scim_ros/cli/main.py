@@ -11,6 +11,7 @@ import sys
 COMMANDS: dict[str, str] = {
     "synth": "generate synthetic ScanNet-format scenes with ground truth",
     "convert": "convert a ScanNet scene folder or .sens file to a rosbag2",
+    "recover": "turn an interrupted recording (BAG.partial) into a complete bag",
     "launch": "start the node graph from a YAML config (one process per node)",
     "pretrain": "train the base segmentation model on synthetic scenes",
     "discover": "cluster a finished trajectory and compile pseudo-labels (offline, on a bag)",

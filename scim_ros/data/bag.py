@@ -473,8 +473,10 @@ class RecoveryReport:
     source: Path
 
 
-def _salvage(partial: Path) -> tuple[str, Iterator[tuple[str, str, str | None, int, bytes]]]:
-    """Storage kind and an iterator of ``(topic, msgtype, msgdef, stamp_ns, data)`` of a partial bag."""
+def _salvage(partial: Path) -> tuple[str, Iterator[tuple[str, str, str | None, int, bytes]], dict[str, bool]]:
+    """Storage kind, an iterator of ``(topic, msgtype, msgdef, stamp_ns, data)`` of a partial bag and, filled
+    while it runs, whether each topic was recorded with transient-local QoS (its offered profile)."""
+    latched: dict[str, bool] = {}
     files = sorted(p for p in partial.rglob("*") if p.suffix in (".mcap", ".db3"))
     if not files:
         raise BagError(f"interrupted recording {partial} holds no .mcap or .db3 file")
@@ -489,15 +491,18 @@ def _salvage(partial: Path) -> tuple[str, Iterator[tuple[str, str, str | None, i
                 elif rec[0] == "channel":
                     name, msgdef = schemas.get(rec[2], ("", ""))
                     chans[rec[1]] = (rec[3], name, msgdef)
+                    latched[rec[3]] = "transient_local" in str((rec[5] or {}).get("offered_qos_profiles", ""))
                 elif rec[0] == "message" and rec[1] in chans:
                     topic, msgtype, msgdef = chans[rec[1]]
                     yield topic, msgtype, msgdef, rec[2], rec[3]
-        return "mcap", it()
+        return "mcap", it(), latched
 
     def it_sql() -> Iterator[tuple[str, str, str | None, int, bytes]]:
         try:
             con = sqlite3.connect(f"file:{f}", uri=True)  # rolls a hot journal back to the last commit
-            topics = {r[0]: (r[1], r[2]) for r in con.execute("SELECT id, name, type FROM topics")}
+            rows = list(con.execute("SELECT id, name, type, offered_qos_profiles FROM topics"))
+            topics = {r[0]: (r[1], r[2]) for r in rows}
+            latched.update({r[1]: "transient_local" in str(r[3] or "") for r in rows})
             defs = {}
             try:
                 defs = {r[0]: r[1] for r in con.execute(
@@ -510,7 +515,7 @@ def _salvage(partial: Path) -> tuple[str, Iterator[tuple[str, str, str | None, i
             con.close()
         except sqlite3.Error as exc:
             raise BagError(f"interrupted recording {partial}: sqlite3 file {f.name} is unreadable: {exc}") from exc
-    return "sqlite3", it_sql()
+    return "sqlite3", it_sql(), latched
 
 
 def recover(partial: str | os.PathLike, out: str | os.PathLike | None = None, keep_partial: bool = False,
@@ -526,16 +531,19 @@ def recover(partial: str | os.PathLike, out: str | os.PathLike | None = None, ke
         p = partial_path(p)
     if not p.is_dir():
         raise BagError(f"no interrupted recording at {p}")
+    if not p.name.endswith(".partial") and (p / "metadata.yaml").exists():
+        raise BagError(f"{p} is a complete bag: there is nothing to recover")
     target = Path(out) if out is not None else p.with_name(p.name[: -len(".partial")] if p.name.endswith(".partial")
                                                            else p.name + ".recovered")
-    storage, msgs = _salvage(p)
+    storage, msgs, latched = _salvage(p)
     counts: dict[str, int] = {}
     w = BagWriter(target, storage=storage, force=force,
                   custom_data={"recovered_from": p.name, "recovered_at": f"{time.time():.3f}"}).open()
     try:
         for topic, msgtype, msgdef, stamp, data in msgs:
             if topic not in counts:
-                w.add_topic(topic, msgtype, msgdef=msgdef or None)
+                w.add_topic(topic, msgtype, qos=default_qos(transient_local=latched.get(topic, False)),
+                            msgdef=msgdef or None)
                 counts[topic] = 0
             w.write_raw(topic, stamp, data)
             counts[topic] += 1
@@ -609,7 +617,7 @@ def read_raw(bag: str | os.PathLike, topics: Iterable[str] | None = None,
     want = set(topics) if topics is not None else None
     if allow_incomplete and (path.name.endswith(".partial") or (not path.exists() and partial_path(path).exists())):
         p = path if path.name.endswith(".partial") else partial_path(path)
-        _, msgs = _salvage(p)
+        _, msgs, _latched = _salvage(p)
         for topic, msgtype, _d, stamp, data in msgs:
             if want is None or topic in want:
                 yield topic, msgtype, stamp, data

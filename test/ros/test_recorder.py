@@ -181,8 +181,18 @@ def test_sigkill_mid_recording_is_marked_incomplete_and_recoverable(small_bag: P
     assert len(partial) >= 20
     want = dict(images(small_bag))
     assert all(np.array_equal(a, want[s]) for s, a in partial)
-    rep = bag.recover(out)
-    assert rep.messages == len(partial) and bag.bag_info(out).message_count == len(partial)
+    # `scim recover` makes it a complete bag that the seeking mcap reader (summary, index) and rosbags open
+    mcap_reader = pytest.importorskip("mcap.reader")
+    with open(next(part.rglob("*.mcap")), "rb") as f, pytest.raises(Exception):
+        mcap_reader.SeekingReader(f).get_summary()   # the partial file has no summary: a seeking reader fails
+    from scim_ros.cli import recover
+
+    assert recover.main([str(out)]) == 0
+    assert not part.exists() and bag.bag_info(out).message_count == len(partial)
+    with open(next(out.glob("*.mcap")), "rb") as f:
+        summary = mcap_reader.make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == len(partial)
+    assert recover.main([str(out)]) == 1   # nothing left to recover: a one-line error
 
 
 def test_done_flags_on_the_stop_topic() -> None:
