@@ -183,7 +183,9 @@ def test_sigkill_mid_recording_is_marked_incomplete_and_recoverable(small_bag: P
     assert all(np.array_equal(a, want[s]) for s, a in partial)
     # `scim recover` makes it a complete bag that the seeking mcap reader (summary, index) and rosbags open
     mcap_reader = pytest.importorskip("mcap.reader")
-    with open(next(part.rglob("*.mcap")), "rb") as f, pytest.raises(Exception):
+    from mcap.exceptions import McapError
+
+    with open(next(part.rglob("*.mcap")), "rb") as f, pytest.raises(McapError):
         mcap_reader.SeekingReader(f).get_summary()   # the partial file has no summary: a seeking reader fails
     from scim_ros.cli import recover
 
