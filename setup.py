@@ -15,9 +15,10 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
-        ("share/" + package_name + "/config", glob("scim_ros/config/*.yaml") + glob("scim_ros/config/*.xml")),
+        ("share/" + package_name + "/config",
+         glob("scim_ros/config/*.yaml") + glob("scim_ros/config/*.xml") + glob("scim_ros/config/*.rviz")),
     ],
-    package_data={"scim_ros": ["models/*.pt", "models/*.json", "config/*.yaml", "config/*.xml"]},
+    package_data={"scim_ros": ["models/*.pt", "models/*.json", "config/*.yaml", "config/*.xml", "config/*.rviz"]},
     include_package_data=True,
     python_requires=">=3.10",
     install_requires=[

@@ -143,7 +143,7 @@ def check_tree(mode: str, ws: Path, scripts: dict[str, str], runpy_: str, pytest
     report(marker.is_file(), f"[{mode}] ament index marker share/ament_index/resource_index/packages/{PKG}")
     report((share / "package.xml").is_file() and filecmp.cmp(share / "package.xml", src / "package.xml", shallow=False),
            f"[{mode}] share/{PKG}/package.xml")
-    for sub, pats in (("launch", ("*.py",)), ("config", ("*.yaml", "*.xml"))):
+    for sub, pats in (("launch", ("*.py",)), ("config", ("*.yaml", "*.xml", "*.rviz"))):
         want = sorted(p.name for pat in pats for p in (src / sub).glob(pat))
         got = sorted(p.name for p in (share / sub).iterdir()) if (share / sub).is_dir() else []
         report(bool(want) and set(want) <= set(got), f"[{mode}] share/{PKG}/{sub}/ has {', '.join(want)}",

@@ -24,7 +24,8 @@ __all__ = [
     "ConversionError", "msg_types", "stamp_to_ns", "ns_to_stamp", "make_header",
     "image_to_numpy", "image_to_rgb", "image_to_depth", "numpy_to_image", "camera_info_to_intrinsics", "make_camera_info",
     "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
-    "pointcloud2_to_arrays", "arrays_to_pointcloud2", "IMAGE_ENCODINGS",
+    "pointcloud2_to_arrays", "arrays_to_pointcloud2", "pointcloud2_layout", "pack_rgb", "unpack_rgb",
+    "IMAGE_ENCODINGS",
 ]
 
 
@@ -362,48 +363,125 @@ _PF = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 _PF_INV = {np.dtype(v).str[1:]: k for k, v in _PF.items()}
 
 
+def pointcloud2_layout(fields: dict[str, np.dtype]) -> tuple[dict[str, int], int]:
+    """Offsets and ``point_step`` of fields written in this order: each field sits at the next offset
+    that is a multiple of its size (a float32 at a multiple of 4, a uint16 at a multiple of 2), and
+    ``point_step`` is a multiple of 4 and of the largest field (padding bytes are zero).
+
+    Why: RViz, PCL and Foxglove read the fields by offset, and the float32 ``rgb`` field by casting; an
+    unaligned layout (the old 22-byte point with a float32 at offset 14) is what such readers get wrong."""
+    offsets, end, widest = {}, 0, 4
+    for name, dt in fields.items():
+        size = np.dtype(dt).itemsize
+        offsets[name] = -(-end // size) * size
+        end = offsets[name] + size
+        widest = max(widest, size)
+    return offsets, -(-end // widest) * widest
+
+
+def pack_rgb(colors: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` uint8 RGB to the float32 ``rgb`` field of RViz and PCL: the uint32 ``0x00RRGGBB``
+    bit pattern stored in a float32 (RViz's "RGB8" colour transformer reads it)."""
+    c = np.asarray(colors)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ConversionError(f"PointCloud2 field 'rgb' needs (N, 3) colours, got shape {c.shape}")
+    if c.dtype != np.uint8:
+        if not np.issubdtype(c.dtype, np.integer) or (c.size and (c.min() < 0 or c.max() > 255)):
+            raise ConversionError(f"PointCloud2 field 'rgb' needs uint8 colours 0..255, got {c.dtype}")
+        c = c.astype(np.uint8)
+    c = c.astype(np.uint32)
+    return ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4").view("<f4").astype(np.float32)
+
+
+def unpack_rgb(rgb: np.ndarray) -> np.ndarray:
+    """The float32 (or uint32) ``rgb`` field back to ``(N, 3)`` uint8 RGB (the inverse of :func:`pack_rgb`)."""
+    v = np.asarray(rgb)
+    if v.ndim != 1 or v.dtype.itemsize != 4 or v.dtype.kind not in "fui":
+        raise ConversionError(f"PointCloud2 field 'rgb' must be a 1-D 4-byte field, got {v.dtype} {v.shape}")
+    u = np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("=")).view(np.uint32)  # the bits, not the value
+    return np.stack([(u >> 16) & 0xFF, (u >> 8) & 0xFF, u & 0xFF], axis=1).astype(np.uint8)
+
+
 def arrays_to_pointcloud2(fields: dict[str, np.ndarray], header: Any = None, backend: str = "auto") -> Any:
-    """Named 1-D arrays of equal length (any numeric dtype of PointField) to a PointCloud2."""
+    """Named 1-D arrays of equal length (any numeric dtype of PointField) to a PointCloud2 (one row,
+    little-endian), laid out by :func:`pointcloud2_layout`: every field aligned to its size, zero padding."""
     if not fields:
         raise ConversionError("PointCloud2 needs at least one field")
-    n = {len(np.asarray(v)) for v in fields.values()}
-    if len(n) != 1:
-        raise ConversionError(f"PointCloud2 fields have different lengths: {sorted(n)}")
-    count = n.pop()
-    dtype = np.dtype([(k, np.asarray(v).dtype.newbyteorder("<")) for k, v in fields.items()])
-    rec = np.empty(count, dtype=dtype)
+    arrays: dict[str, np.ndarray] = {}
+    count = None
+    for k, v in fields.items():
+        if not isinstance(k, str) or not k:
+            raise ConversionError(f"PointCloud2 field name {k!r} is not a non-empty string")
+        a = np.asarray(v)
+        if a.ndim != 1:
+            raise ConversionError(f"PointCloud2 field {k!r} must be 1-D, got shape {a.shape}")
+        if _PF_INV.get(a.dtype.str[1:]) is None:
+            raise ConversionError(f"PointCloud2 field {k!r} has unsupported dtype {a.dtype}")
+        if count is None:
+            first, count = k, len(a)
+        elif len(a) != count:
+            raise ConversionError(f"PointCloud2 fields have different lengths: field {k!r} has {len(a)} points, "
+                                  f"{first!r} has {count}")
+        arrays[k] = a
+    offsets, step = pointcloud2_layout({k: a.dtype for k, a in arrays.items()})
+    dtype = np.dtype({"names": list(arrays), "formats": [a.dtype.newbyteorder("<") for a in arrays.values()],
+                      "offsets": [offsets[k] for k in arrays], "itemsize": step})
+    rec = np.zeros(count, dtype=dtype)  # zeros: the padding bytes are defined
     t = msg_types(backend)
     pfs = []
-    for k, v in fields.items():
-        v = np.asarray(v)
-        code = _PF_INV.get(v.dtype.str[1:])
-        if code is None:
-            raise ConversionError(f"PointCloud2 field {k!r} has unsupported dtype {v.dtype}")
-        rec[k] = v
-        pfs.append(t.PointField(name=k, offset=dtype.fields[k][1], datatype=code, count=1))
+    for k, a in arrays.items():
+        rec[k] = a
+        pfs.append(t.PointField(name=k, offset=offsets[k], datatype=_PF_INV[a.dtype.str[1:]], count=1))
     data = rec.view(np.uint8).reshape(-1)
     if not _is_rosbags(t):
         data = data.tobytes()
     return t.PointCloud2(header=_copy_header(header, backend), height=1, width=count, fields=pfs,
-                         is_bigendian=False, point_step=dtype.itemsize, row_step=dtype.itemsize * count,
-                         data=data, is_dense=True)
+                         is_bigendian=False, point_step=step, row_step=step * count, data=data, is_dense=True)
 
 
 def pointcloud2_to_arrays(msg: Any) -> dict[str, np.ndarray]:
-    """PointCloud2 to named 1-D arrays (copies), for any field layout and padding."""
-    n = int(msg.width) * int(msg.height)
-    step = int(msg.point_step)
+    """PointCloud2 to named arrays (copies; ``(N, count)`` for a field with ``count > 1``), for any field
+    layout, padding and row padding. An inconsistent message (a field that overlaps another or ends
+    beyond ``point_step``, a repeated name, a ``row_step`` or data size that does not fit) is a
+    :class:`ConversionError` naming the field."""
+    w, h, step, row_step = int(msg.width), int(msg.height), int(msg.point_step), int(msg.row_step)
+    n = w * h
+    if w < 0 or h < 0 or step < 0 or (n > 0 and step == 0):
+        raise ConversionError(f"PointCloud2 size {w}x{h} with point_step {step} is invalid")
+    if row_step < w * step:
+        raise ConversionError(f"PointCloud2.row_step {row_step} is smaller than width*point_step = {w}*{step}")
     buf = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, (bytes, np.ndarray)) else msg.data, np.uint8)
-    if buf.size != n * step and buf.size != int(msg.row_step) * int(msg.height):
-        raise ConversionError(f"PointCloud2.data has {buf.size} bytes, expected {n} points x {step}")
+    if buf.size != row_step * h and not (h == 1 and buf.size == n * step):
+        raise ConversionError(f"PointCloud2.data has {buf.size} bytes, expected row_step*height = {row_step}*{h} "
+                              f"= {row_step * h} ({n} points x {step})")
     order = ">" if msg.is_bigendian else "<"
-    names, formats, offsets = [], [], []
+    names: list[str] = []
+    formats: list[Any] = []
+    offsets: list[int] = []
+    spans: list[tuple[int, int, str]] = []
     for f in msg.fields:
-        if int(f.datatype) not in _PF:
-            raise ConversionError(f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}")
-        names.append(str(f.name))
-        formats.append(order + _PF[int(f.datatype)] if int(f.count) == 1 else (order + _PF[int(f.datatype)], int(f.count)))
-        offsets.append(int(f.offset))
-    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
-    rec = buf[: n * step].view(dt)
-    return {k: np.array(rec[k]) for k in names}
+        name, off, cnt, code = str(f.name), int(f.offset), int(f.count), int(f.datatype)
+        if code not in _PF:
+            raise ConversionError(f"PointCloud2 field {name!r} has unknown datatype {code}")
+        if name in names:
+            raise ConversionError(f"PointCloud2 field {name!r} appears twice")
+        if cnt < 1:
+            raise ConversionError(f"PointCloud2 field {name!r} has count {cnt}, expected >= 1")
+        end = off + np.dtype(_PF[code]).itemsize * cnt
+        if off < 0 or end > step:
+            raise ConversionError(f"PointCloud2 field {name!r} (bytes {off}..{end}) does not fit point_step {step}")
+        for a, b, other in spans:
+            if off < b and a < end:
+                raise ConversionError(f"PointCloud2 field {name!r} (bytes {off}..{end}) overlaps field "
+                                      f"{other!r} (bytes {a}..{b})")
+        spans.append((off, end, name))
+        names.append(name)
+        formats.append(order + _PF[code] if cnt == 1 else (order + _PF[code], cnt))
+        offsets.append(off)
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": max(step, 1)})
+    if n == 0:
+        rec = np.zeros(0, dt)
+    else:
+        rows = buf.reshape(1, -1) if buf.size == n * step else buf.reshape(h, row_step)[:, : w * step]
+        rec = np.ascontiguousarray(rows).reshape(-1).view(dt)
+    return {k: np.array(rec[k]).astype(rec.dtype[k].base.newbyteorder("=")) for k in names}

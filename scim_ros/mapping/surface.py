@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from scim_ros.data.classes import palette
+from scim_ros.data.conversions import pack_rgb
 from scim_ros.mapping.semantics import counts_int32, voxel_semantics
 from scim_ros.mapping.volume import TsdfVolume
 from scim_ros.mapping.voxels import block_code, local_coords
@@ -50,12 +52,25 @@ class Surface:
         ok = (len(self) > 0) & (self.voxel_ids[pos] == ids) if len(self) else np.zeros(ids.shape, bool)
         return np.where(ok, pos, -1)
 
-    def pointcloud_fields(self) -> dict[str, np.ndarray]:
-        """Fields of the ``/scim/map/voxels`` PointCloud2 (for ``conversions.arrays_to_pointcloud2``)."""
+    def pointcloud_fields(self, map_colors: bool = False) -> dict[str, np.ndarray]:
+        """Fields of the ``/scim/map/voxels`` PointCloud2, in their order (for
+        ``conversions.arrays_to_pointcloud2``, which aligns each to its size): ``x, y, z`` float32 at
+        0/4/8, ``rgb`` float32 at 12 (the packed ``0x00RRGGBB`` of RViz's "RGB8" and PCL), ``label``
+        uint32 at 16 (PCL's type for ``label``), ``uncertainty`` and ``weight`` float32 at 20/24;
+        ``point_step`` 28.
+
+        ``rgb`` is the integrated colour with ``map_colors`` (a map fed colour frames), else the class
+        palette of ``label`` (``classes.palette``; id 0, no votes, is black)."""
+        if map_colors:
+            colors = self.colors
+        else:
+            pal = palette(max(256, int(self.labels.max(initial=0)) + 1))
+            colors = pal[self.labels.astype(np.int64)]
         return {
             "x": self.points[:, 0].astype(np.float32), "y": self.points[:, 1].astype(np.float32),
-            "z": self.points[:, 2].astype(np.float32), "label": self.labels.astype(np.uint16),
-            "uncertainty": self.uncertainty.astype(np.float32), "weight": self.weight.astype(np.float32),
+            "z": self.points[:, 2].astype(np.float32), "rgb": pack_rgb(colors),
+            "label": self.labels.astype(np.uint32), "uncertainty": self.uncertainty.astype(np.float32),
+            "weight": self.weight.astype(np.float32),
         }
 
 

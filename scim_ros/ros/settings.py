@@ -95,7 +95,7 @@ class MappingNodeSettings:
     sync_max_pending: int = setting(60, 'most frames waiting for their other parts (oldest dropped first)')
     camera_info_sync: str = setting('exact', "'exact': camera info of the same stamp; 'latest': the latest camera info")
     integrate_queue: int = setting(30, 'synchronised frames waiting for integration (oldest dropped first)')
-    publish_period_s: float = setting(1.0, 'seconds between /scim/map/voxels messages (0 = never)')
+    publish_period_s: float = setting(1.0, 'seconds between checks for a changed map to publish on /scim/map/voxels (latched): it goes out while somebody subscribes, else once it did not change for a period (0 = only at /scim/finalize)')
     voxels_weight_threshold: float = setting(1.0, 'TSDF weight a voxel needs to be published')
     voxels_max_duty: float = setting(0.1, 'most share of the time spent on /scim/map/voxels (the extraction takes CPU from integration): after a message that took t s the next waits at least t * (1 / duty - 1) s, whatever publish_period_s says; 1 = no limit')
     map_path: str = setting('', 'file of the save / load services (.npz); empty = the services answer failure', read_only=True)

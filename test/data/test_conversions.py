@@ -180,6 +180,106 @@ def test_pointcloud2_roundtrip(backend: str) -> None:
         cv.pointcloud2_to_arrays(msg)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_pointcloud2_fields_are_aligned_to_their_size(backend: str) -> None:
+    """Each field at a multiple of its size, point_step a multiple of 4 (and of the widest field), zero
+    padding; the reader takes the padding out again (through the wire format)."""
+    n = 5
+    fields = {"a": np.arange(n, dtype=np.uint8), "x": np.linspace(0, 1, n, dtype=np.float32),
+              "label": np.arange(n, dtype=np.uint16), "u": np.full(n, 0.5, np.float32),
+              "d": np.arange(n, dtype=np.float64), "b": np.arange(n, dtype=np.int8)}
+    assert cv.pointcloud2_layout({k: v.dtype for k, v in fields.items()}) == (
+        {"a": 0, "x": 4, "label": 8, "u": 12, "d": 16, "b": 24}, 32)
+    msg = _serialise_roundtrip(cv.arrays_to_pointcloud2(fields, backend=backend), backend,
+                               "sensor_msgs/msg/PointCloud2")
+    assert [(f.name, f.offset, f.count) for f in msg.fields] == [
+        ("a", 0, 1), ("x", 4, 1), ("label", 8, 1), ("u", 12, 1), ("d", 16, 1), ("b", 24, 1)]
+    assert msg.point_step == 32 and msg.row_step == 32 * n and len(bytes(msg.data)) == 32 * n
+    raw = np.frombuffer(bytes(msg.data), np.uint8).reshape(n, 32)
+    assert not raw[:, [1, 2, 3, 10, 11, 25, 26, 27, 28, 29, 30, 31]].any()  # padding is zero
+    out = cv.pointcloud2_to_arrays(msg)
+    for k, v in fields.items():
+        assert out[k].dtype == v.dtype
+        np.testing.assert_array_equal(out[k], v)
+    # float32 fields only: no padding at all, point_step = 4 x fields
+    msg = cv.arrays_to_pointcloud2({"x": fields["x"], "y": fields["u"], "z": fields["x"]}, backend=backend)
+    assert [f.offset for f in msg.fields] == [0, 4, 8] and msg.point_step == 12
+
+
+def test_pack_rgb_is_the_rviz_float_bit_pattern() -> None:
+    colors = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [1, 2, 3], [255, 255, 255], [0, 0, 0]], np.uint8)
+    rgb = cv.pack_rgb(colors)
+    assert rgb.dtype == np.float32 and np.isfinite(rgb).all()
+    np.testing.assert_array_equal(rgb.view(np.uint32), [0xFF0000, 0x00FF00, 0x0000FF, 0x010203, 0xFFFFFF, 0])
+    np.testing.assert_array_equal(cv.unpack_rgb(rgb), colors)
+    np.testing.assert_array_equal(cv.unpack_rgb(rgb.view(np.uint32)), colors)
+    np.testing.assert_array_equal(cv.unpack_rgb(rgb.astype(">f4")), colors)  # big-endian input: the same bits
+    np.testing.assert_array_equal(cv.pack_rgb(colors.astype(np.int64)), rgb)
+    # in a cloud: bytes 12..15 of each point are B, G, R, 0 (little-endian uint32 0x00RRGGBB)
+    msg = cv.arrays_to_pointcloud2({"x": np.zeros(6, np.float32), "y": np.zeros(6, np.float32),
+                                    "z": np.zeros(6, np.float32), "rgb": rgb}, backend="rosbags")
+    raw = np.frombuffer(bytes(msg.data), np.uint8).reshape(6, 16)
+    np.testing.assert_array_equal(raw[:, 12:15], colors[:, ::-1])
+    assert not raw[:, 15].any()
+    with pytest.raises(cv.ConversionError, match="'rgb'.*shape"):
+        cv.pack_rgb(np.zeros((4, 4), np.uint8))
+    with pytest.raises(cv.ConversionError, match="'rgb'.*0..255"):
+        cv.pack_rgb(np.full((2, 3), 256, np.int32))
+    with pytest.raises(cv.ConversionError, match="'rgb'"):
+        cv.unpack_rgb(np.zeros(3, np.float64))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_pointcloud2_rejects_inconsistent_input_naming_the_field(backend: str) -> None:
+    x = np.zeros(4, np.float32)
+    with pytest.raises(cv.ConversionError, match="'y' has 3 points, 'x' has 4"):
+        cv.arrays_to_pointcloud2({"x": x, "y": np.zeros(3, np.float32)}, backend=backend)
+    with pytest.raises(cv.ConversionError, match="'n' must be 1-D"):
+        cv.arrays_to_pointcloud2({"x": x, "n": np.zeros((4, 3), np.float32)}, backend=backend)
+    with pytest.raises(cv.ConversionError, match="'c' has unsupported dtype"):
+        cv.arrays_to_pointcloud2({"x": x, "c": np.zeros(4, np.complex64)}, backend=backend)
+    with pytest.raises(cv.ConversionError, match="name"):
+        cv.arrays_to_pointcloud2({"": x}, backend=backend)
+
+    def cloud(**kw):
+        msg = cv.arrays_to_pointcloud2({"x": x, "y": x, "z": x}, backend=backend)
+        t = cv.msg_types(backend)
+        for name, off in kw.items():
+            msg.fields.append(t.PointField(name=name, offset=off, datatype=7, count=1))
+        return msg
+
+    with pytest.raises(cv.ConversionError, match="'w' .*does not fit point_step 12"):
+        cv.pointcloud2_to_arrays(cloud(w=10))
+    with pytest.raises(cv.ConversionError, match="'w' .*overlaps field 'y'"):
+        cv.pointcloud2_to_arrays(cloud(w=6))
+    with pytest.raises(cv.ConversionError, match="'x' appears twice"):
+        cv.pointcloud2_to_arrays(cloud(x=0))
+    msg = cloud()
+    msg.row_step = 8
+    with pytest.raises(cv.ConversionError, match="row_step 8"):
+        cv.pointcloud2_to_arrays(msg)
+
+
+def test_pointcloud2_reader_takes_row_padding_and_unaligned_fields() -> None:
+    """Other publishers' clouds: two rows with padding at their ends, an unaligned float32."""
+    t = cv.msg_types("rosbags")
+    w, h, step, row_step = 3, 2, 7, 24
+    lab = np.arange(w * h, dtype=np.uint16)
+    val = np.linspace(-1, 1, w * h).astype(np.float32)
+    data = np.zeros((h, row_step), np.uint8)
+    for i in range(w * h):
+        r, c = divmod(i, w)
+        data[r, c * step: c * step + 2] = np.frombuffer(lab[i:i + 1].tobytes(), np.uint8)
+        data[r, c * step + 3: c * step + 7] = np.frombuffer(val[i:i + 1].tobytes(), np.uint8)
+    msg = t.PointCloud2(header=cv.make_header(0, "map", "rosbags"), height=h, width=w, is_bigendian=False,
+                        fields=[t.PointField(name="label", offset=0, datatype=4, count=1),
+                                t.PointField(name="v", offset=3, datatype=7, count=1)],
+                        point_step=step, row_step=row_step, data=data.reshape(-1), is_dense=True)
+    out = cv.pointcloud2_to_arrays(msg)
+    np.testing.assert_array_equal(out["label"], lab)
+    np.testing.assert_array_equal(out["v"], val)
+
+
 def test_backends_agree_on_the_wire() -> None:
     """A rosbags-built message deserialises in rclpy to the same content (bags played into ROS)."""
     from rclpy.serialization import deserialize_message

@@ -19,8 +19,11 @@ from box_room import (
 )
 from shared_data import shared_path
 
+from scim_ros.data import conversions as cv
+from scim_ros.data.classes import palette
 from scim_ros.errors import MapFullError, MapInputError
 from scim_ros.mapping.semantic_map import SemanticMap
+from scim_ros.mapping.surface import Surface
 from scim_ros.mapping.tensors import o3d_device
 from scim_ros.mapping.voxels import MAX_VOXEL_ID
 
@@ -150,8 +153,45 @@ def test_surface_fields(boxmap):
     assert np.median(np.abs(s.points[floor, 2])) < 0.2 * m.voxel_size
     assert np.median(s.normals[floor, 2]) > 0.95  # floor normals point up (into free space)
     f = s.pointcloud_fields()
-    assert set(f) == {"x", "y", "z", "label", "uncertainty", "weight"} and all(len(a) == n for a in f.values())
+    assert list(f) == ["x", "y", "z", "rgb", "label", "uncertainty", "weight"] and all(len(a) == n for a in f.values())
+    np.testing.assert_array_equal(cv.unpack_rgb(f["rgb"]), palette()[s.labels])  # no colour integrated: by class
     assert s.index_of(np.array([-1, s.voxel_ids[5]])).tolist() == [-1, 5]
+
+
+def _surface(labels: np.ndarray, colors: np.ndarray) -> Surface:
+    n = len(labels)
+    pts = np.arange(3 * n, dtype=np.float32).reshape(n, 3)
+    return Surface(points=pts, normals=np.zeros((n, 3), np.float32), voxel_ids=np.arange(n, dtype=np.int64),
+                   voxel_coords=np.zeros((n, 3), np.int64), labels=labels.astype(np.uint16),
+                   votes=np.ones(n, np.int32), uncertainty=np.linspace(0, 1, n).astype(np.float32),
+                   weight=np.full(n, 3.0, np.float32), colors=colors.astype(np.uint8))
+
+
+def test_surface_pointcloud_fields_layout_and_colours():
+    """The /scim/map/voxels layout: x y z rgb label uncertainty weight at 0 4 8 12 16 20 24, point_step 28;
+    rgb is the map's colour with map_colors, else the class palette (novel ids past 255 too, 0 black)."""
+    labels = np.array([0, 1, 5, 40, 41, 300])
+    colors = np.array([[10, 20, 30], [200, 100, 0], [1, 2, 3], [255, 255, 255], [0, 0, 0], [9, 8, 7]])
+    s = _surface(labels, colors)
+    f = s.pointcloud_fields()
+    assert {k: v.dtype for k, v in f.items()} == {
+        "x": np.float32, "y": np.float32, "z": np.float32, "rgb": np.float32, "label": np.uint32,
+        "uncertainty": np.float32, "weight": np.float32}
+    offsets, step = cv.pointcloud2_layout({k: v.dtype for k, v in f.items()})
+    assert offsets == {"x": 0, "y": 4, "z": 8, "rgb": 12, "label": 16, "uncertainty": 20, "weight": 24}
+    assert step == 28
+    pal = palette(301)
+    np.testing.assert_array_equal(cv.unpack_rgb(f["rgb"]), pal[labels])
+    assert cv.unpack_rgb(f["rgb"])[0].tolist() == [0, 0, 0]
+    np.testing.assert_array_equal(f["label"], labels)
+    np.testing.assert_array_equal(np.stack([f["x"], f["y"], f["z"]], 1), s.points)
+    np.testing.assert_array_equal(cv.unpack_rgb(s.pointcloud_fields(map_colors=True)["rgb"]), colors)
+    # through the message: the reader gives the same fields back
+    out = cv.pointcloud2_to_arrays(cv.arrays_to_pointcloud2(f, backend="rosbags"))
+    for k, v in f.items():
+        np.testing.assert_array_equal(out[k], v)
+    empty = _surface(np.zeros(0, int), np.zeros((0, 3), int)).pointcloud_fields()
+    assert cv.arrays_to_pointcloud2(empty, backend="rosbags").point_step == 28
 
 
 def test_surface_snapshot_is_a_copy_the_map_can_move_on_from():

@@ -238,7 +238,7 @@ def test_mapping_integrates_and_publishes_voxels(h):
     assert mapping.counters.get("label_pixels_out_of_range") == 3 * MH * (MW // 4)
     assert h.spin_until(lambda: len(voxels) > 0 and voxels[-1].width > 100, 10)
     arrays = cv.pointcloud2_to_arrays(voxels[-1])
-    assert set(arrays) == {"x", "y", "z", "label", "uncertainty", "weight"}
+    assert list(arrays) == ["x", "y", "z", "rgb", "label", "uncertainty", "weight"]
     assert np.all(np.abs(arrays["z"] - 1.0) < 0.11)  # the wall at 1 m
     assert set(np.unique(arrays["label"])) <= {0, 5}
     # the rendering of a keyframe sees the wall with its label
@@ -265,8 +265,97 @@ def test_mapping_burst_of_frames_keeps_every_frame(h):
     assert [cv.stamp_to_ns(m.header.stamp) for m in keyframes] == stamps
     snap = mapping.counters.snapshot()
     assert not {k: v for k, v in snap.items() if k.startswith("drop_") and v}, snap
-    # nobody subscribes to /scim/map/voxels here: the timer (every 0.2 s) extracts no surface
+    # nobody subscribes to /scim/map/voxels here: the map goes out once it stopped changing, and only once
+    assert h.spin_until(lambda: mapping.counters.get("voxel_msgs") == 1, 10), mapping.counters.snapshot()
+    h.spin_until(lambda: False, 0.6)  # three more timer periods: the same map is not sent again
+    assert mapping.counters.get("voxel_msgs") == 1
+
+
+VOXEL_LAYOUT = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("rgb", 12, 7), ("label", 16, 6), ("uncertainty", 20, 7),
+                ("weight", 24, 7)]  # (name, offset, PointField datatype: 7 FLOAT32, 6 UINT32)
+
+
+def color_frame(stamp_ns: int, rgb: tuple[int, int, int]) -> Image:
+    img = np.empty((MH, MW, 3), np.uint8)
+    img[:] = rgb
+    return cv.numpy_to_image(img, "rgb8", cv.make_header(stamp_ns, "camera", "rclpy"), "rclpy")
+
+
+@pytest.mark.parametrize("integrate_color", [False, True])
+def test_mapping_voxels_are_latched_for_a_late_subscriber(h, integrate_color):
+    """Nobody subscribes while the map is built: it still goes out (once it stopped changing) on the
+    transient-local topic, and a subscriber created afterwards gets it, with the aligned layout and an
+    rgb field of the map's colour (integrate_color) or of the class palette of the label."""
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from scim_ros.data.classes import palette
+
+    store, mapping, _rendering, pubs = start_mapping(h, integrate_color=integrate_color)
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    if integrate_color:
+        pubs["/camera/color/image_raw"] = h.pub("/camera/color/image_raw", Image)
+        h.wait_matched(pubs["/camera/color/image_raw"])
+    colour = (200, 30, 90)
+    for i, s in enumerate([5_000_000_000, 5_100_000_000]):
+        msgs = frame_msgs(s, x=0.02 * i)
+        if integrate_color:
+            msgs["/camera/color/image_raw"] = color_frame(s, colour)
+        send(pubs, msgs)
+    assert h.spin_until(lambda: len(keyframes) == 2, 30), mapping.counters.snapshot()
+    assert mapping.pub_voxels.get_subscription_count() == 0
+    assert h.spin_until(lambda: mapping.counters.get("voxel_msgs") == 1, 10), mapping.counters.snapshot()
+    info = h.probe.get_publishers_info_by_topic("/scim/map/voxels")
+    assert len(info) == 1 and info[0].qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert info[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    assert mapping.pub_voxels.qos_profile.depth == 1  # (the graph does not report a writer's history depth)
+
+    late = h.listen("/scim/map/voxels", PointCloud2, latched_qos())  # created after the message went out
+    assert h.spin_until(lambda: len(late) == 1, 10)
+    msg = late[0]
+    assert msg.header.frame_id == "map" and msg.width > 100 and msg.height == 1
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields] == VOXEL_LAYOUT
+    assert msg.point_step == 28 and msg.row_step == 28 * msg.width and not msg.is_bigendian
+    arrays = cv.pointcloud2_to_arrays(msg)
+    rgb = cv.unpack_rgb(arrays["rgb"])
+    labels = arrays["label"]
+    assert set(np.unique(labels)) == {0, 5}  # the novel id 41 of the left quarter did not vote
+    if integrate_color:
+        assert np.abs(rgb.astype(int) - colour).max() <= 1
+    else:
+        np.testing.assert_array_equal(rgb, palette()[labels])
+        assert (rgb[labels == 0] == 0).all() and (rgb[labels == 5] == palette()[5]).all()
+    h.spin_until(lambda: False, 0.5)
+    assert mapping.counters.get("voxel_msgs") == 1 and len(late) == 1  # the map did not change: not sent again
+
+
+def test_finalize_puts_the_final_map_on_the_latched_voxels(h):
+    """No voxel timer (publish_period_s 0) and no subscriber: /scim/finalize publishes the map once the
+    queued frames are integrated, before discovery (which fails here: no colour frame), so a viewer
+    opened after the run gets the final map."""
+    from geometry_msgs.msg import PoseStamped
+
+    from scim_ros.ros.nodes.discovery_node import DiscoveryNode
+
+    store, mapping, rendering, pubs = start_mapping(h, publish_period_s=0.0)
+    disc = h.add(DiscoveryNode(store, rendering, mapping, segmenter=object(), context=h.ctx,
+                               parameter_overrides=overrides(delta="1.0", drain_timeout_s=0.5)))
+    keyframes = h.listen("/scim/map/keyframes", PoseStamped)
+    status = h.listen("/scim/status", String, STATUS_QOS)
+    for i, s in enumerate([6_000_000_000, 6_100_000_000]):
+        send(pubs, frame_msgs(s, x=0.02 * i))
+    assert h.spin_until(lambda: len(keyframes) == 2, 30), mapping.counters.snapshot()
+    h.spin_until(lambda: False, 0.3)
     assert mapping.counters.get("voxel_msgs") == 0
+    cli = h.probe.create_client(Trigger, "/scim/finalize")
+    assert cli.wait_for_service(timeout_sec=5)
+    fut = cli.call_async(Trigger.Request())
+    assert h.spin_until(fut.done, 10) and fut.result().success, fut.result()
+    assert h.spin_until(lambda: any(d["stage"] == "failed" for d in statuses(status, "discovery")), 30)
+    assert mapping.counters.get("voxel_msgs") == 1 and disc.counters.get("error_final_voxels") == 0
+    late = h.listen("/scim/map/voxels", PointCloud2, latched_qos())
+    assert h.spin_until(lambda: len(late) == 1, 10)
+    assert late[0].width > 100 and [f.name for f in late[0].fields] == [n for n, _, _ in VOXEL_LAYOUT]
 
 
 def test_mapping_voxel_messages_keep_to_their_duty_share(h):

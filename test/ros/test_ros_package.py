@@ -84,7 +84,7 @@ def test_data_files_cover_share_tree() -> None:
     launch = sorted(str(p.relative_to(REPO)) for p in (REPO / "launch").glob("*.py"))
     assert launch and data[f"share/{PKG}/launch"] == launch
     config = sorted(str(p.relative_to(REPO)) for p in (REPO / "scim_ros" / "config").iterdir()
-                    if p.suffix in (".yaml", ".yml", ".xml"))
+                    if p.suffix in (".yaml", ".yml", ".xml", ".rviz"))
     assert launch_config_names() <= {Path(c).name for c in config}
     assert data[f"share/{PKG}/config"] == config, "every file in scim_ros/config/ must be installed to share/scim_ros/config"
     assert {"scim_ros.ros", "scim_ros.ros.nodes", "scim_ros.data", "scim_ros.discovery", "scim_ros.cli"} <= set(kw["packages"])

@@ -15,7 +15,8 @@ the checkpoint (``model_path``) during discovery.
 
 ``/scim/finalize`` (std_srvs/Trigger) answers at once -- ``success=True "started ..."``; ``False``
 while a run is going on ("already running") or before any frame was integrated -- and a worker
-thread then renders every keyframe (published on ``/scim/render/*``), builds the frame records,
+thread then waits for the queued frames to integrate, publishes the final map on the latched
+``/scim/map/voxels``, renders every keyframe (published on ``/scim/render/*``), builds the frame records,
 clusters and compiles pseudo-labels (``core.discovery.run_discovery``), with progress on
 ``/scim/status``. Only when the whole run succeeded it publishes one ``/scim/pseudolabels``
 (mono16) and one ``/scim/clusters`` (32SC1) image per frame (header of the colour frame), then
@@ -250,6 +251,7 @@ class DiscoveryNode(Node):
             self.status.publish("draining")
             if not self.mapping.drain(float(v["drain_timeout_s"])):
                 self.get_logger().warn("mapping queue did not drain in time; using the frames integrated so far")
+            self.publish_final_voxels()
         kfs = self.store.snapshot_keyframes()
         # the colour of the last frames may still be in this node's subscription queue
         end = time.monotonic() + float(v["drain_timeout_s"])
@@ -279,6 +281,16 @@ class DiscoveryNode(Node):
                                out_dir=out_dir, features_fn=segmenter_features_fn(self.segmenter))
         self.last_result = result
         return result, records
+
+    def publish_final_voxels(self) -> None:
+        """The end of the trajectory: the map as it is now on the latched ``/scim/map/voxels`` (unless that
+        version went out already), whoever subscribes, so a viewer opened after the run gets the final
+        map. A failure here is counted and logged; discovery goes on."""
+        try:
+            self.mapping.publish_voxels(force=True)
+        except Exception as e:
+            self.counters.inc("error_final_voxels")
+            self.get_logger().warn(f"publishing the final /scim/map/voxels failed: {type(e).__name__}: {e}")
 
     def publish_result(self, result: Any, records: list[Any]) -> None:
         """Pseudo-labels (+ clusters) per frame, then the classes (the 'complete' marker)."""

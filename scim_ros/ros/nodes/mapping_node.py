@@ -9,9 +9,11 @@ frames go through a bounded queue to a worker thread that calls ``SemanticMap.in
 frames (encodings, sizes, NaN poses, ``MapInputError``) and ``MapFullError`` are counted, never
 fatal, and never touch the map (the core validates before it writes).
 
-Publishes ``/scim/map/voxels`` (PointCloud2 x, y, z, label, uncertainty, weight) every
-``publish_period_s`` when the map changed and somebody subscribes (at most ``voxels_max_duty`` of the
-time; the map lock is held only to copy the grid's arrays, the surface is extracted from the copy),
+Publishes ``/scim/map/voxels`` (PointCloud2 x, y, z, rgb, label, uncertainty, weight, every field aligned;
+reliable, transient-local, depth 1, so a late subscriber such as RViz gets the last map) when the map
+changed: every ``publish_period_s`` while somebody subscribes, else once the map stopped changing for a
+period (the stream paused or ended), and at ``/scim/finalize`` -- at most ``voxels_max_duty`` of the time
+(the map lock is held only to copy the grid's arrays, the surface is extracted from the copy),
 and ``/scim/map/keyframes`` (PoseStamped, header of the frame) once per integrated frame -- the list
 of keyframes the finalize step renders, and the per-frame acknowledgement a lossless player can wait for.
 
@@ -45,7 +47,7 @@ from scim_ros.ros import poses, runtime, sync
 from scim_ros.ros.map_store import Keyframe, MapStore
 from scim_ros.ros.nodes.rendering_node import RenderingNode
 from scim_ros.ros.params import declare
-from scim_ros.ros.qos import make_qos, qos_from_params
+from scim_ros.ros.qos import latched_qos, make_qos, qos_from_params
 from scim_ros.ros.settings import node_settings
 
 NODE_NAME = "mapping"
@@ -115,13 +117,16 @@ class MappingNode(Node):
                 callback_group=self.stream_groups["color"])
         sub(CameraInfo, INFO_TOPIC, g("camera_info", self._on_info), qos,
             callback_group=self.stream_groups["camera_info"])
-        self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, make_qos("reliable", 1))
+        # latched: a subscriber that comes later (RViz opened after the run, ros2 topic echo --once) gets the last map
+        self.pub_voxels = self.create_publisher(PointCloud2, VOXELS_TOPIC, latched_qos())
         self.pub_keyframes = self.create_publisher(PoseStamped, KEYFRAMES_TOPIC, make_qos("reliable", 100))
         self.status = runtime.StatusPublisher(self, counters=self.counters)
         self._svc_cbg = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=self._svc_cbg)
         self.create_service(Trigger, LOAD_SERVICE, self._on_load, callback_group=self._svc_cbg)
         self._published_version = -1
+        self._voxels_seen_version = -1  # the map version the previous timed call saw (unchanged since: settled)
+        self._voxels_lock = threading.Lock()  # the timer and the finalize step may both publish
         self._voxels_not_before = 0.0  # perf_counter time before which no voxel message is built (duty limit)
         self._voxel_cbg = MutuallyExclusiveCallbackGroup()
         if float(v["publish_period_s"]) > 0:
@@ -232,36 +237,49 @@ class MappingNode(Node):
 
     # ------------------------------------------------------------------ outputs
     def publish_voxels(self, force: bool = False) -> int:
-        """Publish the map's surface voxels when the map changed and someone subscribes; returns the
-        number of points (-1: nothing sent). Only the copy of the grid's arrays holds the map lock
-        (``SemanticMap.surface_snapshot``: 22 of 83 ms per message in ``bench/bench_graph.py``); the
-        extraction works on the copy while frames integrate. It still takes CPU from them, so
+        """Publish the map's surface voxels on the latched ``/scim/map/voxels`` when the map changed since
+        the last message; returns the number of points (-1: nothing sent).
+
+        A timed call (``force`` false) sends when somebody subscribes, or when nobody does but the map did
+        not change since the previous call (the stream paused or ended: the latched message then holds the
+        final map for whoever subscribes later), and only after the duty wait. ``force`` (the finalize step)
+        skips those conditions and the wait, not the change check. Only the copy of the grid's arrays holds
+        the map lock (``SemanticMap.surface_snapshot``: 22 of 83 ms per message in ``bench/bench_graph.py``);
+        the extraction works on the copy while frames integrate. It still takes CPU from them, so
         ``voxels_max_duty`` caps the share of time spent here."""
-        t0 = time.perf_counter()
-        if not force:
-            if self.pub_voxels.get_subscription_count() == 0 or self.store.version == self._published_version:
+        with self._voxels_lock:
+            t0 = time.perf_counter()
+            current = self.store.version
+            if current == self._published_version:
+                self._voxels_seen_version = current
                 return -1
-            if t0 < self._voxels_not_before:  # a change to send, but not yet: counted
-                self.counters.inc("voxel_msgs_deferred")
-                return -1
-        with self.store.lock:
-            version = self.store.version
-            snapshot = self.store.map.surface_snapshot(float(self.values["voxels_weight_threshold"]))
-        t_lock = time.perf_counter()
-        surface = snapshot.surface()
-        del snapshot
-        t1 = time.perf_counter()
-        header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
-        self.pub_voxels.publish(cv.arrays_to_pointcloud2(surface.pointcloud_fields(), header, "rclpy"))
-        t2 = time.perf_counter()
-        self._published_version = version
-        self.counters.inc("voxel_msgs")
-        self.counters.inc("voxels_lock_ms", int(round(1000 * (t_lock - t0))))  # map locked for this long
-        self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # copy + extraction
-        self.counters.inc("voxels_publish_ms", int(round(1000 * (t2 - t1))))
-        duty = min(max(float(self.values["voxels_max_duty"]), 1e-3), 1.0)
-        self._voxels_not_before = t2 + (t2 - t0) * (1.0 / duty - 1.0)
-        return len(surface)
+            if not force:
+                settled = current == self._voxels_seen_version
+                self._voxels_seen_version = current
+                if not settled and self.pub_voxels.get_subscription_count() == 0:
+                    return -1
+                if t0 < self._voxels_not_before:  # a change to send, but not yet: counted
+                    self.counters.inc("voxel_msgs_deferred")
+                    return -1
+            with self.store.lock:
+                version = self.store.version
+                snapshot = self.store.map.surface_snapshot(float(self.values["voxels_weight_threshold"]))
+            t_lock = time.perf_counter()
+            surface = snapshot.surface()
+            del snapshot
+            t1 = time.perf_counter()
+            header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
+            fields = surface.pointcloud_fields(map_colors=bool(self.values["integrate_color"]))
+            self.pub_voxels.publish(cv.arrays_to_pointcloud2(fields, header, "rclpy"))
+            t2 = time.perf_counter()
+            self._published_version = version
+            self.counters.inc("voxel_msgs")
+            self.counters.inc("voxels_lock_ms", int(round(1000 * (t_lock - t0))))  # map locked for this long
+            self.counters.inc("voxels_surface_ms", int(round(1000 * (t1 - t0))))  # copy + extraction
+            self.counters.inc("voxels_publish_ms", int(round(1000 * (t2 - t1))))
+            duty = min(max(float(self.values["voxels_max_duty"]), 1e-3), 1.0)
+            self._voxels_not_before = t2 + (t2 - t0) * (1.0 / duty - 1.0)
+            return len(surface)
 
     def publish_status(self) -> None:
         with self.store.lock:
