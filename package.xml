@@ -18,6 +18,7 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <!-- optional at run time: only for pose_source: tf -->
   <exec_depend>tf2_ros</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
