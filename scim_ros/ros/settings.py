@@ -27,6 +27,10 @@ class PlayerSettings:
     mode: str = setting('lossless', "'lossless' (paced by wait_for_topics) or 'realtime' (bag time x rate)")
     rate: float = setting(1.0, 'realtime mode: playback speed factor')
     frame_topic: str = setting('/camera/color/image_raw', 'topic whose messages define frames')
+    require_topics: list[str] = setting(["/camera/color/image_raw", "/camera/depth/image_raw",
+                                         "/camera/color/camera_info", "/camera/pose"],
+                                        "topics the bag must hold, with messages, before the first frame is sent "
+                                        "(the graph's camera inputs; empty = no check)")
     wait_for_topics: list[str] = setting([], "lossless mode: outputs ('name' or 'name:pkg/msg/Type') whose header stamps acknowledge a frame; empty = no pacing (as fast as possible)")
     max_in_flight: int = setting(2, 'lossless mode: frames published but not yet acknowledged')
     frame_timeout_s: float = setting(30.0, 'lossless mode: release (and count) a frame not acknowledged in time')

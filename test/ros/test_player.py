@@ -190,6 +190,22 @@ def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -
     assert res.returncode == 1 and "mode" in res.stdout + res.stderr
 
 
+def test_a_bag_without_the_graphs_inputs_fails_at_once(small_bag: Path, tmp_path: Path) -> None:
+    """A bag without depth: an error naming the topic before the first frame, not a timeout per frame."""
+    no_depth = tmp_path / "no_depth"
+    with bag.BagWriter(no_depth) as w:
+        for topic, typ, _stamp, raw in bag.read_raw(small_bag):
+            if topic != "/camera/depth/image_raw":
+                if topic not in w.counts:
+                    w.add_topic(topic, typ)
+                w.write_raw(topic, _stamp, raw, typ)
+    t0 = time.monotonic()
+    res = run_player(f"bag:={no_depth}", "mode:=lossless", "wait_for_topics:=['/scim/map/keyframes']")
+    out = res.stdout + res.stderr
+    assert res.returncode == 1 and "/camera/depth/image_raw" in out and "require_topics" in out, out
+    assert time.monotonic() - t0 < 20 and "Traceback" not in out
+
+
 @pytest.mark.slow
 def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
     """A node with ``use_sim_time`` takes its time from the player's ``/clock`` (the bag's stamps), not the wall."""

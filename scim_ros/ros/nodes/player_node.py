@@ -73,6 +73,10 @@ class Player:
         unknown = [t for t in topics if t not in self.info.topics]
         if unknown:
             raise ValueError(f"bag {cfg['bag']} has no topic {unknown} (it has {sorted(self.info.topics)})")
+        missing = [t for t in cfg["require_topics"] if self.info.topics.get(t, ("", 0))[1] == 0]
+        if missing:   # fail in seconds, not after a frame timeout per frame
+            raise ValueError(f"bag {cfg['bag']} has no messages on {missing}, which the graph needs "
+                             f"(player.require_topics); it has {sorted(self.info.topics)}")
         self.total_frames = self.info.topics.get(cfg["frame_topic"], ("", 0))[1]
         if cfg["max_frames"] > 0:
             self.total_frames = min(self.total_frames, int(cfg["max_frames"]))
