@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import json
 import os
 import random
 import shutil
@@ -77,6 +78,9 @@ class LaunchConfig:
     domain_id: int | None = None
     discovery_range: str = "LOCALHOST"
     grace_period_s: float = 5.0
+    # look for nodes of the same names on the domain before starting: a second graph there would mix its
+    # frames with this one's without an error (seconds of listening; 0 = no check)
+    check_domain_s: float = 1.5
 
 
 def find_file(name: str, base: Path) -> Path:
@@ -218,7 +222,8 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
     dom = opts.get("domain_id")
     return LaunchConfig(path=path, nodes=nodes, transport=transport, domain_id=None if dom is None else int(dom),
                         discovery_range=str(opts.get("discovery_range", "LOCALHOST")),
-                        grace_period_s=float(opts.get("grace_period_s", 5.0)))
+                        grace_period_s=float(opts.get("grace_period_s", 5.0)),
+                        check_domain_s=float(opts.get("check_domain_s", 1.5)))
 
 
 def node_discovery_range(cfg: LaunchConfig) -> str:
@@ -301,6 +306,34 @@ def _set_pdeathsig() -> None:
         pass
 
 
+PROBE = """
+import json, sys, time
+import rclpy
+rclpy.init()
+node = rclpy.create_node("scim_launch_probe")
+names, t0 = set(), time.monotonic()
+while time.monotonic() - t0 < float(sys.argv[1]):
+    rclpy.spin_once(node, timeout_sec=0.1)
+    names |= {n for n, _ns in node.get_node_names_and_namespaces()}
+print(json.dumps(sorted(names - {"scim_launch_probe"})))
+"""
+
+
+def nodes_on_domain(env: dict[str, str], seconds: float) -> list[str] | None:
+    """Names of the ROS nodes already running on ``env``'s domain and transport (None: rclpy is missing here)."""
+    try:
+        res = subprocess.run([sys.executable, "-c", PROBE, str(seconds)], env=env, capture_output=True, text=True,
+                             timeout=seconds + 30)
+        return list(json.loads(res.stdout.strip().splitlines()[-1])) if res.returncode == 0 else None
+    except (subprocess.TimeoutExpired, ValueError, IndexError):
+        return None
+
+
+def ros_node_names(spec: NodeSpec) -> list[str]:
+    """The rclpy node names a process runs (a multi-node process: its ros_nodes)."""
+    return list(spec.ros_nodes) or [spec.name]
+
+
 class Launcher:
     """Runs a :class:`LaunchConfig`; :meth:`run` returns the exit code of the launch."""
 
@@ -324,6 +357,13 @@ class Launcher:
         self.say(f"domain {env['ROS_DOMAIN_ID']}, transport {self.cfg.transport}, "
                  f"{len(nodes)} nodes: {', '.join(n.name for n in nodes)}")
         self.say(f"to see the graph from another shell: {tool_env_hint(env)}")
+        if self.cfg.check_domain_s > 0:
+            running = set(nodes_on_domain(env, self.cfg.check_domain_s) or [])
+            clash = sorted(running & {r for n in nodes for r in ros_node_names(n)})
+            if clash:
+                raise LaunchError(f"domain {env['ROS_DOMAIN_ID']} already runs nodes named {clash} (another graph?): "
+                                  f"its frames and this graph's would mix; stop it or give this launch its own "
+                                  f"domain (launch.domain_id, --domain-id, or ROS_DOMAIN_ID)")
         for spec in nodes:
             cmd = node_command(spec, tmpdir)
             p = subprocess.Popen(cmd, env={**env, **spec.env}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -430,7 +470,11 @@ def main(argv: list[str] | None = None) -> int:
                 if n.enabled:
                     print(f"{n.name}: {' '.join(node_command(n, Path(tmp)))}")
         return 0
-    return Launcher(cfg).run()
+    try:
+        return Launcher(cfg).run()
+    except LaunchError as exc:
+        print(f"scim launch: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -48,7 +48,7 @@ def _config(tmp: Path, nodes: list[dict], **launch: object) -> Path:
     for n in nodes:
         n.setdefault("executable", str(script))
     cfg = tmp / "launch.yaml"
-    cfg.write_text(yaml.safe_dump({"launch": {"grace_period_s": 1.0, **launch}, "nodes": nodes}))
+    cfg.write_text(yaml.safe_dump({"launch": {"grace_period_s": 1.0, "check_domain_s": 0, **launch}, "nodes": nodes}))
     return cfg
 
 
@@ -238,3 +238,32 @@ def test_graph_env_defaults_keep_user_settings(tmp_path: Path) -> None:
     assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in env
     env = launcher.graph_env(cfg, base={"OMP_WAIT_POLICY": "ACTIVE"})
     assert env["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_second_graph_on_the_same_domain_is_refused(tmp_path: Path) -> None:
+    """Nodes of the same names already on the domain: the launch stops before starting anything, naming them."""
+    cfg_path = _config(tmp_path, [{"name": "player", "arguments": ["player", "wait", str(tmp_path / "p.stop")]}],
+                       check_domain_s=2.0, domain_id=150 + int(time.time()) % 40)
+    cfg = launcher.load_config(cfg_path)
+    env = launcher.graph_env(cfg)
+    other = subprocess.Popen([sys.executable, "-c", textwrap.dedent("""
+        import rclpy, sys
+        rclpy.init()
+        node = rclpy.create_node("player")
+        print("up", flush=True)
+        try:
+            rclpy.spin(node)
+        except BaseException:
+            pass
+    """)], env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        assert other.stdout.readline().strip() == "up"
+        res = _run(cfg_path)
+        assert res.returncode == 2, res.stdout + res.stderr
+        assert f"domain {env['ROS_DOMAIN_ID']} already runs nodes named ['player']" in res.stderr
+        assert not (tmp_path / "p.stop").exists() and "hello from player" not in res.stdout   # nothing started
+    finally:
+        other.send_signal(signal.SIGINT)
+        other.wait(timeout=20)
