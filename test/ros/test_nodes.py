@@ -720,3 +720,22 @@ def test_trainer_node_needs_bag_and_out(h):
 
     with pytest.raises(ValueError, match="'bag' is required"):
         TrainerNode(context=h.ctx)
+
+
+def test_frames_kept_for_discovery_are_bounded_in_bytes():
+    """The mapper keeps colour, labels and features per frame within max_frame_mb (oldest dropped, counted)."""
+    from scim_ros.ros.nodes.discovery_node import FrameBuffer
+    from scim_ros.ros.runtime import Counters
+
+    c = Counters()
+    buf = FrameBuffer(max_frames=100, counters=c, max_bytes=3 * 1000 + 10)
+    for s in range(6):
+        buf.put(s, color=np.zeros((10, 100), np.uint8))          # 1000 bytes
+    assert len(buf) == 3 and buf.nbytes == 3000 and c.get("drop_frame_buffer_bytes") == 3
+    buf.put(5, labels=np.zeros(500, np.uint16))                   # a frame grows: the oldest goes
+    assert len(buf) == 2 and buf.nbytes == 3000 and buf.get(3) is None and buf.get(5).labels is not None
+    assert c.get("drop_frame_buffer_bytes") == 4
+    small = FrameBuffer(max_frames=2, counters=c)
+    for s in range(3):
+        small.put(s, color=np.zeros(4, np.uint8))
+    assert len(small) == 2 and c.get("drop_frame_buffer_full") == 1

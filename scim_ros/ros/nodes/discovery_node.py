@@ -94,26 +94,38 @@ class _Frame:
     labels: np.ndarray | None = None
     features: np.ndarray | None = None
 
+    @property
+    def nbytes(self) -> int:
+        return sum(int(a.nbytes) for a in (self.color, self.labels, self.features) if a is not None)
+
 
 class FrameBuffer:
-    """Per-stamp colour / labels / features of the stream, bounded (oldest stamp dropped first)."""
+    """Per-stamp colour / labels / features of the stream, bounded in frames and in bytes (oldest stamp
+    dropped first, counted): a long trajectory cannot exhaust the mapper's memory."""
 
-    def __init__(self, max_frames: int, counters: runtime.Counters) -> None:
+    def __init__(self, max_frames: int, counters: runtime.Counters, max_bytes: int | None = None) -> None:
         self.max_frames = int(max_frames)
+        self.max_bytes = None if max_bytes is None else int(max_bytes)
         self.counters = counters
         self._frames: collections.OrderedDict[int, _Frame] = collections.OrderedDict()
         self._lock = threading.Lock()
+        self.nbytes = 0
 
     def put(self, stamp_ns: int, **parts: Any) -> None:
         with self._lock:
             f = self._frames.get(stamp_ns)
             if f is None:
                 f = self._frames[stamp_ns] = _Frame()
+            self.nbytes -= f.nbytes
             for k, val in parts.items():
                 setattr(f, k, val)
+            self.nbytes += f.nbytes
             while len(self._frames) > self.max_frames:
-                self._frames.popitem(last=False)
+                self.nbytes -= self._frames.popitem(last=False)[1].nbytes
                 self.counters.inc("drop_frame_buffer_full")
+            while self.max_bytes is not None and self.nbytes > self.max_bytes and self._frames:
+                self.nbytes -= self._frames.popitem(last=False)[1].nbytes
+                self.counters.inc("drop_frame_buffer_bytes")
 
     def get(self, stamp_ns: int) -> _Frame | None:
         with self._lock:
@@ -142,7 +154,7 @@ class DiscoveryNode(Node):
             segmenter = seg.load_checkpoint(path, device=str(v["device"]))
         self.segmenter = segmenter
         self.delta = resolve_delta(str(v["delta"]), segmenter)
-        self.frames = FrameBuffer(int(v["max_frames"]), self.counters)
+        self.frames = FrameBuffer(int(v["max_frames"]), self.counters, max_bytes=int(float(v["max_frame_mb"]) * 2**20))
         cbg = ReentrantCallbackGroup()
         qos = qos_from_params(v)
         g = lambda name, fn: runtime.guarded(self, self.counters, name, fn)  # noqa: E731
