@@ -264,11 +264,13 @@ class MappingNode(Node):
             with self.store.lock:
                 version = self.store.version
                 snapshot = self.store.map.surface_snapshot(float(self.values["voxels_weight_threshold"]))
+                # the map as of its newest frame: stamped in the data's time (bag time on a replay)
+                stamp = self.store.keyframes[-1].stamp_ns if self.store.keyframes else self.get_clock().now().nanoseconds
             t_lock = time.perf_counter()
             surface = snapshot.surface()
             del snapshot
             t1 = time.perf_counter()
-            header = cv.make_header(self.get_clock().now().nanoseconds, str(self.values["frame_id"]), "rclpy")
+            header = cv.make_header(stamp, str(self.values["frame_id"]), "rclpy")
             fields = surface.pointcloud_fields(map_colors=bool(self.values["integrate_color"]))
             self.pub_voxels.publish(cv.arrays_to_pointcloud2(fields, header, "rclpy"))
             t2 = time.perf_counter()
