@@ -8,8 +8,9 @@ search itself is the same for every tolerance of a seed; only the choice differs
 run: the chosen parameters, novel classes, pseudo-label out IoU / mIoU against the ground truth;
 then the averages over scenes and seeds per tolerance and their difference to ``t = 0``.
 
-  python bench/bench_select_tolerance.py                                  # benchmark scenes, seeds 0-4
-  python bench/bench_select_tolerance.py --scenes 3:television,4:books,5:towel --seeds 0,1,2   # held out
+  python bench/bench_select_tolerance.py                                  # the tuning scenes, seeds 0-4
+  python bench/bench_select_tolerance.py --scenes 3:television,4:books,5:towel --seeds 0,1,2   # other scenes
+  python bench/bench_select_tolerance.py --scenes held-out --seeds 0,1,2  # scim benchmark's held-out scenes
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", default="0:television,1:books,2:towel")
+    ap.add_argument("--scenes", default="tuning",
+                    help="as scim benchmark's --scenes: 'tuning' (the scenes the default tolerance was picked on), "
+                         "'held-out', 'random:N[:SEED]' or a SEED:NOVEL list (tuning and other seeds may mix)")
     ap.add_argument("--model", default="default", help="pretrain config name or checkpoint path")
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--n-calls", type=int, default=60)
@@ -42,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     from scim_ros.data.scene import Scene
     from scim_ros.discovery import pipeline as dc
     from scim_ros.experiments import reporting as experiment
-    from scim_ros.experiments.benchmark_config import parse_scenes, resolve_model
+    from scim_ros.experiments.benchmark_config import resolve_model, select_scenes
     from scim_ros.mapping.semantic_map import SemanticMap
     from scim_ros.perception import segmentation as seg
     from scim_ros.synth.cache import cached_scene
@@ -53,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     tols = [float(t) for t in args.tolerances.split(",")]
     names = tuple(args.descriptors.split(","))
     rows = []
-    for spec in parse_scenes(args.scenes):
+    for spec in select_scenes(args.scenes, allow_tuning=True):
         trajs = cached_scene(spec.seed, novel=(spec.novel,), n_frames=args.frames, width=320, height=240,
                              threads=args.threads)
         frames = list(Scene.open(trajs[0]).frames())

@@ -2,9 +2,11 @@
 
 SCIM (every descriptor set of the ablation), Nakajima and Uhlemeyer on the same map of each scene's
 training trajectory, the base model fine-tuned on each method's pseudo-labels, everything evaluated on
-the training and a new trajectory (``scim_ros.experiments.benchmark``). Writes ``report.md``,
-``results.json`` and ``scenes/<name>/`` next to it; a finished scene is reused when the configuration
-matches, so a re-run after a crash resumes.
+the training and a new trajectory (``scim_ros.experiments.benchmark``), once per discovery seed. The
+default scenes are held out from the choice of the settings beyond the paper (made on the tuning scenes
+0:television,1:books,2:towel). Writes ``report.md``, ``results.json`` and ``scenes/<name>/seed_<s>/``
+next to it; a finished run of a scene and seed is reused when the configuration matches, so a re-run
+after a crash resumes.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ import time
 from scim_ros.experiments.benchmark import Log, run_benchmark
 from scim_ros.experiments.benchmark_config import (
     DEFAULT_SCENES,
+    QUICK_DISCOVERY_SEEDS,
+    QUICK_SCENES,
+    TUNING_SCENES,
     BenchConfig,
     BenchmarkError,
     SceneSpec,
@@ -29,8 +34,19 @@ def build_parser() -> argparse.ArgumentParser:
     d = BenchConfig()
     ap = argparse.ArgumentParser(prog="scim benchmark", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", default=None, help=f"SEED:NOVEL list (default {DEFAULT_SCENES}; "
-                                                  "quick: the same three scenes)")
+    ap.add_argument("--scenes", default=None,
+                    help=f"the held-out evaluation scenes by default ({DEFAULT_SCENES}; quick: {QUICK_SCENES}); "
+                         f"'tuning': the scenes the settings beyond the paper were chosen on ({TUNING_SCENES}); "
+                         "'held-out': the default; 'random:N[:SEED]': N held-out scenes drawn at random (never a "
+                         "tuning seed; the novel classes in turn, balanced when N is a multiple of 3; SEED 0 by "
+                         "default); or a SEED:NOVEL list (seeds 0..99), which may not mix tuning and held-out seeds")
+    ap.add_argument("--allow-tuning-scenes", action="store_true",
+                    help="accept a --scenes list that mixes tuning and held-out seeds (the report keeps the tuning "
+                         "scenes out of the held-out averages and goals)")
+    ap.add_argument("--discovery-seeds", default=None,
+                    help="seeds of sampling, optimisation and training: discovery and fine-tuning run once per scene "
+                         f"and seed (default {','.join(map(str, d.discovery_seeds))}; quick "
+                         f"{','.join(map(str, QUICK_DISCOVERY_SEEDS))})")
     ap.add_argument("--frames", type=int, default=None, help=f"frames per trajectory (default {d.frames}; quick 16)")
     ap.add_argument("--size", default=None, help=f"frame size WxH (default {d.width}x{d.height}; quick 160x120)")
     ap.add_argument("--n-calls", type=int, default=None,
@@ -69,7 +85,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("-o", "--out", default=DEFAULT_REPORT,
                     help="report path (pictures, results.json and scenes/ go next to it; default: "
                          f"{DEFAULT_REPORT} in the current folder)")
-    ap.add_argument("--seed", type=int, default=d.seed, help="seed of sampling, optimisation and training")
     ap.add_argument("--threads", type=int, default=d.threads, help="torch / open3d threads")
     ap.add_argument("--no-resume", action="store_true", help="recompute scenes even when scene.json matches")
     ap.add_argument("--quiet", action="store_true", help="step lines only")
@@ -83,7 +98,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[BenchConfig, list[SceneS
                      train_backbone=args.train_backbone, lr=args.lr, dino=args.dino, imagenet=args.imagenet,
                      resnet_arch=args.resnet_arch, ablation=args.ablation,
                      keep_uncertain_novel=args.keep_uncertain_novel, select_tolerance=args.select_tolerance,
-                     seed=args.seed, threads=args.threads)
+                     discovery_seeds=args.discovery_seeds, threads=args.threads,
+                     allow_tuning_scenes=args.allow_tuning_scenes)
 
 
 def main(argv: list[str]) -> int:

@@ -53,7 +53,7 @@ Progress = Callable[[dict[str, Any]], None]
 # settings that shred an uncertain object into many small clusters (or noise) cost it nothing and
 # near-ties are common (e.g. 0.420 with 61 clusters vs 0.412 with 13).  Measured with
 # bench/bench_select_tolerance.py (40 frames, 60 calls, seeds 0-4): pseudo-label out IoU on the
-# benchmark scenes 53.3 -> 69.2 (the value was picked there), on the held-out scenes 3-5 19.8 -> 20.9
+# benchmark's tuning scenes 0-2 53.3 -> 69.2 (the value was picked there), on scenes 3-5 19.8 -> 20.9
 # (seeds 0-2); mIoU 45.9 -> 47.2 / 44.4 -> 44.5.
 SELECT_TOLERANCE = 0.08
 

@@ -2,10 +2,11 @@
 
 For every scene (``seed:novel``; evaluation seeds 0..99 are disjoint from the pretraining seeds, so
 the base model has never seen the room nor the novel object) the ROS-free core runs once through
-the map (``discovery.pipeline.build_records``: segment -> integrate -> render every pose of the
-training trajectory ``_00``); everything else shares those records:
+the map (:func:`prepare_scene`: segment -> integrate -> render every pose of the training trajectory
+``_00``, then the base model and the rendered map evaluated); then, once per discovery seed
+(``BenchConfig.discovery_seeds``), :func:`run_scene` runs everything that depends on the seed on those
+shared records:
 
-- the base model and the rendered map, evaluated on ``_00`` (and the base model on ``_01``);
 - SCIM (``discovery.pipeline.run_discovery``) with every descriptor set of the ablation; the clusters
   (unsupervised: cluster c -> id c+1, noise 0) and the pseudo-labels are evaluated on ``_00``;
 - Nakajima (MCL; seg + geom and seg only): its clusters are compiled into pseudo-labels with
@@ -17,10 +18,10 @@ training trajectory ``_00``); everything else shares those records:
 - "adapted X": the base model fine-tuned (``adaptation.training.train``) on X's pseudo-labels of
   ``_00``, then evaluated on ``_00`` and on the new ``_01``.
 
-:func:`run_benchmark` writes ``report.md`` (``benchmark_report``), ``results.json`` and per-scene
-folders (``scenes/<name>/``: adapted checkpoints, discovery traces, pictures, ``scene.json``). A
-finished scene's ``scene.json`` is reused when the configuration matches, so a re-run after a crash
-resumes.
+:func:`run_benchmark` writes ``report.md`` (``benchmark_report``), ``results.json`` and one folder per
+scene and discovery seed (``scenes/<name>/seed_<s>/``: adapted checkpoints, discovery traces, pictures
+of the first seed, ``scene.json``). A finished run's ``scene.json`` is reused when its configuration
+(with its seed) matches, so a re-run after a crash resumes.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import json
 import time
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +64,7 @@ from scim_ros.experiments.benchmark_config import (
     SceneSpec,
     model_digest,
     resolve_model,
+    run_folder,
     variant_label,
     variant_slug,
 )
@@ -112,47 +115,87 @@ def run_benchmark(cfg: BenchConfig, scenes: Sequence[SceneSpec], model: str | No
     out_dir = report.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
+    seeds = cfg.discovery_seeds
     with warnings.catch_warnings():
         # skopt re-proposing an evaluated integer point is expected with integer dimensions; not news per call
         warnings.filterwarnings("ignore", message="The objective has been evaluated at point", category=UserWarning)
         for k, spec in enumerate(scenes):
-            log.prefix = f"[{k + 1}/{len(scenes)} {spec.name}] "
-            scene_dir = out_dir / "scenes" / spec.name
-            cached = scene_dir / "scene.json"
-            if cached.is_file() and resume:
-                try:
-                    prev = json.loads(cached.read_text())
-                except json.JSONDecodeError:
-                    prev = {}
-                if prev.get("key") == cfg.key() and bool(prev.get("optimisation")) == (k == 0):
-                    log(f"reusing {cached} (same configuration)")
-                    results.append(prev)
-                    continue
-            results.append(run_scene(spec, cfg, model_path, scene_dir, log, optimisation_figure=(k == 0)))
+            runs: dict[int, dict[str, Any]] = {}
+            for j, s in enumerate(seeds):
+                log.prefix = f"[{k + 1}/{len(scenes)} {spec.name} seed {s}] "
+                prev = reusable(out_dir / run_folder(spec.name, s) / "scene.json", cfg.for_seed(s),
+                                optimisation=(k == 0 and j == 0), pictures=(j == 0)) if resume else None
+                if prev is not None:
+                    log(f"reusing {run_folder(spec.name, s)}/scene.json (same configuration)")
+                    runs[s] = prev
+            todo = [s for s in seeds if s not in runs]
+            if todo:
+                log.prefix = f"[{k + 1}/{len(scenes)} {spec.name}] "
+                data = prepare_scene(spec, cfg, model_path, log)
+                for s in todo:
+                    j = seeds.index(s)
+                    log.prefix = f"[{k + 1}/{len(scenes)} {spec.name} seed {s}] "
+                    runs[s] = run_scene(data, cfg.for_seed(s), out_dir / run_folder(spec.name, s), log,
+                                        optimisation_figure=(k == 0 and j == 0), pictures=(j == 0))
+                del data
+            results += [runs[s] for s in seeds]
     log.prefix = ""
     log("report")
     return write_report(out_dir, cfg, results, time.time() - t_start)
 
 
-def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Path, log: Log,
-              optimisation_figure: bool = False) -> dict[str, Any]:
-    """Everything for one scene; returns the JSON-able scene result (also written to ``scene.json``)."""
-    scene_dir.mkdir(parents=True, exist_ok=True)
+def reusable(path: Path, cfg: BenchConfig, optimisation: bool, pictures: bool) -> dict[str, Any] | None:
+    """The finished run at ``path`` when it has ``cfg``'s key (and the optimisation figure / pictures asked for)."""
+    if not path.is_file():
+        return None
+    try:
+        prev = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    if prev.get("key") != cfg.key() or prev.get("discovery_seed") != cfg.seed:
+        return None
+    if (optimisation and not prev.get("optimisation")) or (pictures and "pipeline" not in prev.get("pictures", {})):
+        return None
+    return prev
+
+
+@dataclass
+class SceneData:
+    """What every discovery seed of a scene shares: the frames, the map, the base model and its figures."""
+
+    spec: SceneSpec
+    trajs: list[Path]
+    records: list[Any]
+    surface: Any
+    gts: list[np.ndarray]
+    new_colors: list[np.ndarray]
+    new_gts: list[np.ndarray]
+    base_model: Any
+    base_meta: dict[str, Any]
+    segmenter: Any
+    delta: float
+    adaptation: dict[str, dict[str, Any]]     # the base model's row of Table 1
+    ablation: dict[str, dict[str, Any]]       # the base model's and the rendered map's ablation rows
+    class_pixels: dict[str, int]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def prepare_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, log: Log) -> SceneData:
+    """The scene's frames, its map (segment -> integrate -> render) and the base model's figures (no seed)."""
     timings: dict[str, float] = {}
     novel_ids = (spec.novel,)
-    t_scene = time.perf_counter()
 
     def timed(name: str, t0: float) -> None:
         timings[name] = round(time.perf_counter() - t0, 1)
 
-    def evaluate(pairs: Any, supervised: bool = True) -> dict[str, Any]:
-        return experiment.evaluate_predictions(pairs, supervised=supervised, novel_ids=novel_ids)
+    def evaluate(pairs: Any) -> dict[str, Any]:
+        return experiment.evaluate_predictions(pairs, supervised=True, novel_ids=novel_ids)
 
     t0 = time.perf_counter()
     log(f"scene: synthetic seed {spec.seed} with a {classes.class_name(spec.novel)} "
         f"({cfg.frames} frames, {cfg.width}x{cfg.height})")
     trajs = cached_scene(spec.seed, novel=novel_ids, n_frames=cfg.frames, width=cfg.width, height=cfg.height,
-                               threads=cfg.threads)
+                         threads=cfg.threads)
     frames = list(Scene.open(trajs[0]).frames())
     gts = [f.labels for f in frames]
     new_frames = [(f.color, f.labels) for f in Scene.open(trajs[1]).frames()]
@@ -160,6 +203,9 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
     del new_frames
     if any(g is None for g in gts) or any(g is None for g in new_gts):
         raise BenchmarkError(f"{trajs[0].parent} has frames without ground truth")
+    class_pixels = np.zeros(classes.NUM_CLASSES + 1, np.int64)
+    for g in gts:
+        class_pixels += np.bincount(np.asarray(g, np.int64).ravel(), minlength=class_pixels.size)[:class_pixels.size]
     timed("scene", t0)
     log.info(f"training trajectory {trajs[0]}; new trajectory {trajs[1]}")
 
@@ -189,7 +235,36 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         "semantic map": {"kind": "map", "info": {"3D": "yes"}, "result": result_to_json(map_res)},
     }
     timed("base_eval", t0)
+    return SceneData(spec=spec, trajs=list(trajs), records=records, surface=surface, gts=gts, new_colors=new_colors,
+                     new_gts=new_gts, base_model=base_model, base_meta=base_meta, segmenter=segmenter,
+                     delta=float(delta), adaptation=adaptation, ablation=ablation,
+                     class_pixels={str(i): int(c) for i, c in enumerate(class_pixels) if i > 0 and c > 0},
+                     timings=timings)
 
+
+def run_scene(data: SceneData, cfg: BenchConfig, scene_dir: Path, log: Log, optimisation_figure: bool = False,
+              pictures: bool = True) -> dict[str, Any]:
+    """Everything of one scene that depends on the discovery seed (``cfg.seed``, see :meth:`BenchConfig.for_seed`).
+
+    Returns the JSON-able result of that run (also written to ``scene_dir/scene.json``); ``pictures``:
+    draw the pipeline, comparison and map pictures.
+    """
+    scene_dir.mkdir(parents=True, exist_ok=True)
+    spec, records, surface, gts, segmenter = data.spec, data.records, data.surface, data.gts, data.segmenter
+    new_colors, new_gts, trajs = data.new_colors, data.new_gts, data.trajs
+    base_model, base_meta, delta = data.base_model, data.base_meta, data.delta
+    timings: dict[str, float] = dict(data.timings)
+    novel_ids = (spec.novel,)
+    t_scene = time.perf_counter()
+
+    def timed(name: str, t0: float) -> None:
+        timings[name] = round(time.perf_counter() - t0, 1)
+
+    def evaluate(pairs: Any, supervised: bool = True) -> dict[str, Any]:
+        return experiment.evaluate_predictions(pairs, supervised=supervised, novel_ids=novel_ids)
+
+    adaptation = copy.deepcopy(data.adaptation)
+    ablation = copy.deepcopy(data.ablation)
     adapted_models: dict[str, Any] = {}
 
     train_colors = [r.color for r in records]
@@ -301,8 +376,9 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         else:
             adapt(M_SCIM_UNC, unc_imgs, unc_table)
         extra_pics["pseudo-labels + rule"] = unc_imgs
-    pipeline_picture(scene_dir / "pipeline.png", records, gts, scim_res.clusters, scim_res.pseudolabels,
-                     extra=extra_pics)
+    if pictures:
+        pipeline_picture(scene_dir / "pipeline.png", records, gts, scim_res.clusters, scim_res.pseudolabels,
+                         extra=extra_pics)
     extra_pics.clear()
     kept.clear()
     del scim_res
@@ -345,32 +421,32 @@ def run_scene(spec: SceneSpec, cfg: BenchConfig, model_path: Path, scene_dir: Pa
         timings[f"discovery Uhlemeyer{' + map' if use_map else ''}"] = round(time.perf_counter() - t1, 1)
         adapt(method, ur.pseudolabels, ur.classes)
 
-    # --- pictures -------------------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    log("pictures")
-    pics = {"pipeline": "pipeline.png"}
-    shown = {"base": segmenter, "SCIM": adapted_models[M_SCIM], "Nakajima seg+geom": adapted_models[M_NAK_GEOM],
-             "Nakajima seg": adapted_models[M_NAK_SEG], "Uhlemeyer": adapted_models[M_UHL],
-             "Uhlemeyer+map": adapted_models[M_UHL_MAP]}
-    if M_SCIM_UNC in adapted_models:
-        shown["SCIM + rule"] = adapted_models[M_SCIM_UNC]
-    for t, traj in (("training", trajs[0]), ("new", trajs[1])):
-        experiment.comparison_picture(scene_dir / f"comparison_{t}.png", traj, shown)
-        pics[f"comparison_{t}"] = f"comparison_{t}.png"
-    map_picture(surface, world_up([r.pose for r in records]), scene_dir / "map.png", seed=cfg.seed)
-    pics["map"] = "map.png"
+    # --- pictures (the first discovery seed's) ----------------------------------------------------------
+    pics: dict[str, str] = {}
+    if pictures:
+        t0 = time.perf_counter()
+        log("pictures")
+        pics["pipeline"] = "pipeline.png"
+        shown = {"base": segmenter, "SCIM": adapted_models[M_SCIM], "Nakajima seg+geom": adapted_models[M_NAK_GEOM],
+                 "Nakajima seg": adapted_models[M_NAK_SEG], "Uhlemeyer": adapted_models[M_UHL],
+                 "Uhlemeyer+map": adapted_models[M_UHL_MAP]}
+        if M_SCIM_UNC in adapted_models:
+            shown["SCIM + rule"] = adapted_models[M_SCIM_UNC]
+        for t, traj in (("training", trajs[0]), ("new", trajs[1])):
+            experiment.comparison_picture(scene_dir / f"comparison_{t}.png", traj, shown)
+            pics[f"comparison_{t}"] = f"comparison_{t}.png"
+        map_picture(surface, world_up([r.pose for r in records]), scene_dir / "map.png", seed=cfg.seed)
+        pics["map"] = "map.png"
+        timed("pictures", t0)
     if opt is not None:
         pics["optimisation"] = "optimisation.png"
-    timed("pictures", t0)
 
-    class_pixels = np.zeros(classes.NUM_CLASSES + 1, np.int64)
-    for g in gts:
-        class_pixels += np.bincount(np.asarray(g, np.int64).ravel(), minlength=class_pixels.size)[:class_pixels.size]
     timings["total"] = round(time.perf_counter() - t_scene, 1)
     out = {"seed": spec.seed, "novel": spec.novel, "novel_name": classes.class_name(spec.novel), "name": spec.name,
+           "discovery_seed": cfg.seed, "folder": run_folder(spec.name, cfg.seed),
            "trajectories": [str(p) for p in trajs], "frames": len(records), "delta": float(delta),
-           "novel_pixels_training": int(class_pixels[spec.novel]),
-           "class_pixels": {str(i): int(c) for i, c in enumerate(class_pixels) if i > 0 and c > 0},
+           "novel_pixels_training": int(data.class_pixels.get(str(spec.novel), 0)),
+           "class_pixels": dict(data.class_pixels),
            "adaptation": adaptation, "ablation": ablation, "discovery": discovery, "optimisation": opt,
            "pictures": pics, "timings": timings, "key": cfg.key()}
     atomic_write_text(scene_dir / "scene.json", json.dumps(out, indent=1, default=float))

@@ -4,6 +4,12 @@ Why one module: the settings change the numbers, so they live in one dataclass (
 whose defaults are the ones that run, taken from the trainer's and discovery's own configs) that is
 stored in ``results.json`` and in each finished scene's cache key; ``scim benchmark`` and the bench
 scripts build it through :func:`configure` (the ``--quick`` preset, sizes, checks).
+
+Scenes: the settings beyond the paper (``select_tolerance``, the uncertain-cluster rule, heads-only
+fine-tuning, distillation) were chosen on :data:`TUNING_SCENES`; the default scenes
+(:data:`DEFAULT_SCENES`) are held out from that choice: evaluation seeds 10..18, television, books and
+towel in turn. :func:`select_scenes` reads ``--scenes`` (a list, ``tuning``, ``held-out`` or
+``random:N[:SEED]``) and refuses a list that mixes tuning and held-out seeds unless told otherwise.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +32,15 @@ from scim_ros.perception import segmentation as seg
 
 NAMES_SHORT = {"segmentation": "seg", "geometric": "geom", "visual": "visual", "dino": "dino", "imagenet": "imgn"}
 BASE_DESCRIPTORS = ("segmentation", "geometric", "visual")
-DEFAULT_SCENES = "0:television,1:books,2:towel"
+# the scenes the settings beyond the paper were chosen on (their figures flatter those settings)
+TUNING_SCENES = "0:television,1:books,2:towel"
+# the held-out evaluation scenes: seeds 10..18, the three novel classes in turn (3 scenes each)
+DEFAULT_SCENES = ("10:television,11:books,12:towel,13:television,14:books,15:towel,"
+                  "16:television,17:books,18:towel")
+QUICK_SCENES = "10:television,11:books,12:towel"   # --quick: the first held-out scene of each class
+EVALUATION_SEEDS = range(100)                       # seeds of rooms the base model never saw
+DEFAULT_DISCOVERY_SEEDS = (0, 1, 2)
+QUICK_DISCOVERY_SEEDS = (0,)
 
 # method names of Table 1 (row order)
 M_BASE = "base model"
@@ -79,13 +93,105 @@ def parse_scenes(text: str) -> list[SceneSpec]:
         if novel not in classes.NOVEL_CLASS_IDS:
             raise BenchmarkError(f"--scenes entry {part!r}: novel class {novel} is not one of the outlier classes "
                                  f"{classes.NOVEL_CLASS_IDS} (television, books, towel)")
-        if not 0 <= seed < 100:
+        if seed not in EVALUATION_SEEDS:
             raise BenchmarkError(f"--scenes entry {part!r}: evaluation seeds are 0..99 (others are pretraining "
                                  f"or validation scenes the base model may have seen)")
+        if SceneSpec(seed, novel) in out:
+            raise BenchmarkError(f"--scenes entry {part!r}: the scene {SceneSpec(seed, novel).name} is listed twice")
         out.append(SceneSpec(seed, novel))
     if not out:
         raise BenchmarkError("--scenes is empty")
     return out
+
+
+TUNING_SEEDS = frozenset(s.seed for s in parse_scenes(TUNING_SCENES))
+
+
+def is_tuning(seed: int) -> bool:
+    """Whether scene seed ``seed`` is one the settings beyond the paper were tuned on."""
+    return int(seed) in TUNING_SEEDS
+
+
+def scene_names(text: str) -> list[str]:
+    """The scene names of a ``SEED:NOVEL`` list (``synth_0_television``, ...)."""
+    return [s.name for s in parse_scenes(text)]
+
+
+def _draw_key(seed: int, what: str) -> str:
+    return hashlib.sha256(f"scim-benchmark:{seed}:{what}".encode()).hexdigest()
+
+
+def random_scenes(n: int, seed: int = 0) -> list[SceneSpec]:
+    """``n`` held-out scenes drawn at random (never a tuning seed), the same for the same ``seed``.
+
+    Rooms: the first ``n`` evaluation seeds (0..99 without the tuning seeds) in an order hashed from
+    ``seed``; novel classes: television, books and towel in turn, in an order hashed from ``seed``, so
+    each class gets ``n // 3`` scenes (one more for the first ``n % 3`` classes of that order). Sorted by
+    room seed. The draw hashes with SHA-256, so it does not depend on the numpy or Python version.
+    """
+    pool = [s for s in EVALUATION_SEEDS if not is_tuning(s)]
+    if not 1 <= n <= len(pool):
+        raise BenchmarkError(f"--scenes random:{n}: draw 1..{len(pool)} scenes (the evaluation seeds 0..99 "
+                             f"without the tuning seeds {sorted(TUNING_SEEDS)})")
+    rooms = sorted(pool, key=lambda s: _draw_key(seed, f"room:{s}"))[:n]
+    novel = sorted(classes.NOVEL_CLASS_IDS, key=lambda c: _draw_key(seed, f"class:{c}"))
+    return sorted((SceneSpec(r, novel[i % len(novel)]) for i, r in enumerate(rooms)), key=lambda s: s.seed)
+
+
+def select_scenes(text: str | None, *, quick: bool = False, allow_tuning: bool = False) -> list[SceneSpec]:
+    """The scenes ``--scenes`` asks for.
+
+    ``None``: :data:`DEFAULT_SCENES` (``quick``: :data:`QUICK_SCENES`); ``tuning``: :data:`TUNING_SCENES`;
+    ``held-out``: :data:`DEFAULT_SCENES`; ``random:N[:SEED]``: :func:`random_scenes` (SEED 0 when left
+    out); else a ``SEED:NOVEL`` list (:func:`parse_scenes`), which may not mix tuning and held-out seeds
+    unless ``allow_tuning`` (the report keeps the two apart either way).
+    """
+    word = (text or "").strip()
+    if not word:
+        return parse_scenes(QUICK_SCENES if quick else DEFAULT_SCENES)
+    if word == "tuning":
+        return parse_scenes(TUNING_SCENES)
+    if word == "held-out":
+        return parse_scenes(DEFAULT_SCENES)
+    if word.startswith("random:"):
+        parts = word.split(":")[1:]
+        try:
+            if not 1 <= len(parts) <= 2:
+                raise ValueError
+            n, seed = int(parts[0]), int(parts[1]) if len(parts) == 2 else 0
+        except ValueError:
+            raise BenchmarkError(f"--scenes {word!r} must be random:N or random:N:SEED (integers)") from None
+        return random_scenes(n, seed)
+    specs = parse_scenes(word)
+    tuning = [s.name for s in specs if is_tuning(s.seed)]
+    held = [s.name for s in specs if not is_tuning(s.seed)]
+    if tuning and held and not allow_tuning:
+        raise BenchmarkError(
+            f"--scenes mixes tuning scenes ({', '.join(tuning)}) with held-out scenes ({', '.join(held)}): the "
+            f"settings beyond the paper were tuned on seeds {', '.join(map(str, sorted(TUNING_SEEDS)))} "
+            f"({TUNING_SCENES}), so their figures flatter those settings. Drop them, run them alone "
+            "(--scenes tuning), or pass --allow-tuning-scenes (the report keeps them out of the held-out "
+            "averages and goals)")
+    return specs
+
+
+def parse_discovery_seeds(text: str | Sequence[int]) -> tuple[int, ...]:
+    """``"0,1,2"`` (or ints) -> the discovery seeds, checked: non-negative integers, none twice."""
+    parts = [p.strip() for p in text.split(",")] if isinstance(text, str) else list(text)
+    try:
+        seeds = tuple(int(p) for p in parts if p != "")
+    except (TypeError, ValueError):
+        raise BenchmarkError(f"--discovery-seeds {text!r} must be integers separated by commas, e.g. 0,1,2") from None
+    if not seeds:
+        raise BenchmarkError("--discovery-seeds is empty")
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise BenchmarkError(f"--discovery-seeds {text!r}: each seed once, and >= 0")
+    return seeds
+
+
+def run_folder(scene: str, discovery_seed: int) -> str:
+    """Folder of one scene and discovery seed, relative to the report (checkpoints, traces, pictures)."""
+    return f"scenes/{scene}/seed_{int(discovery_seed)}"
 
 
 def discovery_default(name: str) -> Any:
@@ -102,7 +208,10 @@ def trainer_default(name: str) -> Any:
 class BenchConfig:
     """Everything that changes the numbers (stored in results.json and in each scene's cache key).
 
-    The defaults are the default benchmark's settings. Those the graph has too come from its settings: the
+    ``seed`` is the seed of one run of a scene (sampling, optimisation and training): the benchmark runs
+    each scene once per ``discovery_seeds`` entry with ``seed`` set to it (:meth:`for_seed`), and each such
+    run has its own cache key (``discovery_seeds`` is not part of it). The defaults are the default
+    benchmark's settings. Those the graph has too come from its settings: the
     fine-tuning ones (``epochs``, ``lr``, ``distill``, ``train_backbone``) from ``TrainConfig``, ``frame_step``,
     ``samples_per_frame``, ``min_novel_pixels`` and ``select_tolerance`` from ``DiscoveryConfig``, ``voxel_size``
     from ``MapConfig``; ``n_calls`` (100, the graph's 200) and the scene size are the benchmark's own.
@@ -113,7 +222,8 @@ class BenchConfig:
     height: int = 240
     n_calls: int = 100
     epochs: int = field(default_factory=lambda: trainer_default("epochs"))
-    seed: int = 0
+    seed: int = DEFAULT_DISCOVERY_SEEDS[0]
+    discovery_seeds: tuple[int, ...] = DEFAULT_DISCOVERY_SEEDS
     frame_step: int = field(default_factory=lambda: discovery_default("frame_step"))
     samples_per_frame: int = field(default_factory=lambda: discovery_default("samples_per_frame"))
     nakajima_calls: int = 50
@@ -154,10 +264,15 @@ class BenchConfig:
                 out.append(tuple(v))
         return out
 
+    def for_seed(self, seed: int) -> BenchConfig:
+        """The configuration of the run with discovery seed ``seed`` (its ``key`` is that run's cache key)."""
+        return replace(self, seed=int(seed), discovery_seeds=(int(seed),))
+
     def key(self) -> str:
         d = asdict(self)
         d.pop("threads")
         d.pop("opt_points")
+        d.pop("discovery_seeds")
         if not d["keep_uncertain_novel"]:   # variant off: the key of a configuration without it (old caches)
             d.pop("keep_uncertain_novel")
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -168,12 +283,13 @@ def configure(scenes: str | None = None, *, quick: bool = False, frames: int | N
               distill: float | None = None, train_backbone: bool = False, lr: float | None = None,
               dino: str | None = None, imagenet: str | None = None, resnet_arch: str | None = None,
               ablation: str | None = None, keep_uncertain_novel: float | None = None,
-              select_tolerance: float | None = None, seed: int | None = None, threads: int | None = None
+              select_tolerance: float | None = None, discovery_seeds: str | Sequence[int] | None = None,
+              threads: int | None = None, allow_tuning_scenes: bool = False
               ) -> tuple[BenchConfig, list[SceneSpec]]:
     """A checked configuration and its scenes; ``None`` = :class:`BenchConfig`'s default (or the quick preset's).
 
-    ``quick``: the smoke-test preset (16 frames at 160x120, 8 + 6 optimisation calls, 1 epoch, two
-    ablation sets). ``size`` is ``WxH``; ``ablation`` ``;``-separated sets of ``,``-separated descriptor
+    ``scenes``: see :func:`select_scenes`. ``quick``: the smoke-test preset (16 frames at 160x120, 8 + 6
+    optimisation calls, 1 epoch, two ablation sets, :data:`QUICK_SCENES`, discovery seed 0). ``size`` is ``WxH``; ``ablation`` ``;``-separated sets of ``,``-separated descriptor
     names; ``dino`` / ``imagenet`` weight files add those descriptors to SCIM. The sampling step and the
     smallest novel class follow the frame count and size.
     """
@@ -202,11 +318,14 @@ def configure(scenes: str | None = None, *, quick: bool = False, frames: int | N
     given = {"n_calls": n_calls if n_calls is not None else (8 if quick else None),
              "nakajima_calls": nakajima_calls if nakajima_calls is not None else (6 if quick else None),
              "epochs": epochs if epochs is not None else (1 if quick else None),
-             "opt_points": 10 if quick else None, "distill": distill, "lr": lr, "seed": seed, "threads": threads,
+             "opt_points": 10 if quick else None, "distill": distill, "lr": lr, "threads": threads,
              "resnet_arch": resnet_arch, "train_backbone": True if train_backbone else None,
              "keep_uncertain_novel": None if keep_uncertain_novel is None else float(keep_uncertain_novel),
              "select_tolerance": None if select_tolerance is None else float(select_tolerance)}
     kw.update({k: v for k, v in given.items() if v is not None})
+    seeds = parse_discovery_seeds(discovery_seeds if discovery_seeds is not None
+                                  else QUICK_DISCOVERY_SEEDS if quick else defaults.discovery_seeds)
+    kw.update(seed=seeds[0], discovery_seeds=seeds)
     cfg = BenchConfig(
         frames=frames, width=width, height=height, foundation=foundation, dino_weights=dino, imagenet_weights=imagenet,
         frame_step=5 if frames >= 40 else 4, min_novel_pixels=1000 if width * height >= 320 * 240 else 250, **kw)
@@ -218,7 +337,7 @@ def configure(scenes: str | None = None, *, quick: bool = False, frames: int | N
         raise BenchmarkError(f"--distill {cfg.distill:g} must be >= 0 (0 = off)")
     if cfg.n_calls < 1 or cfg.nakajima_calls < 1 or cfg.epochs < 1:
         raise BenchmarkError("--n-calls, --nakajima-calls and --epochs must be >= 1")
-    return cfg, parse_scenes(scenes or DEFAULT_SCENES)
+    return cfg, select_scenes(scenes, quick=quick, allow_tuning=allow_tuning_scenes)
 
 
 def variant_label(names: Sequence[str]) -> str:

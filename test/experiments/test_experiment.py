@@ -269,7 +269,7 @@ def test_uncertain_cluster_rule_recompiles_the_clusters_of_a_discovery_run() -> 
     assert np.mean(P[:, :, 32:] == 41) > 0.95 and np.all(P[:, :, :32] == np.stack(res.pseudolabels)[:, :, :32])
 
 
-def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None) -> dict:
+def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None, discovery_seed: int = 0) -> dict:
     per = {"1": 0.8, "2": 0.7, str(TV): 0.4}
     r = {"miou": 0.6, "out_iou": 0.5, "v_measure": 0.6, "per_class_iou": per}
     base = {"miou": 0.5, "out_iou": 0.0, "v_measure": 0.5, "per_class_iou": {**per, str(TV): 0.0}}
@@ -286,7 +286,8 @@ def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None)
         adaptation[bc.M_SCIM_UNC] = {"training": rule, "new": rule}
         ablation["pseudo-labels: seg + geom" + bc.UNC_SUFFIX] = {
             "info": {"3D": "yes", "seg": "0.70", "geom": "0.30"}, "keep_uncertain_novel": 0.6, "result": rule}
-    return {"name": name, "seed": seed, "novel": TV, "novel_name": "television", "novel_pixels_training": 1234,
+    return {"name": name, "seed": seed, "discovery_seed": discovery_seed, "novel": TV, "novel_name": "television",
+            "novel_pixels_training": 1234,
             "class_pixels": {"1": 100, "2": 50, str(TV): 10}, "adaptation": adaptation, "ablation": ablation,
             "pictures": {"pipeline": "pipeline.png", "comparison_training": "comparison_training.png",
                          "comparison_new": "comparison_new.png", "map": "map.png"},
@@ -295,33 +296,35 @@ def _fake_scene(name: str, seed: int, scim_new: float, rule: dict | None = None)
 
 def test_report_and_goals_from_hand_made_scene_results(tmp_path: Path) -> None:
     cfg = bc.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
-    good = [_fake_scene("synth_0_television", 0, 0.55), _fake_scene("synth_1_television", 1, 0.58)]
+    good = [_fake_scene("synth_10_television", 10, 0.55), _fake_scene("synth_13_television", 13, 0.58)]
     report = br.write_report(tmp_path, cfg, good, seconds=12.0)
     text = report.read_text()
     assert "## Adaptation (the paper's Table 1)" in text and "## Ablation" in text and "## Goals" in text
     assert "No foundation-model weights were given" in text
-    assert "| average over 2 scenes | base model | 0 | 50 | 0 | 50 |" in text
-    assert text.count("**met**") == 3
+    assert "| held-out: mean over 2 scene(s) x 1 seed(s) | base model | 0 | 50 | 0 | 50 |" in text
+    assert text.count("**PASS**") == 4 and "**FAIL**" not in text
     assert "| variant | 3D | seg | geom | wall | floor | television* | mIoU | V |" in text
     res = json.loads((tmp_path / "results.json").read_text())
-    assert [g["met"] for g in res["goals"]] == [True, True, True]
+    assert [g["met"] for g in res["goals"]] == [True, True, True, True]
     assert "Beyond the paper" not in text and bc.M_SCIM_UNC not in text and res["beyond_paper"] is None
-    # SCIM worse than the base model on one new trajectory: the first goal fails and says where
-    bad = [good[0], _fake_scene("synth_1_television", 1, 0.45)]
-    gl = br.goals(bad, ex.average_results([{m: sc["adaptation"][m] for m in sc["adaptation"]} for sc in bad]))
-    assert not gl[0]["met"] and "synth_1_television new: 45.0 vs 50.0" in gl[0]["detail"]
+    # SCIM worse than the base model on one new trajectory: do no harm fails and says where (and the mean
+    # new-trajectory mIoU, 50.0, is no longer 3 above the base model's)
+    bad = [good[0], _fake_scene("synth_13_television", 13, 0.45)]
+    gl = br.goals(bad)
+    assert [g["met"] for g in gl] == [True, False, True, False]
+    assert "synth_13_television new: SCIM 45.0 vs base 50.0 (-5.0)" in gl[3]["detail"]
 
 
 def test_report_adds_the_uncertain_cluster_row_but_judges_the_papers_scim(tmp_path: Path) -> None:
     cfg = bc.BenchConfig(frames=16, n_calls=5, epochs=1, model="m.pt")
     awful = {"miou": 0.1, "out_iou": 0.0, "v_measure": 0.1, "per_class_iou": {"1": 0.1, "2": 0.1, str(TV): 0.0}}
     great = {"miou": 0.9, "out_iou": 0.8, "v_measure": 0.9, "per_class_iou": {"1": 0.9, "2": 0.9, str(TV): 0.8}}
-    for variant, n_met in ((awful, 3), (great, 3)):
-        scenes = [_fake_scene("synth_0_television", 0, 0.55, variant),
-                  _fake_scene("synth_1_television", 1, 0.57, variant)]
+    for variant in (awful, great):
+        scenes = [_fake_scene("synth_10_television", 10, 0.55, variant),
+                  _fake_scene("synth_13_television", 13, 0.57, variant)]
         text = br.write_report(tmp_path, cfg, scenes, seconds=1.0).read_text()
-        assert text.count("**met**") == n_met                   # the variant never changes a goal
-        table = text.split("## Adaptation (the paper's Table 1)")[1].split("## Goals")[0]
+        assert text.count("**PASS**") == 4                      # the variant never changes a goal
+        table = text.split("## Adaptation (the paper's Table 1)")[1].split("###")[0]
         lines = [ln for ln in table.splitlines() if ln.startswith("|")]
         assert lines[-2] == f"|  | {bc.M_SCIM_NOFM} | 50 | 60 | 50 | 56 |"      # the paper's rows come first
         v = f"{100 * variant['out_iou']:.0f} | {100 * variant['miou']:.0f}"
@@ -335,7 +338,7 @@ def test_report_adds_the_uncertain_cluster_row_but_judges_the_papers_scim(tmp_pa
         res = json.loads((tmp_path / "results.json").read_text())
         assert res["beyond_paper"]["keep_uncertain_novel"] == 0.6
         assert res["beyond_paper"]["average"]["training"]["miou"] == pytest.approx(variant["miou"])
-        assert [g["met"] for g in res["goals"]] == [True, True, True]
+        assert [g["met"] for g in res["goals"]] == [True, True, True, True]
 
 
 def test_keep_uncertain_novel_option_and_cache_key() -> None:
@@ -344,7 +347,7 @@ def test_keep_uncertain_novel_option_and_cache_key() -> None:
     off, _ = bc.configure(quick=True, keep_uncertain_novel=0)
     assert off.keep_uncertain_novel == 0 and off.key() != cfg.key()
     # off: the key of a configuration without the variant, so scene.json files from before it are reused
-    d = {k: v for k, v in asdict(off).items() if k not in ("threads", "opt_points", "keep_uncertain_novel")}
+    d = {k: v for k, v in asdict(off).items() if k not in ("threads", "opt_points", "discovery_seeds", "keep_uncertain_novel")}
     assert off.key() == hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
     for bad in ("1.5", "-0.1", "nan"):
         with pytest.raises(bc.BenchmarkError, match="--keep-uncertain-novel"):
@@ -372,13 +375,16 @@ def test_bench_config_defaults_are_the_ones_that_run() -> None:
     assert (d.epochs, d.lr, d.distill, d.train_backbone) == (t.epochs, t.lr, t.distill, t.train_backbone) == (8, 1e-3, 1.0, False)
     cfg, scenes = bench_cli.config_from_args(bench_cli.build_parser().parse_args([]))
     assert cfg == bc.configure()[0] == d and [s.name for s in scenes] == [s.name for s in bc.parse_scenes(bc.DEFAULT_SCENES)]
-    quick, _ = bc.configure(quick=True)
+    assert cfg.discovery_seeds == bc.DEFAULT_DISCOVERY_SEEDS == (0, 1, 2) and cfg.seed == 0
+    quick, quick_scenes = bc.configure(quick=True)
     assert (quick.frames, quick.width, quick.height, quick.n_calls, quick.nakajima_calls, quick.epochs) == (16, 160, 120, 8, 6, 1)
+    assert quick.discovery_seeds == (0,) and [s.name for s in quick_scenes] == bc.scene_names(bc.QUICK_SCENES)
 
 
 @pytest.mark.slow
 def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
-    """One tiny scene end to end (test model): both tables, goals and every picture exist."""
+    """One tiny scene end to end (test model): both tables, goals and every picture exist; the scene is a
+    tuning scene, and the report says so."""
     from scim_ros.adaptation.pretrain import cached_base_model
 
     model = cached_base_model("test")
@@ -394,12 +400,16 @@ def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
     assert "pseudo-labels: seg + geom + visual" in text and "clustering: seg + geom + visual" in text
     assert "| pseudo-labels: seg + geom + visual + uncertain-cluster rule | yes |" in text
     assert "**Beyond the paper:**" in text and "_not a goal (beyond the paper)_" in text
-    scene = tmp_path / "scenes" / "synth_0_television"
+    assert "synth_0_television (tuning scene)" in text and "## Goals (tuning scenes)" in text
+    assert "No held-out scene in this run" in text and text.count("**PASS**") + text.count("**FAIL**") == 4
+    scene = tmp_path / "scenes" / "synth_0_television" / "seed_0"
     for pic in ("pipeline.png", "comparison_training.png", "comparison_new.png", "map.png", "optimisation.png"):
         assert (scene / pic).stat().st_size > 1000, pic
-        assert f"scenes/synth_0_television/{pic}" in text
+        assert f"scenes/synth_0_television/seed_0/{pic}" in text
     res = json.loads((tmp_path / "results.json").read_text())
+    assert res["protocol"]["tuning_scenes_in_run"] == ["synth_0_television"] and res["held_out"] is None
     sc = res["scenes"][0]
+    assert sc["discovery_seed"] == 0 and sc["folder"] == "scenes/synth_0_television/seed_0"
     assert sc["adaptation"][bc.M_SCIM_NOFM]["same_as"] == bc.M_SCIM
     unc = sc["discovery"]["seg + geom + visual" + bc.UNC_SUFFIX]
     assert unc["keep_uncertain_novel"] == 0.6
@@ -411,9 +421,17 @@ def test_benchmark_quick_smoke_run(tmp_path: Path) -> None:
     assert 0.0 <= sc["adaptation"][bc.M_SCIM_UNC]["new"]["miou"] <= 1.0
     assert 0.0 <= sc["adaptation"][bc.M_BASE]["training"]["miou"] <= 1.0
     assert len(sc["optimisation"]["call"]) >= 3
-    # a re-run with the same configuration reuses the finished scene
+    # a re-run with a second discovery seed reuses the finished seed and runs the new one on a map of its own
     rc = scim(["benchmark", "--quick", "--model", str(model), "--scenes", "0:television", "--frames", "12",
                   "--size", "128x96", "--n-calls", "6", "--nakajima-calls", "4", "--epochs", "1",
-                  "--ablation", "segmentation,geometric,visual", "--out", str(out), "--quiet"])
+                  "--ablation", "segmentation,geometric,visual", "--out", str(out), "--quiet",
+                  "--discovery-seeds", "0,1"])
     assert rc == 0
-    assert json.loads((tmp_path / "results.json").read_text())["scenes"][0]["timings"] == sc["timings"]
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert [r["discovery_seed"] for r in res["scenes"]] == [0, 1] and res["scenes"][0]["timings"] == sc["timings"]
+    again = res["scenes"][1]
+    assert again["key"] != sc["key"] and again["pictures"] == {} and again["optimisation"] is None
+    assert (tmp_path / "scenes" / "synth_0_television" / "seed_1" / "scene.json").is_file()
+    assert again["adaptation"][bc.M_BASE] == sc["adaptation"][bc.M_BASE]      # the base model: the same figures
+    assert res["tuning"]["runs"] == 2 and res["tuning"]["discovery_seeds"] == [0, 1]
+    assert "synth_0_television (tuning scene), discovery seed 0" in out.read_text()
