@@ -109,6 +109,10 @@ class MapInputError(MapError, ValueError):
     """An input frame (or a render request) is malformed; the map was not touched."""
 
 
+class NoValidDepthError(MapInputError):
+    """A frame without one valid depth pixel (all 0, non-finite or out of range); the map was not touched."""
+
+
 class MapFullError(MapError, RuntimeError):
     """The frame needs more voxel blocks than ``block_count`` allows; the map was not touched."""
 
@@ -120,6 +124,11 @@ class ManifestError(ScimError, ValueError):
 
 class CheckpointError(ScimError, ValueError):
     """A checkpoint file that cannot be used (unreadable, bad meta, keys/shapes mismatch)."""
+
+
+# --- synth
+class SynthError(ScimError, ValueError):
+    """Synthetic scene arguments out of range (sizes, frame counts, trajectories) or unknown novel classes."""
 
 
 # --- ros

@@ -62,3 +62,72 @@ def make_record(index: int, H: int = 48, W: int = 64, F: int = 4, hole: bool = T
                           pose=pose, K=K, rendering=rendering, pred_labels=labels.copy(),
                           entropy=np.full((H // 8, W // 8), 0.25, np.float32),
                           features=rng.normal(size=(F, H // 8, W // 8)).astype(np.float32) if features else None)
+
+
+TINY_MODEL = dict(arch="deeplabv3plus", backbone="resnet18", num_classes=40, output_stride=16, aspp_channels=16,
+                  decoder_channels=16, base_width=8)
+
+
+def tiny_checkpoint(path, seed: int = 0):
+    """A randomly initialised, very small segmentation checkpoint (no calibrated delta)."""
+    import torch
+
+    from scim_ros.perception import segmentation as seg
+
+    torch.manual_seed(seed)
+    model = seg.build_model(**TINY_MODEL).eval()
+    return seg.save_checkpoint(path, model, seg.model_meta(model))
+
+
+def camera_bag(path, frames):
+    """A bag with the topic contract's camera topics from ``frames``: dicts with ``stamp_ns``, ``color``
+    (H x W x 3 uint8), ``depth`` (H x W float32 m), ``K`` and ``pose`` (4x4) or ``pose_raw`` (x, y, z, qx, qy,
+    qz, qw, written as given: NaN or non-unit quaternions too); optional ``depth_encoding`` (16UC1 mm, the
+    default, or 32FC1 m, NaN kept) and ``bag_ns`` (receive time, default the stamp)."""
+    from scim_ros.data import bag as bagio
+    from scim_ros.data import conversions as cv
+    from scim_ros.data.images import depth_to_mm
+
+    t = cv.msg_types("rosbags")
+    w = bagio.BagWriter(path).open()
+    for topic, typ in (("/camera/color/image_raw", "sensor_msgs/msg/Image"),
+                       ("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo"),
+                       ("/camera/depth/image_raw", "sensor_msgs/msg/Image"),
+                       ("/camera/pose", "geometry_msgs/msg/PoseStamped")):
+        w.add_topic(topic, typ)
+    for f in frames:
+        s, at = int(f["stamp_ns"]), int(f.get("bag_ns", f["stamp_ns"]))
+        hdr = cv.make_header(s, "camera_color_optical_frame", backend="rosbags")
+        color, depth = f["color"], np.asarray(f["depth"], np.float32)
+        w.write("/camera/color/image_raw", at, cv.numpy_to_image(color, "rgb8", hdr, backend="rosbags"))
+        w.write("/camera/color/camera_info", at,
+                cv.make_camera_info(f["K"], color.shape[1], color.shape[0], hdr, backend="rosbags"))
+        if f.get("depth_encoding", "16UC1") == "32FC1":
+            dmsg = cv.numpy_to_image(depth, "32FC1", hdr, backend="rosbags")
+        else:
+            dmsg = cv.numpy_to_image(depth_to_mm(np.nan_to_num(depth)), "16UC1", hdr, backend="rosbags")
+        w.write("/camera/depth/image_raw", at, dmsg)
+        phdr = cv.make_header(s, "map", backend="rosbags")
+        if "pose_raw" in f:
+            x, y, z, qx, qy, qz, qw = (float(v) for v in f["pose_raw"])
+            pose = t.PoseStamped(header=phdr, pose=t.Pose(position=t.Point(x=x, y=y, z=z),
+                                                          orientation=t.Quaternion(x=qx, y=qy, z=qz, w=qw)))
+        else:
+            pose = cv.matrix_to_pose_stamped(f["pose"], phdr, backend="rosbags")
+        w.write("/camera/pose", at, pose)
+    return w.close()
+
+
+def scene_frames(n: int = 8):
+    """The first ``n`` frames of a small cached synthetic scene (160 x 120, a television) as camera_bag dicts."""
+    from scim_ros.data.scene import Scene
+    from scim_ros.synth.cache import cached_scene
+
+    path = cached_scene(seed=1, novel=("television",), n_frames=30, width=160, height=120, trajectories=1)[0]
+    out = []
+    for i, fr in enumerate(Scene.open(path).frames()):
+        if i >= n:
+            break
+        out.append({"stamp_ns": 10**9 + i * 33_333_333, "color": fr.color, "depth": fr.depth, "K": fr.K,
+                    "pose": fr.pose})
+    return out

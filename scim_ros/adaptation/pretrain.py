@@ -46,6 +46,7 @@ import fcntl
 import json
 import math
 import os
+import pickle
 import platform
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -58,6 +59,7 @@ import torch
 import torch.nn.functional as F
 
 from scim_ros.data import classes
+from scim_ros.errors import TrainingError
 from scim_ros.evaluation import metrics
 from scim_ros.perception import manifest, precision
 from scim_ros.perception import segmentation as seg
@@ -582,6 +584,34 @@ class _Interrupted(Exception):
     pass
 
 
+LAST_STATE_KEYS = ("config", "model", "optimizer", "scheduler", "gen", "torch_rng", "iteration", "best",
+                   "best_state", "history", "train_time")
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+
+
+def read_last_state(last: Path, cfg: PretrainConfig) -> dict[str, Any]:
+    """The resumable state in ``last``, checked: readable, complete and of the same recipe as ``cfg``
+    (:class:`TrainingError` naming the file otherwise)."""
+    try:
+        st = torch.load(last, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a damaged state
+        why = ("not a torch.save file of tensors and plain values" if isinstance(e, pickle.UnpicklingError)
+               else _first_line(e))
+        raise TrainingError(f"resume state {last} is damaged or unreadable ({why}); delete it or drop --resume") from e
+    if not isinstance(st, dict):
+        raise TrainingError(f"resume state {last} holds a {type(st).__name__}, not a training state; delete it or "
+                            "drop --resume")
+    missing = [k for k in LAST_STATE_KEYS if k not in st]
+    if missing:
+        raise TrainingError(f"resume state {last} lacks {missing}; delete it or drop --resume")
+    if not isinstance(st["config"], dict) or not same_recipe(st["config"], seg.plain(cfg.to_meta())):
+        raise TrainingError(f"{last} was written by a different config; delete it or drop --resume")
+    return st
+
+
 def train_interrupted(config: str | PretrainConfig, out: str | os.PathLike[str], iteration: int,
                       device: str = "cpu") -> Path:
     """Run :func:`train` and break it off right after the validation at ``iteration``, as a kill would:
@@ -627,6 +657,8 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     say(f"pretrain[{cfg.name}]: precision {'bfloat16 autocast' if prec.amp == 'bf16' else 'float32'} ({prec.reason})")
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
+    last = last_state_path(out)
+    st = read_last_state(last, cfg) if resume and last.is_file() else None  # before the data: fail fast
 
     load_start = os.getloadavg()
     t_data, c_data = time.perf_counter(), time.process_time()
@@ -658,23 +690,23 @@ def train(config: str | PretrainConfig = "default", out: str | os.PathLike[str] 
     start, best, best_state, history, train_time, train_cpu = 0, -1.0, None, [], 0.0, 0.0
     n = len(train_set)
     order, pos = torch.randperm(n, generator=gen), 0  # epoch order; part of the resumable state
-    last = last_state_path(out)
-    if resume and last.is_file():
-        st = torch.load(last, map_location="cpu", weights_only=True)
-        if not same_recipe(st["config"], seg.plain(cfg.to_meta())):
-            raise ValueError(f"{last} was written by a different config; delete it or drop --resume")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        sched.load_state_dict(st["scheduler"])
-        gen.set_state(st["gen"])
-        if ema is not None:
-            ema.load_state_dict(st["ema"])
-        seg.set_torch_rng_state(st["torch_rng"])
-        start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
-        history, train_time = list(st["history"]), float(st["train_time"])
-        train_cpu = float(st.get("train_cpu", 0.0))
-        if "order" in st:
-            order, pos = st["order"], int(st["pos"])
+    if st is not None:
+        try:
+            model.load_state_dict(st["model"])
+            opt.load_state_dict(st["optimizer"])
+            sched.load_state_dict(st["scheduler"])
+            gen.set_state(st["gen"])
+            if ema is not None:
+                ema.load_state_dict(st["ema"])
+            seg.set_torch_rng_state(st["torch_rng"])
+            start, best, best_state = int(st["iteration"]), float(st["best"]), st["best_state"]
+            history, train_time = list(st["history"]), float(st["train_time"])
+            train_cpu = float(st.get("train_cpu", 0.0))
+            if "order" in st:
+                order, pos = st["order"], int(st["pos"])
+        except (RuntimeError, ValueError, KeyError, TypeError, AttributeError) as e:
+            raise TrainingError(f"resume state {last} does not fit this run ({_first_line(e)}); delete it "
+                                "or drop --resume") from e
         say(f"pretrain[{cfg.name}]: resumed at iteration {start}/{cfg.iterations} (best mIoU {best:.3f})")
 
     def validate(it: int, loss: float | None = None) -> float:

@@ -204,8 +204,10 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
     """Read pseudo-labels and the colour frames with the same header stamp from a rosbag2.
 
     Colour frames are matched by header stamp; pseudo-labels without a colour frame are reported
-    in ``report["unmatched_labels"]`` (stamps) and left out. Raises :class:`TrainingError` when the
-    bag has no pseudo-labels, no colour frames or nothing matches.
+    in ``report["unmatched_labels"]`` (stamps) and left out. A pseudo-label or colour frame whose stamp
+    an earlier one has is left out (the first is kept) and counted in ``report["duplicate_labels"]`` /
+    ``report["duplicate_colour"]``. Raises :class:`TrainingError` when the bag has no pseudo-labels, no
+    colour frames or nothing matches. ``max_frames``: the first N matched frames (None: all).
     """
     from scim_ros.data import bag as bagio
     from scim_ros.data import conversions as cv
@@ -234,7 +236,9 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
             lab = cv.image_to_numpy(msg, expect=("mono16", "16UC1"))
         except cv.ConversionError as e:
             raise TrainingError(f"bag {path}: pseudo-label at stamp {stamp}: {e}") from e
-        duplicates += stamp in labels
+        if stamp in labels:  # the first pseudo-label of a stamp is kept
+            duplicates += 1
+            continue
         labels[stamp] = lab
     if not classes:
         cf = Path(classes_file) if classes_file is not None else path / "classes.json"
@@ -243,9 +247,15 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
         if cf.is_file():
             classes = parse_classes(cf.read_text(), str(cf))
     colours: dict[int, np.ndarray] = {}
+    colour_stamps: set[int] = set()
+    duplicate_colour = 0
     for _topic, _typ, _t, raw in bagio.read_raw(path, [color_topic]):
         stamp = bagio.header_stamp_ns(raw)
-        if stamp in labels and stamp not in colours:
+        if stamp in colour_stamps:
+            duplicate_colour += 1
+            continue
+        colour_stamps.add(stamp)
+        if stamp in labels:
             msg = bagio.typestore().deserialize_cdr(raw, "sensor_msgs/msg/Image")
             try:
                 rgb = cv.image_to_rgb(msg)
@@ -258,6 +268,8 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
         raise TrainingError(f"bag {path}: none of the {len(labels)} pseudo-labels has a colour frame with the same "
                             f"header stamp on {color_topic} ({counts[color_topic]} colour frames)")
     if max_frames is not None:
+        if int(max_frames) < 1:
+            raise TrainingError(f"max_frames must be >= 1 (None: all frames), got {max_frames}")
         matched = matched[:max_frames]
     frames = []
     for s in matched:
@@ -267,7 +279,8 @@ def load_pseudolabel_bag(bag: str | os.PathLike, label_topic: str = LABEL_TOPIC,
         frames.append((colours[s], labels[s]))
     report = {"bag": str(path), "labels": len(labels), "colour_frames": counts[color_topic],
               "matched": len(matched), "unmatched_labels": unmatched, "duplicate_labels": int(duplicates),
-              "colour_without_label": int(counts[color_topic] - len(colours)),
+              "duplicate_colour": int(duplicate_colour),
+              "colour_without_label": int(len(colour_stamps) - len(colours)),
               "classes_source": "bag" if counts.get(classes_topic, 0) else ("file" if classes else "none")}
     return PseudoLabelDataset(frames, classes, matched, report)
 
@@ -460,6 +473,9 @@ class Trainer:
         lut[0] = IGNORE_INDEX
         self.lut = lut
         self.train_idx, self.val_idx = heldout_split(len(dataset), c.val_block, c.val_every, c.min_val_frames)
+        if len(self.train_idx) < 2 and not c.freeze_bn:
+            raise TrainingError(f"{len(dataset)} pseudo-labelled frame(s) leave {len(self.train_idx)} to train on; "
+                                "BatchNorm needs at least 2 (record more frames, or freeze_bn)")
         self.iters_per_epoch = self._iters_per_epoch()
         self.total_iters = self.iters_per_epoch * c.epochs
         if not c.train_backbone:

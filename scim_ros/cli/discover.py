@@ -5,7 +5,11 @@ integrate the semantic map, render it into every pose, run discovery (samples, d
 over HDBSCAN, dense nearest-sample assignment, pseudo-label compilation). Writes
 ``OUT_DIR/pseudolabels/<stamp>.png`` (uint16 ids), ``OUT_DIR/classes.json``, ``OUT_DIR/pseudolabels_bag``
 (``/scim/pseudolabels`` + ``/camera/color/image_raw`` for the trainer), ``trace.csv`` / ``trace.png`` /
-``discovery.json``.
+``discovery.json``; they are written aside and moved into OUT_DIR together when complete (a failed run changes
+nothing), and replace the outputs of an earlier run only with --force.
+
+Frames left out are counted by reason in the summary's ``skipped``: no valid depth pixel, a header stamp seen
+before (the first frame is kept), a bad pose / colour / depth / camera info, colour and depth of different sizes.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import json
 import sys
 
 from scim_ros import settings
+from scim_ros.cli.output import write_failure
 from scim_ros.data.bag import BagError
 from scim_ros.discovery.descriptors import DescriptorSettings
 from scim_ros.discovery.offline import discover_bag
@@ -36,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     settings.add_arguments(ap, DiscoveryConfig)  # the graph's discovery node declares the same settings
     # the map's settings as the mapping node declares them (num_classes comes from the model, threads below)
     settings.add_arguments(ap, MapConfig, exclude=("num_classes", "threads"))
-    ap.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the bag")
+    ap.add_argument("--max-frames", type=int, default=0, help="use only the first N frames of the bag (0 = all)")
     ap.add_argument("--keep-features", choices=("auto", "all", "sampled"), default="auto",
                     help="keep segmentation features of all frames (fast) or only of sampled ones and recompute "
                          "them for the dense assignment (memory); auto: all below 1 GiB")
@@ -45,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="cpu", help="torch device of the segmentation model")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     ap.add_argument("--no-bag", action="store_true", help="write PNGs and classes.json only")
-    ap.add_argument("--force", action="store_true", help="replace an existing pseudolabels_bag")
+    ap.add_argument("--force", action="store_true",
+                    help="replace the outputs of an earlier run in OUT_DIR (all of them, --no-bag too)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -53,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    if args.max_frames < 0:
+        print(f"scim discover: --max-frames must be >= 0 (0 = all frames), got {args.max_frames}", file=sys.stderr)
+        return 1
     try:
         args.descriptors = [n.strip() for item in args.descriptors for n in item.split(",") if n.strip()]
         config = settings.from_args(DiscoveryConfig, args,
@@ -62,10 +71,13 @@ def main(argv: list[str]) -> int:
         summary = discover_bag(args.bag, args.out, config, model=args.model, delta=args.delta,
                                map_config=settings.from_args(MapConfig, args), keep_features=args.keep_features,
                                batch_size=args.batch_size, device=args.device, storage=args.storage,
-                               max_frames=args.max_frames, threads=args.threads, write_bag=not args.no_bag,
-                               force=args.force, log=log)
+                               max_frames=args.max_frames or None, threads=args.threads,
+                               write_bag=not args.no_bag, force=args.force, log=log)
     except (BagError, FileNotFoundError, ValueError) as exc:
         print(f"scim discover: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"scim discover: {write_failure(args.out, exc)}", file=sys.stderr)
         return 1
     print(json.dumps(summary, sort_keys=True))
     return 0

@@ -57,7 +57,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--label-map", default=None, metavar="TSV",
                     help="ScanNet label tsv of a GT scene folder (default: in the folder, then its parent)")
     ap.add_argument("--every", type=int, default=1, help="evaluate every N-th GT frame")
-    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--max-frames", type=int, default=0, help="evaluate at most N GT frames (0 = all)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--batch-size", type=int, default=4)
@@ -87,12 +87,15 @@ def main(argv: list[str]) -> int:
     if args.every < 1:
         print("scim evaluate: --every must be >= 1", file=sys.stderr)
         return 2
+    if args.max_frames < 0:
+        print(f"scim evaluate: --max-frames must be >= 0 (0 = all frames), got {args.max_frames}", file=sys.stderr)
+        return 2
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
     try:
-        results = evaluate_sources(args.gt, sources, args.every, args.max_frames, args.novel, args.device,
+        results = evaluate_sources(args.gt, sources, args.every, args.max_frames or None, args.novel, args.device,
                                    args.batch_size, ignore_gt=tuple(sorted({0, *args.ignore_gt})),
                                    label_map=args.label_map)
     except (EvaluateError, ValueError, FileNotFoundError) as e:
@@ -107,6 +110,12 @@ def main(argv: list[str]) -> int:
             print(f"{n}: {r['frames_without_prediction']} of {r['gt_frames']} GT frames had no prediction (skipped)")
     if args.json is not None:
         results_doc = {"gt": str(args.gt), "results": results}
-        atomic_write(args.json, lambda fh: json.dump(results_doc, fh, indent=1, default=float))
+        try:
+            atomic_write(args.json, lambda fh: json.dump(results_doc, fh, indent=1, default=float))
+        except OSError as e:
+            from scim_ros.cli.output import write_failure
+
+            print(f"scim evaluate: {write_failure(args.json, e)}", file=sys.stderr)
+            return 1
         print(f"wrote {args.json}")
     return 0

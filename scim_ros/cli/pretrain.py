@@ -53,15 +53,19 @@ def main(argv: list[str]) -> int:
     if out.exists() and not (args.overwrite or args.resume):
         print(f"scim pretrain: {out} exists; pass --overwrite to replace it (or --out elsewhere)", file=sys.stderr)
         return 1
+    from scim_ros.cli.output import write_failure
+    from scim_ros.perception.segmentation import load_checkpoint
+
     try:
         path = pretrain.train(cfg, out=out, resume=args.resume, device=args.device,
                               progress=not args.no_progress)
-    except (ValueError, OSError) as e:
+        meta = load_checkpoint(path).meta
+    except (ValueError, FileNotFoundError) as e:
         print(f"scim pretrain: {e}", file=sys.stderr)
         return 1
-    from scim_ros.perception.segmentation import load_checkpoint
-
-    meta = load_checkpoint(path).meta
+    except OSError as e:
+        print(f"scim pretrain: {write_failure(out, e)}", file=sys.stderr)
+        return 1
     summary = {"checkpoint": str(path), "val": {k: v for k, v in meta["train"]["val"].items() if k != "iou"},
                "delta": meta["uncertainty"]["delta"], "train_time_s": meta["train"]["train_time_s"],
                "it_per_s": meta["train"]["it_per_s"]}

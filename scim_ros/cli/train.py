@@ -3,13 +3,17 @@
 BAG holds ``/scim/pseudolabels`` (mono16) and ``/camera/color/image_raw`` (matched by header
 stamp) and the class table on ``/scim/pseudolabels/classes`` (or a ``classes.json`` beside it).
 The last layer is extended by the novel classes (c1, c2, ...); the checkpoint best on a fixed
-held-out split is written atomically to OUT_CKPT, the resume state to ``OUT_CKPT.state``.
+held-out split is written atomically to OUT_CKPT, the resume state to ``OUT_CKPT.state``. OUT_CKPT is never
+the base model, and an existing one is replaced only with --overwrite (or continued with --resume when its
+state file exists). Pseudo-labels or colour frames repeating a header stamp are left out (the first is kept)
+and counted.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -40,18 +44,24 @@ def main(argv: list[str]) -> int:
         ap.set_defaults(**PAPER_CONFIG)
         args = ap.parse_args(argv)
 
-    from scim_ros.adaptation.training import Trainer, TrainingError, load_pseudolabel_bag
+    from scim_ros.adaptation.training import Trainer, TrainingError, load_pseudolabel_bag, state_path
+    from scim_ros.cli.output import write_failure
+    from scim_ros.data.atomic import check_writable
     from scim_ros.perception.segmentation import default_checkpoint_path
 
+    if args.max_frames < 0:
+        print(f"scim train: --max-frames must be >= 0 (0 = all frames), got {args.max_frames}", file=sys.stderr)
+        return 1
     model = Path(args.model) if args.model else default_checkpoint_path()
-    if args.out.exists() and model.exists() and args.out.resolve() == model.resolve():
+    if args.out.exists() and model.exists() and os.path.samefile(args.out, model):
         print(f"scim train: -o {args.out} is the base model itself; write the adapted model elsewhere", file=sys.stderr)
         return 1
-    if args.out.exists() and not (args.overwrite or args.resume):
+    if args.out.exists() and not (args.overwrite or (args.resume and state_path(args.out).is_file())):
         print(f"scim train: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
         return 1
 
     try:
+        check_writable(args.out)
         cfg = settings.from_args(TrainConfig, args)
         ds = load_pseudolabel_bag(args.bag, args.label_topic, args.color_topic, args.classes_topic, args.classes,
                                   args.max_frames or None)
@@ -59,6 +69,9 @@ def main(argv: list[str]) -> int:
         print(f"{args.bag}: {rep['matched']} frames with pseudo-labels and colour "
               f"({rep['labels']} pseudo-labels, {rep['colour_frames']} colour frames, class table: "
               f"{rep['classes_source']})")
+        if rep["duplicate_labels"] or rep["duplicate_colour"]:
+            print(f"  left out as duplicates (a header stamp seen before, the first kept): {rep['duplicate_labels']} "
+                  f"pseudo-labels, {rep['duplicate_colour']} colour frames")
         if rep["colour_without_label"]:
             print(f"  {rep['colour_without_label']} colour frames have no pseudo-label (not used)")
         if rep["unmatched_labels"]:
@@ -71,6 +84,9 @@ def main(argv: list[str]) -> int:
         res = trainer.fit()
     except (TrainingError, settings.SettingsError, ValueError, FileNotFoundError) as e:
         print(f"scim train: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:
+        print(f"scim train: {write_failure(args.out, e)}", file=sys.stderr)
         return 1
     novel = [f"{i}={n}" for i, n in zip(res.meta["class_ids"], res.meta["class_names"]) if i > 40]
     print(f"wrote {res.checkpoint}: best epoch {res.best_epoch} (held-out pseudo-label mIoU "

@@ -682,13 +682,17 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
     (``PoseStamped`` in ``world_frame``) and, when the scene has labels, ``/scim/gt/labels``
     (``mono16`` NYU40), and ``/tf`` (``world_frame`` -> ``frame_id`` of every pose, for tf2 and RViz). Header and
     bag stamps are the frame's time (``scene.absolute_stamp``: never 0). Frames that cannot be
-    converted are skipped and counted by reason (``report.skipped``), together with the frames the
-    scene reader skipped for invalid poses.
+    converted (among them zero, NaN or non-pinhole intrinsics) are skipped and counted by reason
+    (``report.skipped``), together with the frames the scene reader skipped: invalid poses, colour
+    images without a depth image. A scene whose intrinsics are unusable is refused before anything is
+    written. ``max_frames``: the first N convertible frames (None: all).
     """
     from scim_ros.data import conversions as cv
 
     t0 = time.perf_counter()
     out = Path(out_bag)
+    if max_frames is not None and int(max_frames) < 1:
+        raise BagError(f"max_frames must be >= 1 (None: all frames), got {max_frames}")
     if out.exists() and not force:
         raise BagExistsError(f"bag {out} exists already; refusing to overwrite it (use --force)")
     if isinstance(scene_path, (str, os.PathLike)):
@@ -700,6 +704,10 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
             raise BagError(f"scene {scene_path} cannot be opened: {exc}") from exc
     else:
         scene = scene_path
+    scene_K = getattr(scene, "K", None)
+    if scene_K is not None and cv.intrinsics_problem(scene_K) is not None:
+        raise BagError(f"scene {getattr(scene, 'path', None) or scene_path}: {cv.intrinsics_problem(scene_K)}; "
+                       "no bag written")
     skipped: dict[str, int] = {}
     has_labels = False
     frames = 0
@@ -718,12 +726,15 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
                 pose = cv.matrix_to_pose_stamped(fr.pose, whdr, backend="rosbags")
                 color = np.asarray(fr.color)
                 if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-                    raise cv.ConversionError(f"colour of frame {fr.index} is {color.dtype} {color.shape}, "
-                                             f"expected H x W x 3 uint8")
+                    raise cv.ConversionError(f"colour is not H x W x 3 uint8: frame {fr.index} has {color.dtype} "
+                                             f"{color.shape}")
                 depth = np.asarray(fr.depth)
                 if depth.shape != color.shape[:2]:
-                    raise cv.ConversionError(f"depth {depth.shape} and colour {color.shape[:2]} of frame "
-                                             f"{fr.index} differ in size")
+                    raise cv.ConversionError(f"depth and colour differ in size: frame {fr.index} has depth "
+                                             f"{depth.shape}, colour {color.shape[:2]}")
+                problem = cv.intrinsics_problem(fr.K)
+                if problem is not None:
+                    raise cv.ConversionError(f"invalid intrinsics: frame {fr.index}: {problem}")
                 msgs = [
                     (TOPICS["color"][0], cv.numpy_to_image(color, "rgb8", hdr, backend="rosbags")),
                     (TOPICS["camera_info"][0], cv.make_camera_info(fr.K, color.shape[1], color.shape[0], hdr,
@@ -752,6 +763,9 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
         n_bad_pose = int(getattr(scene, "skipped_invalid_pose", 0) or 0)
         if n_bad_pose:
             skipped["invalid pose (scene reader)"] = n_bad_pose
+        n_no_depth = int(getattr(scene, "skipped_missing_depth", 0) or 0)
+        if n_no_depth:
+            skipped["colour image without a depth image (scene reader)"] = n_no_depth
         if frames == 0:
             raise BagError(f"scene {getattr(scene, 'name', scene_path)} has no convertible frame "
                            f"(skipped: {skipped or 'none'}); no bag written")

@@ -22,7 +22,8 @@ from scim_ros.errors import ConversionError
 
 __all__ = [
     "ConversionError", "msg_types", "stamp_to_ns", "ns_to_stamp", "make_header",
-    "image_to_numpy", "image_to_rgb", "image_to_depth", "numpy_to_image", "camera_info_to_intrinsics", "make_camera_info",
+    "image_to_numpy", "image_to_rgb", "image_to_depth", "numpy_to_image", "intrinsics_problem",
+    "camera_info_to_intrinsics", "make_camera_info",
     "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry", "matrix_to_tf_message",
     "pointcloud2_to_arrays", "arrays_to_pointcloud2", "IMAGE_ENCODINGS",
 ]
@@ -234,6 +235,21 @@ def numpy_to_image(arr: np.ndarray, encoding: str, header: Any = None, backend: 
 
 # ---------------------------------------------------------------------------------------------
 # CameraInfo
+def intrinsics_problem(K: Any) -> str | None:
+    """What is wrong with a 3x3 pinhole matrix (not 3x3, non-finite, fx or fy not > 0, last row not
+    [0, 0, 1]), or None when it is usable."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        return f"intrinsics must be 3x3, got shape {K.shape}"
+    if not np.all(np.isfinite(K)):
+        return f"intrinsics have non-finite entries: {K.tolist()}"
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        return f"intrinsics need focal lengths fx, fy > 0, got fx={K[0, 0]:g}, fy={K[1, 1]:g}"
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+        return f"intrinsics last row must be [0, 0, 1], got {K[2].tolist()}"
+    return None
+
+
 def camera_info_to_intrinsics(msg: Any) -> tuple[np.ndarray, int, int]:
     """CameraInfo to ``(K 3x3 float64, width, height)``; rejects an empty or singular K."""
     k = np.asarray(msg.k, dtype=np.float64).reshape(-1)
@@ -241,7 +257,7 @@ def camera_info_to_intrinsics(msg: Any) -> tuple[np.ndarray, int, int]:
         raise ConversionError(f"CameraInfo.k has {k.size} values, expected 9")
     K = k.reshape(3, 3)
     w, h = int(msg.width), int(msg.height)
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0:
+    if intrinsics_problem(K) is not None:
         raise ConversionError(f"CameraInfo.k is not a valid pinhole matrix: {K.tolist()}")
     if w <= 0 or h <= 0:
         raise ConversionError(f"CameraInfo size {w}x{h} is empty")

@@ -214,7 +214,8 @@ class Scene:
 
     Attributes: ``name``, ``K`` (3x3, colour intrinsics scaled to the depth resolution), ``width``,
     ``height`` (depth resolution), ``skipped_invalid_pose`` (frames dropped for non-finite poses),
-    ``path``, ``kind`` (``"export"``, ``"sens"`` or ``"7scenes"``).
+    ``skipped_missing_depth`` (colour images without a depth image, never read; ``missing_depth`` their
+    frame numbers), ``path``, ``kind`` (``"export"``, ``"sens"`` or ``"7scenes"``).
     """
 
     name: str
@@ -222,6 +223,11 @@ class Scene:
     width: int
     height: int
     skipped_invalid_pose: int
+    missing_depth: tuple[int, ...] = ()
+
+    @property
+    def skipped_missing_depth(self) -> int:
+        return len(self.missing_depth)
     path: Path
     kind: str
 
@@ -288,6 +294,7 @@ class _ExportScene(Scene):
         missing_color = sorted(set(depth) - set(color))
         if missing_color:
             raise SceneError(f"{path / 'color'}: missing colour image for frame(s) {missing_color[:5]}")
+        self.missing_depth = tuple(sorted(set(color) - set(depth)))
         self._color, self._depth = color, depth
         K_color = _read_matrix(path / "intrinsic" / "intrinsic_color.txt", (4, 4))[:3, :3]
         # Resolution from the first frame (ScanNet exports keep one resolution per stream).
@@ -371,6 +378,8 @@ class _SevenScenes(Scene):
         self.name = path.name
         self._depth = {int(m.group(1)): p for p in path.iterdir()
                        if (m := re.fullmatch(r"frame-(\d+)\.depth\.png", p.name))}
+        colour = {int(m.group(1)) for p in path.iterdir() if (m := re.fullmatch(r"frame-(\d+)\.color\.jpg", p.name))}
+        self.missing_depth = tuple(sorted(colour - set(self._depth)))
         intr = path / "camera-intrinsics.txt"
         self._K_color = _read_matrix(intr, (3, 3)) if intr.is_file() else np.array(
             [[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])  # the dataset's published intrinsics

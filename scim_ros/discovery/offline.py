@@ -3,7 +3,7 @@
 Same core as the graph: read colour / depth / pose / camera info from the bag, segment every frame,
 integrate the semantic map, render it into every pose, run discovery (samples, descriptors, GP search
 over HDBSCAN, dense nearest-sample assignment, pseudo-label compilation) and write its outputs
-(``pipeline.write_outputs``). Used by ``scim discover``.
+(``pipeline.write_outputs``), which appear in the output folder together or not at all. Used by ``scim discover``.
 """
 
 from __future__ import annotations
@@ -15,14 +15,20 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from scim_ros.data.atomic import staged_folder
 from scim_ros.data.bag import BagError, bag_info
 from scim_ros.discovery import descriptors as ds
 from scim_ros.discovery import pipeline as dc
+from scim_ros.errors import DiscoveryError
 from scim_ros.mapping.config import MapConfig
 from scim_ros.mapping.semantic_map import SemanticMap
 from scim_ros.perception import segmentation as seg
 
 FEATURE_BUDGET = 1 << 30   # keep every frame's features below this many bytes ("auto")
+
+
+# what a run writes into its output folder: replaced as a whole by the next run (with force)
+OUTPUTS = ("pseudolabels", "pseudolabels_bag", "classes.json", "trace.csv", "trace.png", "discovery.json")
 
 
 def discover_bag(bag: str | os.PathLike, out: str | os.PathLike, config: dc.DiscoveryConfig, *,
@@ -35,18 +41,28 @@ def discover_bag(bag: str | os.PathLike, out: str | os.PathLike, config: dc.Disc
     ``config.delta`` is replaced by ``delta``, else by the checkpoint's calibrated delta (an error when
     it has none). ``keep_features``: ``all`` keeps the segmentation features of every frame (fast),
     ``sampled`` only of the sampled frames and recomputes the others for the dense assignment
-    (memory), ``auto`` all below :data:`FEATURE_BUDGET`. Raises :class:`BagError`, ``ValueError`` or
-    ``FileNotFoundError`` on bad input.
+    (memory), ``auto`` all below :data:`FEATURE_BUDGET`. ``max_frames``: the first N frames (None: all).
+
+    The outputs (:data:`OUTPUTS`) are written into a temporary folder next to ``out`` and moved into
+    place when all of them are complete; a failed run leaves ``out`` as it was. Outputs of an earlier run
+    in ``out`` are an error unless ``force``, and are then replaced as a whole (an old bag beside new
+    PNGs never stays). Frames left out are counted by reason (``summary["skipped"]``, see
+    ``pipeline.FRAME_DROPS``), frames without valid depth among them. Raises :class:`BagError`,
+    ``ValueError`` or ``FileNotFoundError`` on bad input, ``OSError`` when ``out`` cannot be written.
     """
     log = log or (lambda text: None)
     out = Path(out)
     t_start = time.perf_counter()
+    if max_frames is not None and int(max_frames) < 1:
+        raise DiscoveryError(f"max_frames must be >= 1 (None: all frames), got {max_frames}")
     info = bag_info(bag)
     missing = [t for t in dc.BAG_TOPICS.values() if t not in info.topics]
     if missing:
         raise BagError(f"bag {bag} lacks topic(s) {missing} (has {sorted(info.topics)})")
-    if (out / "pseudolabels_bag").exists() and not force and write_bag:
-        raise BagError(f"{out / 'pseudolabels_bag'} exists; pass --force to replace it")
+    earlier = [name for name in OUTPUTS if (out / name).exists()]
+    if earlier and not force:
+        raise DiscoveryError(f"{out} holds outputs of an earlier run ({', '.join(earlier)}); pass --force to "
+                             "replace them")
     ds.check_names(config.descriptors)
 
     seg.set_threads(threads)
@@ -57,14 +73,29 @@ def discover_bag(bag: str | os.PathLike, out: str | os.PathLike, config: dc.Disc
                          "(meta['uncertainty']['delta']); pass --delta")
     config = replace(config, delta=float(delta))
     config.validate()
+    with staged_folder(out, replace=OUTPUTS) as stage:
+        summary = _discover(bag, stage, info, config, segmenter, map_config, keep_features, batch_size, storage,
+                            max_frames, threads, write_bag, log, t_start)
+    for key in ("pseudolabels_dir", "bag"):
+        if key in summary:
+            summary[key] = str(out / Path(summary[key]).name)
+    return summary
+
+
+def _discover(bag: str | os.PathLike, stage: Path, info: Any, config: dc.DiscoveryConfig, segmenter: Any,
+              map_config: MapConfig, keep_features: str, batch_size: int, storage: str, max_frames: int | None,
+              threads: int | None, write_bag: bool, log: Callable[[str], None], t_start: float) -> dict[str, Any]:
+    """The work of :func:`discover_bag`, its outputs written into ``stage``."""
     n_color = info.topics[dc.BAG_TOPICS["color"]][1]
     n_frames = min(n_color, max_frames) if max_frames else n_color
     feature_step = 1
     if keep_features == "sampled" or (keep_features == "auto" and n_frames > 0):
         # features are 1/8 of the image, F channels float32
-        first = next(dc.bag_frames(bag, max_frames=1), None)
+        probe: dict[str, int] = {}
+        first = next(iter(dc.bag_frames(bag, max_frames=1, stats=probe)), None)
         if first is None:
-            raise BagError(f"bag {bag} has no complete frame (colour + depth + pose + camera info)")
+            raise BagError(f"bag {bag} has no complete frame (colour + depth + pose + camera info); dropped: "
+                           f"{dc.describe_drops(probe)}")
         h, w = -(-first.color.shape[0] // 8), -(-first.color.shape[1] // 8)
         need = n_frames * 256 * h * w * 4
         if keep_features == "sampled" or need > FEATURE_BUDGET:
@@ -84,17 +115,23 @@ def discover_bag(bag: str | os.PathLike, out: str | os.PathLike, config: dc.Disc
 
     stats: dict[str, int] = {}
     frames = dc.bag_frames(bag, max_frames=max_frames, stats=stats)
-    records = dc.build_records(frames, segmenter, smap, feature_step=feature_step, batch_size=batch_size,
-                               progress=progress)
-    if stats.get("incomplete") or stats.get("bad"):
-        log(f"skipped frames: {stats}")
+    try:
+        records = dc.build_records(frames, segmenter, smap, feature_step=feature_step, batch_size=batch_size,
+                                   progress=progress, skipped=stats)
+    except DiscoveryError as exc:
+        if any(stats.values()) and "dropped" not in str(exc):
+            raise DiscoveryError(f"bag {bag}: {exc} (dropped: {dc.describe_drops(stats)})") from exc
+        raise DiscoveryError(f"bag {bag}: {exc}") from exc
+    skipped = {k: int(v) for k, v in stats.items() if v}
+    if skipped:
+        log(f"skipped frames: {dc.describe_drops(skipped)}")
     log(f"map: {len(records)} frames, {smap.stats().get('blocks_used', '?')} blocks")
     surface = smap.surface()
     features_fn = dc.segmenter_features_fn(segmenter) if feature_step > 1 else None
-    result = dc.run_discovery(records, surface, config, progress=progress, out_dir=out, features_fn=features_fn)
-    rep = dc.write_outputs(result, records, out, storage=storage, force=force, write_bag=write_bag)
+    result = dc.run_discovery(records, surface, config, progress=progress, out_dir=stage, features_fn=features_fn)
+    rep = dc.write_outputs(result, records, stage, storage=storage, write_bag=write_bag)
     novel = {k: v for k, v in result.classes.items() if v["kind"] == "novel"}
-    return {"frames": len(records), "samples": len(result.samples), "novel": len(novel),
+    return {"frames": len(records), "skipped": skipped, "samples": len(result.samples), "novel": len(novel),
             "classes": {str(k): v["name"] for k, v in sorted(result.classes.items())},
             "objective": result.params.get("objective"), "weights": result.weights,
             "seconds": round(time.perf_counter() - t_start, 1), **rep}

@@ -42,7 +42,7 @@ from scim_ros.discovery import pseudolabels as pl
 from scim_ros.discovery.distance import ClusteringInputError, assign_nearest
 from scim_ros.discovery.samples import FEATURE_STRIDE, FrameRecord, Samples, draw_samples, frame_cells, pixel_cells
 from scim_ros.discovery.search import ClusterSearch, plot_trace, write_trace_csv
-from scim_ros.errors import DiscoveryError
+from scim_ros.errors import DiscoveryError, NoValidDepthError
 from scim_ros.settings import setting
 
 Progress = Callable[[dict[str, Any]], None]
@@ -337,7 +337,8 @@ def write_search_outputs(result: DiscoveryResult, out_dir: Path, config: Discove
 def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feature_step: int = 5,
                   batch_size: int = 4, keep_entropy: bool = True, progress: Progress | None = None,
                   frame_id: str = "camera",
-                  predict_fn: Callable[[Sequence[Any]], Any] | None = None) -> list[FrameRecord]:
+                  predict_fn: Callable[[Sequence[Any]], Any] | None = None,
+                  skipped: dict[str, int] | None = None) -> list[FrameRecord]:
     """Run the trajectory through the map and return one :class:`FrameRecord` per frame.
 
     ``frames`` yield objects with ``index, stamp_ns, color, depth, pose, K`` (``data.scene.Frame``).
@@ -345,7 +346,8 @@ def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feat
     (``integrate(depth, K, pose, labels, uncertainty)``); features are kept every ``feature_step``-th
     frame (memory). Pass 2 renders the finished map into every pose (``render(K, pose, W, H)``).
     ``predict_fn(frames) -> SegmentationResult`` replaces ``segmenter.predict`` (e.g. ground-truth-derived
-    predictions in tests).
+    predictions in tests). A frame without one valid depth pixel raises :class:`NoValidDepthError` naming
+    it, or, when ``skipped`` is given, is left out and counted in ``skipped["no_valid_depth"]``.
     """
     if feature_step < 1:
         raise DiscoveryError(f"feature_step must be >= 1, got {feature_step}")
@@ -364,8 +366,14 @@ def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feat
                                     return_logits=False)
         for i, f in enumerate(batch):
             pos = len(kept)
-            semantic_map.integrate(np.asarray(f.depth, np.float32), np.asarray(f.K, np.float64),
-                                   np.asarray(f.pose, np.float64), res.labels[i], res.uncertainty[i])
+            try:
+                semantic_map.integrate(np.asarray(f.depth, np.float32), np.asarray(f.K, np.float64),
+                                       np.asarray(f.pose, np.float64), res.labels[i], res.uncertainty[i])
+            except NoValidDepthError as exc:
+                if skipped is None:
+                    raise NoValidDepthError(f"frame {f.index} (stamp {f.stamp_ns}): {exc}") from exc
+                skipped["no_valid_depth"] = skipped.get("no_valid_depth", 0) + 1
+                continue
             kept.append(FrameRecord(
                 index=int(f.index), stamp_ns=int(f.stamp_ns), color=np.asarray(f.color), pose=np.asarray(f.pose),
                 K=np.asarray(f.K), rendering=None, pred_labels=res.labels[i],
@@ -381,7 +389,8 @@ def build_records(frames: Iterable[Any], segmenter: Any, semantic_map: Any, feat
             flush()
     flush()
     if not kept:
-        raise DiscoveryError("no frames to build the map from")
+        raise DiscoveryError("no frames to build the map from"
+                             + (f" (dropped: {describe_drops(skipped)})" if skipped and any(skipped.values()) else ""))
     for i, rec in enumerate(kept):
         r = semantic_map.render(rec.K, rec.pose, rec.width, rec.height)
         if hasattr(r, "voxel_ids_int32"):  # ids are < 2**31: halve the memory of the longest-lived array
@@ -403,47 +412,107 @@ BAG_TOPICS = {
 }
 
 
+# why a frame of a bag is left out (``bag_frames`` / ``build_records`` count each in ``stats``)
+FRAME_DROPS = {
+    "incomplete": "colour, depth or pose never arrived for the stamp",
+    "duplicate_stamp": "an earlier frame has the same header stamp (the first is kept)",
+    "bad_pose": "non-finite pose or non-unit quaternion",
+    "bad_color": "colour image of an unsupported encoding or a wrong size",
+    "bad_depth": "depth image of an unsupported encoding or a wrong size",
+    "size_mismatch": "depth and colour differ in size",
+    "bad_camera_info": "the latest camera info has zero, NaN or non-pinhole intrinsics",
+    "no_valid_depth": "no valid depth pixel (all 0, NaN or out of range)",
+}
+
+
+def describe_drops(stats: dict[str, int] | None) -> str:
+    """``"3 bad_pose (non-finite pose ...), 1 incomplete (...)"``: the non-zero counts with their reasons."""
+    items = [(k, int(v)) for k, v in (stats or {}).items() if v]
+    if not items:
+        return "none"
+    return ", ".join(f"{n} {k}" + (f" ({FRAME_DROPS[k]})" if k in FRAME_DROPS else "") for k, n in items)
+
+
 def bag_frames(bag: str | os.PathLike, topics: dict[str, str] | None = None, max_frames: int | None = None,
                stats: dict[str, int] | None = None) -> Iterable[Any]:
     """Frames (``index, stamp_ns, color, depth, pose, K, frame_id``) of a bag, paired by header stamp.
 
     Colour, depth and pose with one header stamp make a frame; the intrinsics are the latest camera
-    info. Stamps that stay incomplete are dropped and counted in ``stats["incomplete"]``.
+    info. Frames left out are counted by reason in ``stats`` (the keys of :data:`FRAME_DROPS`): stamps
+    that stay incomplete, a second frame with a stamp already seen (the first is kept), undecodable
+    colour / depth / pose messages, colour and depth of different sizes, a frame whose latest camera
+    info is invalid. ``max_frames``: at most this many frames (None: all).
     """
+    if max_frames is not None and int(max_frames) < 1:
+        raise DiscoveryError(f"max_frames must be >= 1 (or None for all frames), got {max_frames}")
     t = {**BAG_TOPICS, **(topics or {})}
     by_topic = {v: k for k, v in t.items()}
     stats = stats if stats is not None else {}
-    stats.setdefault("incomplete", 0)
-    stats.setdefault("bad", 0)
+    for reason in FRAME_DROPS:
+        if reason != "no_valid_depth":
+            stats.setdefault(reason, 0)
     pending: dict[int, dict[str, Any]] = {}
+    yielded: set[int] = set()
+    dropped: set[int] = set()
     K: np.ndarray | None = None
+    K_bad = False
     n = 0
+
+    def complete(stamp: int) -> SimpleFrame | None:
+        """The pending entry of ``stamp`` as a frame (None: dropped and counted)."""
+        entry = pending.pop(stamp)
+        if K_bad:
+            stats["bad_camera_info"] += 1
+            dropped.add(stamp)
+            return None
+        if entry["depth"].shape != entry["color"].shape[:2]:
+            stats["size_mismatch"] += 1
+            dropped.add(stamp)
+            return None
+        yielded.add(stamp)
+        return SimpleFrame(index=n, stamp_ns=stamp, color=entry["color"], depth=entry["depth"], pose=entry["pose"],
+                           K=K.copy(), frame_id=entry["frame_id"])
+
     for topic, _typ, _t, msg in read_messages(bag, list(t.values())):
         kind = by_topic[topic]
+        ready: list[int] = []
         if kind == "camera_info":
-            K, _, _ = cv.camera_info_to_intrinsics(msg)
-            continue
-        stamp = cv.stamp_to_ns(msg.header.stamp)
-        entry = pending.setdefault(stamp, {})
-        try:
-            if kind == "color":
-                entry["color"] = cv.image_to_rgb(msg)
-                entry["frame_id"] = str(msg.header.frame_id)
-            elif kind == "depth":
-                entry["depth"] = cv.image_to_depth(msg)
-            else:
-                entry["pose"] = cv.pose_to_matrix(msg)
-        except (cv.ConversionError, ValueError):
-            stats["bad"] += 1
-            pending.pop(stamp, None)
-            continue
-        if K is not None and {"color", "depth", "pose"} <= set(entry):
-            del pending[stamp]
-            if entry["depth"].shape != entry["color"].shape[:2]:
-                stats["bad"] += 1
+            try:
+                K, _, _ = cv.camera_info_to_intrinsics(msg)
+                K_bad = False
+            except cv.ConversionError:
+                K_bad = True
+            # frames that waited for a camera info
+            ready = sorted(s for s, e in pending.items() if {"color", "depth", "pose"} <= set(e))
+        else:
+            stamp = cv.stamp_to_ns(msg.header.stamp)
+            if stamp in yielded or stamp in dropped:
+                stats["duplicate_stamp"] += int(kind == "color" and stamp in yielded)
                 continue
-            yield SimpleFrame(index=n, stamp_ns=stamp, color=entry["color"], depth=entry["depth"], pose=entry["pose"],
-                              K=K.copy(), frame_id=entry["frame_id"])
+            entry = pending.setdefault(stamp, {})
+            if kind in entry:  # a second message of this kind with the stamp: the first is kept
+                stats["duplicate_stamp"] += int(kind == "color")
+                continue
+            try:
+                if kind == "color":
+                    entry["color"] = cv.image_to_rgb(msg)
+                    entry["frame_id"] = str(msg.header.frame_id)
+                elif kind == "depth":
+                    entry["depth"] = cv.image_to_depth(msg)
+                else:
+                    entry["pose"] = cv.pose_to_matrix(msg)
+            except (cv.ConversionError, ValueError):
+                stats[{"color": "bad_color", "depth": "bad_depth"}.get(kind, "bad_pose")] += 1
+                pending.pop(stamp, None)
+                dropped.add(stamp)
+                continue
+            if K is not None and {"color", "depth", "pose"} <= set(entry):
+                ready = [stamp]
+        for stamp in ready:
+            frame = complete(stamp)
+            if frame is None:
+                continue
+            yield frame
             n += 1
             if max_frames is not None and n >= max_frames:
                 return
@@ -478,13 +547,17 @@ def write_outputs(result: DiscoveryResult, records: Sequence[FrameRecord], out_d
 
     The bag holds ``/scim/pseudolabels`` (mono16), ``/scim/clusters`` (32SC1), ``/camera/color/image_raw``,
     ``/camera/color/camera_info`` (each with its source frame's header) and ``/scim/pseudolabels/classes``
-    (std_msgs/String JSON, transient-local).
+    (std_msgs/String JSON, transient-local). Records with one stamp are an error (the PNGs are named by stamp).
     """
     out = Path(out_dir)
     pdir = out / "pseudolabels"
-    pdir.mkdir(parents=True, exist_ok=True)
     if len(records) != len(result.pseudolabels):
         raise DiscoveryError(f"{len(records)} records but {len(result.pseudolabels)} pseudo-labels")
+    stamps = [int(r.stamp_ns) for r in records]
+    if len(set(stamps)) != len(stamps):
+        raise DiscoveryError(f"{len(stamps) - len(set(stamps))} of {len(stamps)} records repeat the header stamp of "
+                             "an earlier one; the pseudo-label PNGs are named by stamp (drop the duplicates first)")
+    pdir.mkdir(parents=True, exist_ok=True)
     for rec, p in zip(records, result.pseudolabels):
         atomic_save_png(pdir / f"{int(rec.stamp_ns)}.png", p.astype(np.uint16))
     _atomic_write_text(out / "classes.json", json.dumps({str(k): v for k, v in sorted(result.classes.items())},

@@ -105,8 +105,11 @@ def _iter_gt_bag(p: Path, every: int, need_color: bool, max_frames: int | None) 
 
 
 def _read_png(path: Path) -> np.ndarray:
-    with Image.open(path) as im:
-        a = np.asarray(im)
+    try:
+        with Image.open(path) as im:
+            a = np.asarray(im)
+    except (OSError, SyntaxError, ValueError) as e:  # PIL: unidentified, truncated or broken PNG data
+        raise EvaluateError(f"prediction {path} is not a readable PNG image: {e}") from None
     if a.ndim != 2:
         raise EvaluateError(f"prediction {path} is not a single-channel label image (shape {a.shape})")
     return a.astype(np.int64)

@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from scim_ros.errors import MapInputError
+from scim_ros.errors import MapInputError, NoValidDepthError
 
 __all__ = ["CheckedFrame", "check_frame", "check_intrinsics", "check_pose"]
 
@@ -62,7 +62,8 @@ class CheckedFrame(NamedTuple):
 def check_frame(depth: Any, K: Any, pose: Any, labels: Any, uncertainty: Any, color: Any, *, num_classes: int,
                 depth_min: float, depth_max: float) -> CheckedFrame:
     """Check shapes, dtypes, intrinsics, pose and label range of one frame (``MapInputError`` if
-    anything is wrong); non-finite or out-of-range depth is invalid depth (set to 0, counted)."""
+    anything is wrong); non-finite or out-of-range depth is invalid depth (set to 0, counted), and a
+    frame with no valid depth pixel at all raises :class:`NoValidDepthError`."""
     if depth is None:
         raise MapInputError("depth is missing")
     depth = np.asarray(depth)
@@ -99,4 +100,8 @@ def check_frame(depth: Any, K: Any, pose: Any, labels: Any, uncertainty: Any, co
     d = depth.astype(np.float32, copy=True)
     bad = ~np.isfinite(d) | (d < depth_min) | (d > depth_max)
     d[bad] = 0.0
-    return CheckedFrame(d, K, pose, labels, uncertainty, color, int(bad.sum()))
+    n_bad = int(bad.sum())
+    if not np.any(d > 0):
+        raise NoValidDepthError(f"depth frame has no valid depth: all {d.size} pixels are 0, non-finite or outside "
+                                f"[{depth_min:g}, {depth_max:g}] m")
+    return CheckedFrame(d, K, pose, labels, uncertainty, color, n_bad)

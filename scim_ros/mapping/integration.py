@@ -57,7 +57,7 @@ def integrate(volume: TsdfVolume, counters: MapCounters, depth: np.ndarray, K: n
         dev = volume.device
         dimg = o3d.t.geometry.Image(o3c.Tensor(d).to(dev))
         hm = volume.grid.hashmap()
-        bc = volume.grid.compute_unique_block_coordinates(dimg, Kt, E, 1.0, volume.depth_max, volume.trunc_voxels)
+        bc = _frame_blocks(volume, dimg, Kt, E, d, K, E_np)
         far = None
         if clear_radius is not None:
             # the map keeps only blocks within the radius: drop the others, integrate none beyond
@@ -106,6 +106,43 @@ def _shifted(volume: TsdfVolume, K: np.ndarray, pose: np.ndarray) -> tuple[o3c.T
     shift[:3, 3] = 0.5 * volume.voxel_size
     E = np.linalg.inv(pose) @ shift  # grid frame -> camera
     return o3c.Tensor(K), o3c.Tensor(E), E
+
+
+def _frame_blocks(volume: TsdfVolume, dimg: o3d.t.geometry.Image, Kt: o3c.Tensor, E: o3c.Tensor, d: np.ndarray,
+                  K: np.ndarray, E_np: np.ndarray) -> o3c.Tensor:
+    """Block coordinates within the truncation band of the frame's depth. Open3D looks at every 4th pixel
+    of every 4th row only and aborts when none of those is valid (depth valid on alternate rows or
+    columns, NaN rows of a 32FC1 image): then the blocks come from every valid pixel instead."""
+    try:
+        return volume.grid.compute_unique_block_coordinates(dimg, Kt, E, 1.0, volume.depth_max, volume.trunc_voxels)
+    except RuntimeError as exc:
+        if "No block is touched" not in str(exc):
+            raise
+    return _blocks_of_valid_pixels(volume, d, K, E_np)
+
+
+def _blocks_of_valid_pixels(volume: TsdfVolume, d: np.ndarray, K: np.ndarray, E: np.ndarray) -> o3c.Tensor:
+    """Unique block coordinates (int32, N x 3) of points along the ray of every valid pixel, from
+    depth - truncation to depth + truncation in steps of half a block (grid frame, as Open3D's)."""
+    tdev = volume.tdev
+    v, u = np.nonzero(d > 0)
+    z = torch.from_numpy(d[v, u].astype(np.float64)).to(tdev)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    ray = torch.stack([(torch.from_numpy(u.astype(np.float64)).to(tdev) - cx) / fx,
+                       (torch.from_numpy(v.astype(np.float64)).to(tdev) - cy) / fy,
+                       torch.ones_like(z)], dim=1)                                    # (P, 3), z = 1
+    bsize = volume.voxel_size * volume.block_resolution
+    lo = torch.clamp(z - volume.trunc, min=1e-6)
+    hi = torch.clamp(z + volume.trunc, max=volume.depth_max)
+    steps = int(np.ceil(2 * volume.trunc / (0.5 * bsize))) + 1
+    frac = torch.linspace(0.0, 1.0, steps, dtype=torch.float64, device=tdev)
+    t = lo[:, None] + (hi - lo)[:, None] * frac[None, :]                                 # (P, S)
+    cam = (ray[:, None, :] * t[:, :, None]).reshape(-1, 3)
+    R = torch.as_tensor(E[:3, :3], dtype=torch.float64, device=tdev)
+    tr = torch.as_tensor(E[:3, 3], dtype=torch.float64, device=tdev)
+    grid = (cam - tr) @ R                                                               # R^T (cam - t), row-wise
+    keys = torch.unique(torch.floor(grid / bsize).to(torch.int32), dim=0)
+    return to_o3d(keys.contiguous())
 
 
 def _within_radius(volume: TsdfVolume, bc: o3c.Tensor, pose: np.ndarray, radius: float) -> o3c.Tensor:

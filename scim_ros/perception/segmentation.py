@@ -547,8 +547,22 @@ def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu")
     for k, v in expected.items():  # checkpoints from older torch may lack BN counters
         if k.endswith("num_batches_tracked") and k not in sd:
             sd[k] = torch.zeros_like(v)
+    bad = first_nonfinite(sd)
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} has non-finite weights: {bad} (a diverged or damaged training run; "
+                              "it would predict garbage)")
     model.load_state_dict(sd, strict=True)
     return model.to(device).eval(), meta
+
+
+def first_nonfinite(state_dict: Mapping[str, torch.Tensor]) -> str | None:
+    """``"<name>: n of m values NaN/inf"`` for the first floating-point tensor with a NaN or inf, else None."""
+    for name, t in state_dict.items():
+        if isinstance(t, torch.Tensor) and t.is_floating_point():
+            ok = torch.isfinite(t)
+            if not bool(ok.all()):
+                return f"{name}: {int((~ok).sum())} of {t.numel()} values NaN/inf"
+    return None
 
 
 def plain(obj: Any) -> Any:

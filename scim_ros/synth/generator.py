@@ -19,6 +19,7 @@ import numpy as np
 
 from scim_ros.data.classes import NOVEL_CLASS_IDS, class_name, nyu40_id
 from scim_ros.data.scene import Frame, begin_export, finish_export, write_frame_files
+from scim_ros.errors import SynthError
 from scim_ros.synth.furniture import build_room
 from scim_ros.synth.render import Renderer
 from scim_ros.synth.room import Room
@@ -26,6 +27,10 @@ from scim_ros.synth.trajectory import make_trajectory
 
 GENERATOR_VERSION = 4  # written into every scene and the cache key: raise it when the output changes
 NUM_LABELS = 41  # label ids 0 (unlabelled) .. 40 (NYU40)
+# what one call may ask for (the render buffers grow with width x height: 4096 x 4096 is 16.8 M rays a frame)
+MIN_SIDE, MAX_SIDE = 8, 4096
+MAX_FRAMES = 100_000          # per trajectory
+MAX_TRAJECTORIES = 100
 
 
 def parse_novel(novel: Sequence[str | int] | str | int | None) -> list[int]:
@@ -38,10 +43,20 @@ def parse_novel(novel: Sequence[str | int] | str | int | None) -> list[int]:
     for n in novel:
         i = int(n) if isinstance(n, int) or str(n).isdigit() else nyu40_id(str(n))
         if i not in NOVEL_CLASS_IDS:
-            raise ValueError(f"novel class {n!r} is not one of "
+            raise SynthError(f"novel class {n!r} is not one of "
                              + ", ".join(f"{class_name(k)} ({k})" for k in NOVEL_CLASS_IDS))
         out.add(i)
     return sorted(out)
+
+
+def check_scene_size(n_frames: int, width: int, height: int, trajectories: int = 1) -> None:
+    """:class:`SynthError` unless frames, size and trajectories are within :data:`MAX_FRAMES`,
+    ``MIN_SIDE``..:data:`MAX_SIDE` and :data:`MAX_TRAJECTORIES`."""
+    for what, value, lo, hi in (("width", width, MIN_SIDE, MAX_SIDE), ("height", height, MIN_SIDE, MAX_SIDE),
+                                ("frames per trajectory", n_frames, 1, MAX_FRAMES),
+                                ("trajectories", trajectories, 1, MAX_TRAJECTORIES)):
+        if not lo <= int(value) <= hi:
+            raise SynthError(f"{what} must be in {lo}..{hi}, got {value}")
 
 
 def _threads(threads: int | None) -> int:
@@ -67,9 +82,9 @@ def generate_scene(out_root: str | os.PathLike, seed: int, novel: Sequence[str |
     """
     out_root = Path(out_root)
     ids = parse_novel(novel)
-    if n_frames < 1 or width < 8 or height < 8 or trajectories < 1 or batch < 1:
-        raise ValueError(f"bad scene size: n_frames={n_frames} width={width} height={height} "
-                         f"trajectories={trajectories} batch={batch}")
+    check_scene_size(n_frames, width, height, trajectories)
+    if batch < 1:
+        raise SynthError(f"batch must be >= 1, got {batch}")
     room = build_room(seed, ids)
     missing = sorted(set(ids) - set(room.novel))
     if missing:

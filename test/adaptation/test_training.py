@@ -344,3 +344,29 @@ def test_default_fine_tunes_the_heads_only(tmp_path: Path) -> None:
 
     assert moved(False) == (False, True)
     assert moved(True) == (True, True)
+
+
+def test_bag_with_repeated_stamps_keeps_the_first_and_counts_the_rest(tmp_path: Path) -> None:
+    fr = _frames(4, 24, 32)
+    p = _write_bag(tmp_path / "pl", fr)
+    w = bagio.BagWriter(tmp_path / "dup").open()   # the same frames, each label and colour sent twice
+    for topic, typ, stamp, raw in bagio.read_raw(p):
+        for k in range(2):
+            w.write_raw(topic, stamp + k, raw, typ)
+    w.close()
+    ds = load_pseudolabel_bag(tmp_path / "dup")
+    assert len(ds) == 4 and ds.report["duplicate_labels"] == 4 and ds.report["duplicate_colour"] == 4
+    assert ds.report["colour_without_label"] == 0
+    np.testing.assert_array_equal(ds.frames[0][1], fr[0][1])
+    with pytest.raises(TrainingError, match="max_frames must be >= 1"):
+        load_pseudolabel_bag(tmp_path / "dup", max_frames=0)
+
+
+def test_one_frame_is_refused_before_batchnorm_fails(tmp_path: Path) -> None:
+    fr = _frames(1, 24, 32)
+    with pytest.raises(TrainingError, match=r"1 pseudo-labelled frame\(s\) leave 1 to train on; BatchNorm needs"):
+        Trainer(_tiny_base(), PseudoLabelDataset(fr), tmp_path / "x.pt", TrainConfig(epochs=1, crop=16),
+                progress=False, log=None)
+    Trainer(_tiny_base(), PseudoLabelDataset(fr), tmp_path / "x.pt", TrainConfig(epochs=1, crop=16, freeze_bn=True),
+            progress=False, log=None).fit()   # frozen BatchNorm statistics: one crop is enough
+    assert (tmp_path / "x.pt").is_file()

@@ -175,6 +175,9 @@ def test_convert_skips_bad_frames_and_refuses_existing(tmp_path: Path) -> None:
     with pytest.raises(bag.BagError, match="no convertible frame"):
         bag.convert_scene(_ListScene(_frames(2, bad_pose_at=0)[:1]), tmp_path / "c")
     assert not (tmp_path / "c").exists()
+    with pytest.raises(bag.BagError, match="max_frames must be >= 1"):
+        bag.convert_scene(_ListScene(_frames(2)), tmp_path / "c", max_frames=0)
+    assert not (tmp_path / "c").exists()
 
 
 def test_cli_convert(tmp_path: Path) -> None:

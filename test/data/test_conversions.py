@@ -110,6 +110,20 @@ def test_camera_info_roundtrip_and_errors(backend: str) -> None:
         cv.camera_info_to_intrinsics(cv.make_camera_info(K, 0, 480, backend=backend))
 
 
+def test_intrinsics_problem_names_what_is_wrong() -> None:
+    K = np.array([[525.0, 0, 319.5], [0, 526.0, 239.5], [0, 0, 1]])
+    assert cv.intrinsics_problem(K) is None
+    nan = K.copy()
+    nan[0, 2] = np.nan
+    flipped = K.copy()
+    flipped[1, 1] = -1.0
+    row = K.copy()
+    row[2, 2] = 0.0
+    for bad, needle in ((np.zeros((3, 3)), "fx, fy > 0"), (nan, "non-finite"), (flipped, "fy=-1"),
+                        (row, "last row"), (np.eye(4), "3x3")):
+        assert needle in cv.intrinsics_problem(bad)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_pose_roundtrip(backend: str) -> None:
     rng = np.random.default_rng(1)

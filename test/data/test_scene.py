@@ -210,6 +210,15 @@ def test_nan_pose_is_skipped_and_counted(tmp_path):
     assert s.skipped_invalid_pose == 1 and [f.index for f in s.frames()] == [0, 1]
 
 
+def test_colour_without_depth_is_counted(tmp_path):
+    p = _small_export(tmp_path)
+    (p / "depth" / "1.png").unlink()
+    sc = Scene.open(p)
+    assert sc.missing_depth == (1,) and sc.skipped_missing_depth == 1
+    assert [f.index for f in sc.frames()] == [0, 2]
+    assert Scene.open(_small_export(tmp_path / "b")).skipped_missing_depth == 0
+
+
 def test_invalid_depth_values_become_zero(tmp_path):
     p = _small_export(tmp_path)
     d = np.asarray(Image.open(p / "depth" / "0.png")).copy()

@@ -229,3 +229,68 @@ def test_discover_command_on_a_bag(tmp_path):
     np.testing.assert_array_equal(got[s0], dc.read_pseudolabel_png(out / "pseudolabels" / f"{s0}.png"))
     # a second run refuses to overwrite the bag without --force
     assert discover.main(argv) == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# frames from a bag: drops counted by reason, duplicate stamps, frames without depth
+# ------------------------------------------------------------------------------------------------
+
+def _plain_frames(n: int, H: int = 24, W: int = 32) -> list[dict]:
+    rng = np.random.default_rng(0)
+    return [{"stamp_ns": 10**9 + 10**6 * i, "color": rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+             "depth": np.full((H, W), 2.0, np.float32), "K": np.array([[30.0, 0, W / 2], [0, 30.0, H / 2], [0, 0, 1]]),
+             "pose": np.eye(4)} for i in range(n)]
+
+
+def test_bag_frames_keeps_the_first_of_a_stamp_and_counts_drops_by_reason(tmp_path):
+    from builders import camera_bag
+
+    frames = _plain_frames(7)
+    frames[1]["pose_raw"] = [0, 0, 0, 0, 0, 0, float("nan")]
+    frames[2]["pose_raw"] = [0, 0, 0, 0.5, 0, 0, 0.5]                   # quaternion of norm 0.71
+    frames[4]["depth"] = np.full((12, 16), 2.0, np.float32)              # depth of another size
+    frames[5]["K"] = np.zeros((3, 3))                                    # camera info with zero intrinsics
+    dups = [{**frames[0], "bag_ns": frames[0]["stamp_ns"] + k, "color": 255 - frames[0]["color"]} for k in (1, 2, 3)]
+    bag = camera_bag(tmp_path / "bag", frames[:1] + dups + frames[1:])
+    stats: dict[str, int] = {}
+    got = list(dc.bag_frames(bag, stats=stats))
+    assert [f.stamp_ns for f in got] == [frames[0]["stamp_ns"], frames[3]["stamp_ns"], frames[6]["stamp_ns"]]
+    np.testing.assert_array_equal(got[0].color, frames[0]["color"])     # the first frame of the stamp
+    assert {k: v for k, v in stats.items() if v} == {"duplicate_stamp": 3, "bad_pose": 2, "size_mismatch": 1,
+                                                     "bad_camera_info": 1}
+    assert "3 duplicate_stamp (an earlier frame has the same header stamp" in dc.describe_drops(stats)
+    assert [f.index for f in dc.bag_frames(bag, max_frames=2)] == [0, 1]
+    with pytest.raises(dc.DiscoveryError, match="max_frames must be >= 1"):
+        list(dc.bag_frames(bag, max_frames=0))
+
+
+def test_build_records_skips_and_counts_or_names_a_frame_without_valid_depth():
+    from scim_ros.errors import NoValidDepthError
+    from scim_ros.mapping.semantic_map import SemanticMap
+
+    frames = [dc.SimpleFrame(index=i, stamp_ns=1000 * i, color=f["color"], depth=f["depth"], pose=f["pose"], K=f["K"])
+              for i, f in enumerate(_plain_frames(3))]
+    frames[1].depth = np.zeros_like(frames[1].depth)
+
+    def predict(batch):
+        n, (H, W) = len(batch), batch[0].depth.shape
+        return SimpleNamespace(labels=np.ones((n, H, W), np.uint16), uncertainty=np.zeros((n, H, W), np.float32),
+                               features=np.zeros((n, 4, H // 8, W // 8), np.float32),
+                               entropy=np.zeros((n, H, W), np.float32))
+
+    skipped: dict[str, int] = {}
+    recs = dc.build_records(frames, None, SemanticMap(voxel_size=0.1), predict_fn=predict, skipped=skipped)
+    assert [r.index for r in recs] == [0, 2] and skipped == {"no_valid_depth": 1}
+    with pytest.raises(NoValidDepthError, match=r"frame 1 \(stamp 1000\): depth frame has no valid depth"):
+        dc.build_records(frames, None, SemanticMap(voxel_size=0.1), predict_fn=predict)
+    with pytest.raises(dc.DiscoveryError, match=r"no frames to build the map from \(dropped: 1 no_valid_depth"):
+        dc.build_records(frames[1:2], None, SemanticMap(voxel_size=0.1), predict_fn=predict, skipped={})
+
+
+def test_write_outputs_refuses_records_with_one_stamp(make_record, tmp_path):
+    recs = [make_record(0), make_record(1), make_record(2)]
+    recs[2].stamp_ns = recs[0].stamp_ns
+    result = SimpleNamespace(pseudolabels=[np.zeros((48, 64), np.uint16)] * 3)
+    with pytest.raises(dc.DiscoveryError, match="1 of 3 records repeat the header stamp"):
+        dc.write_outputs(result, recs, tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -19,7 +19,7 @@ from box_room import (
 )
 from shared_data import shared_path
 
-from scim_ros.errors import MapFullError, MapInputError
+from scim_ros.errors import MapFullError, MapInputError, NoValidDepthError
 from scim_ros.mapping.semantic_map import SemanticMap
 from scim_ros.mapping.tensors import o3d_device
 from scim_ros.mapping.voxels import MAX_VOXEL_ID
@@ -250,6 +250,34 @@ def test_bad_input_is_rejected_without_touching_the_map():
     st = m.stats()
     assert st["dropped_nonfinite_uncertainty"] > 0 and st["invalid_depth_pixels"] >= 20 * W
     assert m.frames_integrated == n0 + 1
+
+
+def test_depth_without_a_valid_pixel_is_refused_and_sparse_depth_integrates_per_pixel():
+    m, scene, poses = box_map()
+    T = poses[2]
+    d, lab = scene.frame(T, K_SMALL, W, H)
+    before = m.render(K_SMALL, T, W, H)
+    n0, rejected = m.frames_integrated, m.stats()["frames_rejected"]
+    for empty in (np.zeros_like(d), np.full_like(d, np.nan), np.full_like(d, 99.0)):   # 0, NaN, beyond depth_max
+        with pytest.raises(NoValidDepthError, match="has no valid depth"):
+            m.integrate(empty, K_SMALL, T, lab)
+    assert m.frames_integrated == n0 and m.stats()["frames_rejected"] == rejected + 3
+    assert same_render(before, m.render(K_SMALL, T, W, H))
+    # Open3D's block search samples every 4th pixel of every 4th row; depth off that lattice still integrates
+    odd_rows, odd_cols, nan_rows = d.copy(), d.copy(), d.copy()
+    odd_rows[0::2] = 0
+    odd_cols[:, 0::2] = 0
+    nan_rows[0::2] = np.nan
+    full = SemanticMap(voxel_size=m.voxel_size, num_classes=m.num_classes)
+    full.integrate(d, K_SMALL, T, lab)
+    n_full = len(full.surface().points)
+    for sparse in (odd_rows, odd_cols, nan_rows):
+        fresh = SemanticMap(voxel_size=m.voxel_size, num_classes=m.num_classes)
+        fresh.integrate(sparse, K_SMALL, T, lab)
+        assert fresh.frames_integrated == 1 and fresh.stats()["invalid_depth_pixels"] >= sparse.size // 2
+        surface = fresh.surface()   # the voxels seen through the valid half of the pixels
+        assert len(surface.points) > 0.2 * n_full
+        assert set(np.unique(surface.labels)) <= {0, *np.unique(lab)}   # 0: no vote
 
 
 def test_more_classes_and_label_zero():

@@ -229,6 +229,22 @@ def test_save_load_roundtrip_and_predict(tmp_path: Path) -> None:
         s.predict_labels(rgb.astype(np.float32))
 
 
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_weights_are_refused_naming_the_tensor(tmp_path: Path, value: float) -> None:
+    torch.manual_seed(0)
+    model = seg.build_model(arch="deeplabv3plus", backbone="resnet18", num_classes=3, aspp_channels=16,
+                            decoder_channels=16, base_width=8).eval()
+    p = seg.save_checkpoint(tmp_path / "m.pt", model, seg.model_meta(model))
+    obj = torch.load(p, weights_only=True)
+    names = [k for k, v in obj["state_dict"].items() if v.is_floating_point()]
+    obj["state_dict"][names[5]].view(-1)[0] = value
+    obj["state_dict"][names[-1]].view(-1)[0] = value          # only the first bad tensor is named
+    seg.atomic_torch_save(obj, p)
+    with pytest.raises(seg.CheckpointError, match=rf"{p}.*non-finite weights: {names[5]}: 1 of \d+ values NaN/inf"):
+        seg.load_checkpoint(p)
+    assert seg.first_nonfinite(model.state_dict()) is None
+
+
 def test_default_checkpoint_path(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("SCIM_MODEL", raising=False)
     p = seg.default_checkpoint_path()

@@ -349,14 +349,19 @@ def test_mapping_bad_messages_are_counted_drops(h):
     m["/scim/semantics/labels"] = cv.numpy_to_image(np.ones((MH // 2, MW // 2), np.uint16), "mono16",
                                                     m["/scim/semantics/labels"].header, "rclpy")
     send(pubs, m)
-    # 4: no labels at all (times out after sync_timeout_s), 5: a good frame
+    # 4: no labels at all (times out after sync_timeout_s), 5: depth without one valid pixel, 6: a good frame
     m = frame_msgs(40)
     del m["/scim/semantics/labels"]
+    send(pubs, m)
+    m = frame_msgs(45)
+    m["/camera/depth/image_raw"] = cv.numpy_to_image(np.zeros((MH, MW), np.uint16), "16UC1",
+                                                     m["/camera/depth/image_raw"].header, "rclpy")
     send(pubs, m)
     send(pubs, frame_msgs(50))
     assert h.spin_until(lambda: len(keyframes) == 1, 20), mapping.counters.snapshot()
     c = mapping.counters
     assert h.spin_until(lambda: c.get("drop_bad_frame") == 2 and c.get("drop_bad_pose") == 1, 10), c.snapshot()
+    assert h.spin_until(lambda: c.get("drop_no_valid_depth") == 1, 10), c.snapshot()
     # frame 40 lacked labels: superseded by the labels of frame 50
     assert c.get("drop_superseded") == 1 and c.get("missing_labels") == 1, c.snapshot()
     assert c.get("bad_pose_msgs") == 1

@@ -9,9 +9,10 @@ import pytest
 
 from scim_ros.data.classes import NOVEL_CLASS_IDS
 from scim_ros.data.scene import Scene
+from scim_ros.errors import SynthError
 from scim_ros.synth.cache import cached_scene
 from scim_ros.synth.furniture import build_room
-from scim_ros.synth.generator import generate_scene, parse_novel
+from scim_ros.synth.generator import check_scene_size, generate_scene, parse_novel
 from scim_ros.synth.trajectory import is_free, make_trajectory
 
 
@@ -135,6 +136,19 @@ def test_bad_novel_name_is_an_error(tmp_path):
         generate_scene(tmp_path, 0, novel=("chair",), n_frames=2, width=32, height=24)
     with pytest.raises(KeyError):
         parse_novel(["unicorn"])
+
+
+@pytest.mark.parametrize("kw, needle", [(dict(width=100_000, height=100_000), "width must be in 8..4096"),
+                                        (dict(height=7), "height must be in 8..4096"),
+                                        (dict(n_frames=0), "frames per trajectory must be in 1..100000"),
+                                        (dict(trajectories=101), "trajectories must be in 1..100")])
+def test_sizes_out_of_range_are_refused_before_any_work(tmp_path, kw, needle):
+    args = {"n_frames": 2, "width": 32, "height": 24, "trajectories": 1, **kw}
+    with pytest.raises(SynthError, match=needle):
+        check_scene_size(*(args[k] for k in ("n_frames", "width", "height", "trajectories")))
+    with pytest.raises(SynthError, match=needle):
+        generate_scene(tmp_path / "s", 0, **args)
+    assert not (tmp_path / "s").exists()
 
 
 def test_trajectory_rotation_is_smooth_at_full_length():

@@ -39,7 +39,7 @@ from std_srvs.srv import Trigger
 
 from scim_ros import settings
 from scim_ros.data import conversions as cv
-from scim_ros.errors import MapError, MapFullError
+from scim_ros.errors import MapError, MapFullError, NoValidDepthError
 from scim_ros.mapping.config import MapConfig
 from scim_ros.ros import poses, runtime, sync
 from scim_ros.ros.map_store import Keyframe, MapStore
@@ -221,6 +221,10 @@ class MappingNode(Node):
         except MapFullError as e:
             self.counters.inc("drop_map_full")
             self.get_logger().error(f"dropped frame {g.stamp_ns}: {e}", throttle_duration_sec=10.0)
+            return False
+        except NoValidDepthError as e:
+            self.counters.inc("drop_no_valid_depth")
+            self.get_logger().warn(f"dropped frame {g.stamp_ns}: {e}", throttle_duration_sec=5.0)
             return False
         except (MapError, ValueError) as e:
             self.counters.inc("drop_bad_frame")
