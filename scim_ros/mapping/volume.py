@@ -54,10 +54,7 @@ class TsdfVolume:
         self.tdev = torch_device(device)
         self.res3 = block_resolution**3
         cap = int(min(self.block_count, max(16, initial_block_count)))
-        cdt = o3c.uint16 if counts_dtype == "uint16" else o3c.float32
-        self.grid = o3d.t.geometry.VoxelBlockGrid(
-            ATTRIBUTES, (o3c.float32, o3c.float32, o3c.float32, cdt, o3c.float32, o3c.float32),
-            (1, 1, 3, self.num_classes, 1, 1), self.voxel_size, self.block_resolution, cap, self.device)
+        self.grid = self._new_grid(cap)
         self.uid = torch.full((cap,), -1, dtype=torch.int64, device=self.tdev)  # buf index -> block uid
         self.uid_keys = torch.zeros((max(cap, 16), 3), dtype=torch.int32, device=self.tdev)  # uid -> key
         self.next_uid = 0
@@ -85,26 +82,41 @@ class TsdfVolume:
         """Bytes allocated for the voxel blocks (capacity, not just the used blocks)."""
         return self.grid.hashmap().capacity() * self.bytes_per_block()
 
+    def _new_grid(self, capacity: int) -> o3d.t.geometry.VoxelBlockGrid:
+        cdt = o3c.uint16 if self.counts_dtype == "uint16" else o3c.float32
+        return o3d.t.geometry.VoxelBlockGrid(
+            ATTRIBUTES, (o3c.float32, o3c.float32, o3c.float32, cdt, o3c.float32, o3c.float32),
+            (1, 1, 3, self.num_classes, 1, 1), self.voxel_size, self.block_resolution, capacity, self.device)
+
     def ensure_capacity(self, n: int) -> None:
-        """Grow the hash map (doubling, capped at block_count) and carry the block uids along."""
+        """Grow the map (doubling, capped at block_count) by moving its blocks into a new grid with one bulk
+        tensor copy per attribute, carrying the block uids along.
+
+        Why not Open3D's ``hashmap().reserve``: it copies the blocks (55 KB each with 40 uint16 class counts)
+        at about 20 MB/s, seconds per doubling of a large map, while the camera keeps sending frames."""
         hm = self.grid.hashmap()
         cap = int(hm.capacity())
         if n <= cap:
             return
         new_cap = min(self.block_count, max(n, 2 * cap))
-        if hm.size() == 0:
-            hm.reserve(new_cap)
-            self.uid = torch.full((int(hm.capacity()),), -1, dtype=torch.int64, device=self.tdev)
-            return
-        active = hm.active_buf_indices().to(o3c.int64)
-        keys = hm.key_tensor()[active].clone()
-        uids = self.uid[to_torch(active)].clone()
-        hm.reserve(new_cap)
-        buf, ok = hm.find(keys)
-        if not bool(to_torch(ok).all()):
-            raise RuntimeError("open3d lost voxel blocks while growing the hash map")
-        self.uid = torch.full((int(hm.capacity()),), -1, dtype=torch.int64, device=self.tdev)
-        self.uid[to_torch(buf).to(torch.int64)] = uids
+        grid = self._new_grid(new_cap)
+        if hm.size() > 0:
+            active = hm.active_buf_indices().to(o3c.int64)
+            old_buf = to_torch(active)
+            keys = hm.key_tensor()[active]
+            buf, ok = grid.hashmap().activate(keys)
+            if not bool(to_torch(ok).all()):
+                raise RuntimeError("open3d could not place the voxel blocks in the grown map")
+            new_buf = to_torch(buf).to(torch.int64)
+            for a in ATTRIBUTES:
+                writable(to_torch(grid.attribute(a)))[new_buf] = writable(self.attr(a)).index_select(0, old_buf)
+            uids = self.uid[old_buf]
+        self.grid = grid
+        self.uid = torch.full((int(grid.hashmap().capacity()),), -1, dtype=torch.int64, device=self.tdev)
+        if hm.size() > 0:
+            self.uid[new_buf] = uids
+        self.revision += 1
+        self.fragment_capacity = None
 
     # ------------------------------------------------------------------ blocks
     def activate(self, keys: o3c.Tensor) -> None:
