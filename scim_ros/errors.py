@@ -125,3 +125,7 @@ class CheckpointError(ScimError, ValueError):
 # --- ros
 class LaunchError(ScimError, ValueError):
     """The launch config is invalid (names the file and the entry)."""
+
+
+class ShutdownRequested(ScimError):
+    """The node process is stopping (SIGINT / SIGTERM / launch shutdown): a long step ends early, publishing nothing."""

@@ -20,7 +20,9 @@ A launch config (the same file drives ``launch/scim.launch.py`` under a full ROS
 Each node runs as ``python -m MODULE --ros-args -r __node:=NAME --params-file F ... -r from:=to``; its
 output lines are prefixed with ``[NAME]``. Ctrl-C (SIGINT) or SIGTERM stops every node (SIGINT,
 then SIGTERM, then SIGKILL after the grace period); so does a required node exiting non-zero, and
-the launch then exits non-zero.
+the launch then exits non-zero. Every node's exit code is reported. A scim_ros node stops with exit 0
+on SIGINT (``runtime.run_node``): a launch stopped by a signal exits 0 when every node did so without
+the escalation, else 130 (SIGINT) / 143 (SIGTERM).
 """
 
 from __future__ import annotations
@@ -334,12 +336,15 @@ class Launcher:
             t.start()
             self.pumps.append(t)
 
-    def stop_all(self) -> None:
-        """SIGINT to every running node, then SIGTERM, then SIGKILL after the grace period."""
+    def stop_all(self) -> bool:
+        """SIGINT to every running node, then SIGTERM, then SIGKILL after the grace period; True when the SIGINT
+        was enough."""
+        clean = True
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             alive = [p for p in self.procs.values() if p.poll() is None]
             if not alive:
-                return
+                break
+            clean = clean and sig == signal.SIGINT
             for p in alive:
                 try:
                     p.send_signal(sig)
@@ -351,6 +356,7 @@ class Launcher:
             if sig != signal.SIGKILL and any(p.poll() is None for p in alive):
                 left = [n for n, p in self.procs.items() if p.poll() is None]
                 self.say(f"{', '.join(left)} still running after {signal.Signals(sig).name}; escalating")
+        return clean
 
     def run(self) -> int:
         specs = {n.name: n for n in self.cfg.nodes if n.enabled}
@@ -365,10 +371,10 @@ class Launcher:
         for s in old:
             signal.signal(s, on_signal)
         code = 0
+        reported: set[str] = set()
         try:
             with tempfile.TemporaryDirectory(prefix="scim_launch_") as tmp:
                 self.start(Path(tmp))
-                reported: set[str] = set()
                 while True:
                     if self._signal is not None:
                         self.say(f"{signal.Signals(self._signal).name}: stopping all nodes")
@@ -394,9 +400,15 @@ class Launcher:
                     if stop or len(finished) == len(self.procs):
                         break
                     time.sleep(0.05)
-                self.stop_all()
+                clean = self.stop_all()
                 for t in self.pumps:
                     t.join(timeout=2.0)
+                stopped = {n: p.poll() for n, p in self.procs.items() if n not in reported}
+                for name, rc in stopped.items():
+                    self.say(f"{name} stopped (exit {rc})")
+                # scim_ros nodes exit 0 on SIGINT (runtime.run_node): a launch stopped by a signal is then a success
+                if self._signal is not None and clean and all(rc == 0 for rc in stopped.values()):
+                    code = 0
         finally:
             for s, h in old.items():
                 signal.signal(s, h)

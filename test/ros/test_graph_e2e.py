@@ -22,9 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +31,8 @@ import pytest
 import yaml
 
 rclpy = pytest.importorskip("rclpy")
+
+from node_graph import Graph, Probe  # noqa: E402
 
 from scim_ros.data import conversions as cv  # noqa: E402
 from scim_ros.ros.settings import node_settings  # noqa: E402
@@ -64,98 +63,6 @@ def write_params(path: Path, node: str, model: Path, **extra: Any) -> Path:
         params["model_path"] = str(model)
     path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}))
     return path
-
-
-class Graph:
-    """Node processes with their logs; every process is stopped (by its pid) at the end."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1", OMP_NUM_THREADS="1")
-
-    def start(self, name: str, module: str, ros_args: list[str]) -> subprocess.Popen:
-        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
-        p = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *ros_args], cwd=REPO, env=self.env,
-                             stdout=log, stderr=subprocess.STDOUT)
-        self.procs[name] = p
-        return p
-
-    def log(self, name: str) -> str:
-        return (self.log_dir / f"{name}.log").read_text()
-
-    def stop(self, name: str, timeout: float = 15.0) -> int | None:
-        p = self.procs[name]
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-        return p.returncode
-
-    def stop_all(self) -> None:
-        for name in list(self.procs):
-            self.stop(name)
-
-    def check_alive(self) -> None:
-        for name, p in self.procs.items():
-            if name != "player" and p.poll() is not None:
-                log = self.log(name)
-                fatal = log.find("Fatal Python error")  # faulthandler: the stacks of every thread
-                raise AssertionError(f"{name} exited with {p.returncode}:\n"
-                                     + (log[fatal:fatal + 6000] if fatal >= 0 else log[-3000:]))
-
-
-class Probe:
-    """An rclpy node in the test process: status messages, pseudo-labels, the finalize client."""
-
-    def __init__(self) -> None:
-        from std_msgs.msg import String
-        from std_srvs.srv import Trigger
-
-        from scim_ros.ros.qos import make_qos
-
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx)
-        self.node = rclpy.create_node("e2e_probe", context=self.ctx)
-        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.status: list[dict] = []
-        on_status = lambda m: self.status.append(json.loads(m.data))  # noqa: E731
-        # volatile: matches every publisher; transient-local as well: the nodes' StatusPublisher keeps its
-        # last stages, so a "ready" sent before the probe was matched still arrives (a status published
-        # before both matched may arrive twice: the checks filter, they do not count)
-        self.node.create_subscription(String, "/scim/status", on_status, make_qos("reliable", 100))
-        self.node.create_subscription(String, "/scim/status", on_status,
-                                      make_qos("reliable", 100, "transient_local"))
-        self.finalize_cli = self.node.create_client(Trigger, "/scim/finalize")
-        self._Trigger = Trigger
-
-    def spin_until(self, cond, timeout: float, graph: Graph | None = None) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            self.ex.spin_once(timeout_sec=0.05)
-            if graph is not None:
-                graph.check_alive()
-        return bool(cond())
-
-    def finalize(self) -> Any:
-        assert self.finalize_cli.wait_for_service(timeout_sec=60), "no /scim/finalize service"
-        fut = self.finalize_cli.call_async(self._Trigger.Request())
-        assert self.spin_until(fut.done, 30), "finalize did not answer"
-        return fut.result()
-
-    def of(self, node: str) -> list[dict]:
-        return [d for d in self.status if d.get("node") == node]
-
-    def close(self) -> None:
-        self.node.destroy_node()
-        self.ex.shutdown()
-        rclpy.shutdown(context=self.ctx)
 
 
 def shipped_model() -> Path:

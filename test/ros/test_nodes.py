@@ -14,6 +14,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from node_graph import frame_messages, frame_topics, tiny_scene_frames, write_pseudolabel_bag  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
@@ -432,24 +433,11 @@ def test_render_keyframes_service_publishes_with_source_header(h):
 # ------------------------------------------------------------------ discovery (mapper composition)
 @pytest.fixture(scope="module")
 def tiny_scene():
-    from scim_ros.data.scene import Scene
-    from scim_ros.synth.cache import cached_scene
-
-    path = cached_scene(0, novel=("television",), n_frames=20, width=160, height=120)[0]
-    return list(Scene.open(path).frames())[:12]
+    return tiny_scene_frames()
 
 
 DISCOVERY_OVERRIDES = dict(delta="1.0", frame_step=2, samples_per_frame=40, n_calls=6, descriptors=["segmentation", "visual"],
                            min_novel_pixels=200, threads=1, ack_timeout_s=1.0)
-
-
-def oracle_semantics(fr: Any) -> tuple[np.ndarray, np.ndarray]:
-    """A perfect base model: ground truth for known classes, the novel TV predicted as wall with
-    high uncertainty (what the paper's uncertainty is for)."""
-    novel = fr.labels == 25
-    labels = np.where(novel, 1, fr.labels).astype(np.uint16)
-    unc = np.where(novel, 5.0, 0.1).astype(np.float32)
-    return labels, unc
 
 
 @pytest.mark.slow
@@ -484,28 +472,15 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
 
     r = finalize()
     assert not r.success and "no frame" in r.message
-    topics = {"/camera/color/image_raw": Image, "/camera/depth/image_raw": Image, "/scim/semantics/labels": Image,
-              "/scim/semantics/uncertainty": Image, "/scim/semantics/features": Image,
-              "/camera/color/camera_info": CameraInfo, "/camera/pose": PoseStamped}
-    pubs = {t: h.pub(t, ty) for t, ty in topics.items()}
+    pubs = {t: h.pub(t, ty) for t, ty in frame_topics().items()}
     for p in pubs.values():
         h.wait_matched(p)
     stamps = []
     for fr in tiny_scene:
-        hdr = cv.make_header(fr.stamp_ns, "camera", "rclpy")
-        labels, unc = oracle_semantics(fr)
-        pubs["/camera/color/image_raw"].publish(cv.numpy_to_image(fr.color, "rgb8", hdr, "rclpy"))
-        pubs["/camera/depth/image_raw"].publish(cv.numpy_to_image(
-            np.round(fr.depth * 1000).astype(np.uint16), "16UC1", hdr, "rclpy"))
-        pubs["/camera/color/camera_info"].publish(cv.make_camera_info(fr.K, fr.color.shape[1], fr.color.shape[0],
-                                                                      hdr, "rclpy"))
-        pubs["/camera/pose"].publish(cv.matrix_to_pose_stamped(fr.pose, hdr, "rclpy"))
-        if fr.index == tiny_scene[0].index:  # features of one frame come from the stream, the rest are recomputed
-            f = segmenter.predict(fr.color, return_logits=False).features[0]
-            pubs["/scim/semantics/features"].publish(cv.numpy_to_image(
-                np.ascontiguousarray(f.transpose(1, 2, 0)), f"32FC{f.shape[0]}", hdr, "rclpy"))
-        pubs["/scim/semantics/uncertainty"].publish(cv.numpy_to_image(unc, "32FC1", hdr, "rclpy"))
-        pubs["/scim/semantics/labels"].publish(cv.numpy_to_image(labels, "mono16", hdr, "rclpy"))
+        # features of one frame come from the stream, the rest are recomputed
+        f = segmenter.predict(fr.color, return_logits=False).features[0] if fr.index == tiny_scene[0].index else None
+        for t, msg in frame_messages(fr, f).items():
+            pubs[t].publish(msg)
         stamps.append(fr.stamp_ns)
         assert h.spin_until(lambda n=len(stamps): len(keyframes) == n, 30), mapping.counters.snapshot()
     assert h.spin_until(lambda: disc.counters.get("color_in") == len(stamps) and disc.counters.get("features_in") == 1)
@@ -592,26 +567,10 @@ def test_topics_are_remappable(h, tiny_checkpoint):
 
 # ------------------------------------------------------------------ trainer
 def test_trainer_node_trains_on_a_bag_and_exits(h, tiny_checkpoint, tmp_path):
-    from scim_ros.data import bag as bagmod
     from scim_ros.perception import segmentation as seg
     from scim_ros.ros.nodes.trainer_node import TrainerNode
 
-    bag = tmp_path / "pl"
-    rng = np.random.default_rng(0)
-    with bagmod.BagWriter(bag) as w:
-        for t, ty in (("/camera/color/image_raw", "sensor_msgs/msg/Image"), ("/scim/pseudolabels", "sensor_msgs/msg/Image"),
-                      ("/scim/pseudolabels/classes", "std_msgs/msg/String")):
-            w.add_topic(t, ty)
-        for i in range(6):
-            s = 1_000 + i
-            hdr = cv.make_header(s, "camera", "rosbags")
-            w.write("/camera/color/image_raw", s, cv.numpy_to_image(
-                rng.integers(0, 255, (H, W, 3), dtype=np.uint8), "rgb8", hdr, "rosbags"))
-            pl = np.full((H, W), 5, np.uint16)
-            pl[: H // 2] = 43
-            w.write("/scim/pseudolabels", s, cv.numpy_to_image(pl, "mono16", hdr, "rosbags"))
-        classes = '{"5": {"name": "bed", "kind": "known"}, "43": {"name": "c1", "kind": "novel"}}'
-        w.write("/scim/pseudolabels/classes", 2_000, cv.msg_types("rosbags").String(data=classes))
+    bag = write_pseudolabel_bag(tmp_path / "pl", H, W)
     out = tmp_path / "adapted.pt"
     status = h.listen("/scim/status", String, STATUS_QOS)
     node = h.add(TrainerNode(context=h.ctx, parameter_overrides=overrides(

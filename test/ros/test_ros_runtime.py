@@ -274,3 +274,32 @@ def test_guarded_counts_errors_but_not_shutdown() -> None:
     assert c.get("error_tick") == 1 and len(logged) == 1  # shutdown, not an error
     guarded(Node(), c, "tick", fail(InvalidHandle("other")))()
     assert c.get("error_tick") == 2
+
+
+def test_publishing_once_shut_down_is_dropped_not_raised() -> None:
+    """A worker thread that outlives its node's shutdown publishes nothing instead of raising RCLError /
+    InvalidHandle (the tracebacks of a discovery run stopped by a signal)."""
+    rclpy = pytest.importorskip("rclpy")
+    from std_msgs.msg import String
+
+    from scim_ros.ros.runtime import StatusPublisher, publish
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("shutdown_test", context=ctx)
+    status = StatusPublisher(node, "/scim/status_shutdown_test")
+    pub = node.create_publisher(String, "/shutdown_test", 10)
+    assert publish(node, pub, String(data="before"))
+    rclpy.shutdown(context=ctx)
+    assert not publish(node, pub, String(data="context shut down"))
+    assert status.publish("late")["stage"] == "late" and status.last["node"] == "shutdown_test"
+    node.destroy_node()
+    assert not publish(node, pub, String(data="node destroyed"))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        live = rclpy.create_node("shutdown_test_live", context=ctx)
+        with pytest.raises(TypeError):  # while running, a bad publish is still an error
+            publish(live, live.create_publisher(String, "/shutdown_test", 10), "not a message")
+    finally:
+        rclpy.shutdown(context=ctx)

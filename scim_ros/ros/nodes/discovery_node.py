@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -45,6 +44,7 @@ from std_srvs.srv import Trigger
 from scim_ros import settings
 from scim_ros.data import conversions as cv
 from scim_ros.discovery.pipeline import DiscoveryConfig
+from scim_ros.errors import ShutdownRequested
 from scim_ros.ros import runtime
 from scim_ros.ros.map_store import MapStore
 from scim_ros.ros.nodes.mapping_node import MappingNode
@@ -157,6 +157,7 @@ class DiscoveryNode(Node):
                             callback_group=MutuallyExclusiveCallbackGroup())
         self._run_lock = threading.Lock()
         self._job: threading.Thread | None = None
+        self._stop = threading.Event()
         self.last_result: Any = None
         self.runs = 0
         self.status.publish("ready", delta=self.delta)
@@ -215,7 +216,13 @@ class DiscoveryNode(Node):
         response.success, response.message = True, f"started discovery on {n + queued} frames"
         return response
 
+    def _check_stop(self) -> None:
+        """Ends the run (``ShutdownRequested``) once the node is closing; checked between the steps of a run."""
+        if self._stop.is_set():
+            raise ShutdownRequested("discovery stopped: the node is shutting down")
+
     def _progress(self, d: dict[str, Any]) -> None:
+        self._check_stop()
         total = max(int(d.get("total", 0)), 0)
         prog = d["done"] / total if total else None
         extra = {k: val for k, val in d.items() if k not in ("stage", "done", "total")}
@@ -225,12 +232,14 @@ class DiscoveryNode(Node):
         t0 = time.perf_counter()
         try:
             result, records = self.discover()
+            self.publish_result(result, records)
         except Exception as e:
+            if self._stop.is_set():  # ShutdownRequested, or an error of the shutdown under the run: no result
+                return
             self.counters.inc("runs_failed")
             self.get_logger().error(f"discovery failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
             self.status.publish("failed", None, error=f"{type(e).__name__}: {e}")
             return
-        self.publish_result(result, records)
         self.counters.inc("runs_done")
         self.status.publish("done", 1.0, frames=len(records), novel=int(result.n_novel),
                             classes={str(k): c for k, c in result.classes.items()},
@@ -248,15 +257,18 @@ class DiscoveryNode(Node):
         v = self.values
         if self.mapping is not None:
             self.status.publish("draining")
-            if not self.mapping.drain(float(v["drain_timeout_s"])):
+            if not self.mapping.drain(float(v["drain_timeout_s"]), self._stop):
+                self._check_stop()
                 self.get_logger().warn("mapping queue did not drain in time; using the frames integrated so far")
         kfs = self.store.snapshot_keyframes()
         # the colour of the last frames may still be in this node's subscription queue
         end = time.monotonic() + float(v["drain_timeout_s"])
         while time.monotonic() < end and not all(self._has_color(k.stamp_ns) for k in kfs[-5:]):
+            self._check_stop()
             time.sleep(0.05)
         records: list[Any] = []
         for i, kf in enumerate(kfs):
+            self._check_stop()
             fr = self.frames.get(kf.stamp_ns)
             if fr is None or fr.color is None:
                 self.counters.inc("skipped_no_color")
@@ -264,7 +276,7 @@ class DiscoveryNode(Node):
             if fr.color.shape[:2] != (kf.height, kf.width):
                 self.counters.inc("skipped_size_mismatch")
                 continue
-            rendering = self.renderer.render_keyframe(kf, publish=True)
+            rendering = self.renderer.render_keyframe(kf, publish=True, stop=self._stop)
             records.append(FrameRecord(index=len(records), stamp_ns=kf.stamp_ns, color=fr.color, pose=kf.pose,
                                        K=kf.K, rendering=rendering, pred_labels=fr.labels, features=fr.features,
                                        frame_id=fr.frame_id or kf.frame_id))
@@ -281,22 +293,26 @@ class DiscoveryNode(Node):
         return result, records
 
     def publish_result(self, result: Any, records: list[Any]) -> None:
-        """Pseudo-labels (+ clusters) per frame, then the classes (the 'complete' marker)."""
-        ack = Duration(seconds=float(self.values["ack_timeout_s"]))
+        """Pseudo-labels (+ clusters) per frame, then the classes (the 'complete' marker); a stop in between
+        leaves the classes out, so no reader takes the partial set as complete."""
+        ack = float(self.values["ack_timeout_s"])
         for rec, pseudo, clusters in zip(records, result.pseudolabels, result.clusters):
+            self._check_stop()
             header = cv.make_header(rec.stamp_ns, rec.frame_id, "rclpy")
             self.pub_pseudo.publish(cv.numpy_to_image(pseudo.astype(np.uint16), "mono16", header, "rclpy"))
             if self.values["publish_clusters"]:
                 self.pub_clusters.publish(cv.numpy_to_image(clusters.astype(np.int32), "32SC1", header, "rclpy"))
-            if ack.nanoseconds > 0:
-                self.pub_pseudo.wait_for_all_acked(ack)
-                self.pub_clusters.wait_for_all_acked(ack)
+            if ack > 0:
+                runtime.wait_acked([self.pub_pseudo, self.pub_clusters], ack, self._stop)
             self.counters.inc("pseudolabels_out")
+        self._check_stop()
         self.pub_classes.publish(String(data=result.classes_json()))
 
     def close(self) -> None:
+        """Stop a finalize run at its next step (it publishes nothing more) and wait for it."""
+        self._stop.set()
         if self._job is not None:
-            self._job.join(timeout=5.0)
+            self._job.join(timeout=runtime.JOIN_TIMEOUT_S)
 
 
 def make_mapper(**node_kwargs: Any) -> list[Node]:

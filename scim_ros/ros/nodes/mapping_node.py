@@ -182,6 +182,8 @@ class MappingNode(Node):
                 try:
                     self.integrate_group(group)
                 except Exception as e:  # never kill the worker
+                    if self._stop.is_set():  # the node is being destroyed under this frame: shutdown, not an error
+                        return
                     self.counters.inc("error_integrate")
                     self.get_logger().error(f"integration failed: {type(e).__name__}: {e}")
                 finally:
@@ -297,15 +299,17 @@ class MappingNode(Node):
         return response
 
     def close(self) -> None:
+        """Stop the worker (the frame it is on is integrated; queued frames are dropped)."""
         self._stop.set()
         self.queue.close()
         if self.worker.is_alive():
-            self.worker.join(timeout=10.0)
+            self.worker.join(timeout=runtime.JOIN_TIMEOUT_S)
 
-    def drain(self, timeout: float = 30.0) -> bool:
-        """Wait until every queued frame is integrated (finalize calls this first)."""
+    def drain(self, timeout: float = 30.0, stop: threading.Event | None = None) -> bool:
+        """Wait until every queued frame is integrated (finalize calls this first); False on timeout or when
+        ``stop`` (the caller's) or this node's stop is set."""
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        while time.monotonic() < end and not self._stop.is_set() and not (stop is not None and stop.is_set()):
             with self._work_lock:
                 if self._unfinished == 0:
                     return True

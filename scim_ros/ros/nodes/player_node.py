@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import importlib
 import json
-import signal
 import sys
 import threading
 import time
 from typing import Any
 
+from rclpy.node import Node
+
+from scim_ros.ros import runtime
 from scim_ros.ros.params import declare
 from scim_ros.ros.qos import latched_qos, make_qos
 from scim_ros.ros.settings import node_settings
@@ -186,22 +188,20 @@ class Player:
         time.sleep(float(self.cfg["start_delay_s"]))
 
     def _wait_delivered(self, when: str) -> None:
-        """Block until every reliable subscriber acknowledged every message so far (bounded).
+        """Block until every reliable subscriber acknowledged every message so far (bounded, ends on a stop).
 
         Why: the player sees a subscriber before that subscriber has matched the player's writer; samples
         it gets meanwhile are resent from the history only while the writer lives. Waiting after the
         first frame (lossless mode) makes every later sample go to matched readers; waiting at the end
         keeps the writers alive until the last samples are delivered (a recorder once got 0 of 60 poses:
         it matched the pose writer after the player had exited)."""
-        from rclpy.duration import Duration
-
         timeout = float(self.cfg["delivery_timeout_s"])
         if timeout <= 0:
             return
         t0 = time.monotonic()
         deadline = t0 + timeout
         for topic, pub in self.pubs.items():
-            if not pub.wait_for_all_acked(Duration(nanoseconds=int(1e9 * max(0.0, deadline - time.monotonic())))):
+            if not runtime.wait_acked([pub], deadline - time.monotonic(), self.stop) and not self.stop.is_set():
                 self.unacknowledged.add(topic)
                 self.log.warning(f"{when}: a subscriber of {topic} had not acknowledged every message after "
                                  f"delivery_timeout_s={timeout}")
@@ -315,51 +315,40 @@ class Player:
                       f"({summary['fps']} frames/s), timeouts {summary['timeouts']}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
+class PlayerNode(Node):
+    """The player process's node: plays the bag in a worker thread, so the executor (the acknowledgements, the
+    finalize call) keeps spinning on the main thread; then sets ``done`` (:func:`runtime.run_node` exits)."""
 
-    args = sys.argv if argv is None else argv
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node(NODE_NAME)
-    stop = threading.Event()
-    player: Player | None = None
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.cfg = declare(self, PARAMS)
+        self.player = Player(self, self.cfg)
+        self.done = threading.Event()
+        self.exit_code = 0
+        self.worker = threading.Thread(target=self._play, name="player", daemon=True)
+        self.worker.start()
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
-        if player is not None:
-            player.stop.set()
+    def _play(self) -> None:
+        stop = self.player.stop
+        try:
+            self.player.finish(self.player.run())
+            if not stop.is_set():  # serve the done flag for a while, or until stopped
+                stop.wait(float(self.cfg["done_linger_s"]) if self.cfg["exit_on_done"] else None)
+        except Exception as exc:  # a clear one-line reason for the launcher's log
+            if not stop.is_set():
+                self.get_logger().error(f"player failed: {exc}")
+                self.exit_code = 1
+        finally:
+            self.done.set()
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    code = 0
-    try:
-        cfg = declare(node, PARAMS)
-        player = Player(node, cfg)
-        spin.start()
-        if stop.is_set():
-            player.stop.set()
-        summary = player.run()
-        player.finish(summary)
-        if not stop.is_set():
-            if cfg["exit_on_done"]:
-                stop.wait(float(cfg["done_linger_s"]))
-            else:
-                stop.wait()
-    except Exception as exc:  # a clear one-line reason for the launcher's log
-        node.get_logger().error(f"player failed: {exc}")
-        code = 1
-    finally:
-        executor.shutdown(timeout_sec=2.0)
-        if spin.is_alive():
-            spin.join(timeout=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    def close(self) -> None:
+        """Stop playing (the messages sent so far stay sent) and wait for the worker."""
+        self.player.stop.set()
+        self.worker.join(timeout=runtime.JOIN_TIMEOUT_S)
+
+
+def main(args: list[str] | None = None) -> int:
+    return runtime.run_node(PlayerNode, args)
 
 
 if __name__ == "__main__":

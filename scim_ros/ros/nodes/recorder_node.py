@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import json
 import queue
-import signal
 import sys
 import threading
 import time
 from typing import Any
 
+from rclpy.node import Node
+
+from scim_ros.ros import runtime
 from scim_ros.ros.nodes.player_node import message_class, split_topic_spec
 from scim_ros.ros.params import declare
 from scim_ros.ros.qos import make_qos, status_qos
@@ -236,50 +238,30 @@ class Recorder:
                       + (f", stopped: {self.stop_reason}" if self.stop_reason else ""))
 
 
-def main(argv: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
+class RecorderNode(Node):
+    """The recorder process's node: ``done`` when the recording ends by itself (``stop_on_topic``,
+    ``stop_after``, ``max_duration_s``, a writer failure); :meth:`close` finishes the bag in every case."""
 
-    args = sys.argv if argv is None else argv
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node(NODE_NAME)
-    stop = threading.Event()
-    rec: Recorder | None = None
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.recorder = Recorder(self, declare(self, PARAMS))
+        self.done = self.recorder.stop
+        self.exit_code = 0
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
-        if rec is not None:
-            rec.stop_reason = rec.stop_reason or signal.Signals(signum).name
-            rec.stop.set()
+    def close(self) -> None:
+        """Stop receiving, write what is queued and finalise the bag (exit code 1 when that fails)."""
+        rec = self.recorder
+        rec.stop_reason = rec.stop_reason or runtime.STOP.reason or "shutdown"
+        rec.stop.set()
+        try:
+            rec.close()
+        except Exception as exc:
+            self.get_logger().error(f"recorder failed: {exc}")
+            self.exit_code = 1
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    code = 0
-    try:
-        cfg = declare(node, PARAMS)
-        rec = Recorder(node, cfg)
-        spin.start()
-        while not stop.is_set() and not rec.stop.is_set():
-            rec.stop.wait(0.1)
-        rec.close()
-    except Exception as exc:
-        node.get_logger().error(f"recorder failed: {exc}")
-        if rec is not None and rec.thread.is_alive():
-            rec.error = rec.error or exc
-            rec.q.put(("end", "", "", 0, b""))
-            rec.thread.join(timeout=10.0)
-        code = 1
-    finally:
-        executor.shutdown(timeout_sec=2.0)
-        if spin.is_alive():
-            spin.join(timeout=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+
+def main(args: list[str] | None = None) -> int:
+    return runtime.run_node(RecorderNode, args)
 
 
 if __name__ == "__main__":

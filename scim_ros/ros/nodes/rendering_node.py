@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
@@ -78,6 +77,7 @@ class RenderingNode(Node):
             self.create_subscription(PoseStamped, REQUEST_TOPIC, g("request", self._on_request), qos,
                                      callback_group=self._cbg)
         self._job: threading.Thread | None = None
+        self._stop = threading.Event()
 
     # ------------------------------------------------------------------ API (any thread)
     def render(self, K: np.ndarray, pose: np.ndarray, width: int, height: int) -> Any:
@@ -87,8 +87,9 @@ class RenderingNode(Node):
                 raise RuntimeError("no map to render")
             return self.store.map.render(K, pose, int(width), int(height))
 
-    def publish(self, rendering: Any, header: Any) -> None:
-        """The four render images with ``header``; waits for acknowledgements (``ack_timeout_s``)."""
+    def publish(self, rendering: Any, header: Any, stop: threading.Event | None = None) -> None:
+        """The four render images with ``header``; waits for acknowledgements (``ack_timeout_s``) unless this
+        node or the caller (``stop``) is stopping."""
         r = rendering
         msgs = {"depth": cv.numpy_to_image(r.depth.astype(np.float32), "32FC1", header, "rclpy"),
                 "labels": cv.numpy_to_image(r.labels.astype(np.uint16), "mono16", header, "rclpy"),
@@ -97,15 +98,14 @@ class RenderingNode(Node):
         for k, m in msgs.items():
             self.pubs[k].publish(m)
         if self.ack_timeout > 0:
-            for p in self.pubs.values():
-                p.wait_for_all_acked(Duration(seconds=self.ack_timeout))
+            runtime.wait_acked(self.pubs.values(), self.ack_timeout, stop or self._stop)
         self.counters.inc("renderings_out")
 
-    def render_keyframe(self, kf: Keyframe, publish: bool = True) -> Any:
-        """Render one keyframe (and publish it with its own stamp and frame id)."""
+    def render_keyframe(self, kf: Keyframe, publish: bool = True, stop: threading.Event | None = None) -> Any:
+        """Render one keyframe (and publish it with its own stamp and frame id; ``stop`` as in :meth:`publish`)."""
         r = self.render(kf.K, kf.pose, kf.width, kf.height)
         if publish:
-            self.publish(r, cv.make_header(kf.stamp_ns, kf.frame_id, "rclpy"))
+            self.publish(r, cv.make_header(kf.stamp_ns, kf.frame_id, "rclpy"), stop)
         return r
 
     # ------------------------------------------------------------------ ROS callbacks
@@ -124,9 +124,13 @@ class RenderingNode(Node):
 
     def _render_all(self, kfs: list[Keyframe]) -> None:
         for i, kf in enumerate(kfs):
+            if self._stop.is_set():
+                return
             try:
                 self.render_keyframe(kf)
             except Exception as e:  # count, go on with the next keyframe
+                if self._stop.is_set():
+                    return
                 self.counters.inc("error_render")
                 self.get_logger().error(f"rendering keyframe {kf.stamp_ns} failed: {e}")
             self.status.publish("rendering", (i + 1) / len(kfs))
@@ -155,8 +159,10 @@ class RenderingNode(Node):
             self.get_logger().error(f"render request failed: {e}", throttle_duration_sec=5.0)
 
     def close(self) -> None:
+        """Stop re-rendering the keyframes after the one in progress."""
+        self._stop.set()
         if self._job is not None:
-            self._job.join(timeout=30.0)
+            self._job.join(timeout=runtime.JOIN_TIMEOUT_S)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -102,6 +102,8 @@ class SegmentationNode(Node):
             try:
                 self._process(batch)
             except Exception as e:  # never kill the worker: count and go on
+                if self._stop.is_set():  # the node is being destroyed under this batch: shutdown, not an error
+                    return
                 self.counters.inc("error_inference", len(batch))
                 self.get_logger().error(f"inference failed: {type(e).__name__}: {e}")
 
@@ -137,11 +139,11 @@ class SegmentationNode(Node):
             self.counters.inc("frames_out")
 
     def close(self) -> None:
+        """Stop the worker (the batch it is on is finished and published; queued frames are dropped)."""
         self._stop.set()
         self.queue.close()
         if self.worker.is_alive():
-            self.worker.join(timeout=5.0)
-
+            self.worker.join(timeout=runtime.JOIN_TIMEOUT_S)
 
 
 

@@ -39,6 +39,7 @@ class TrainerNode(Node):
         self.counters = runtime.Counters()
         self.status = runtime.StatusPublisher(self, counters=self.counters)
         self.done = threading.Event()
+        self._stop = threading.Event()
         self.exit_code = 0
         self.result: Any = None
         self.worker = threading.Thread(target=self._run, name="trainer", daemon=True)
@@ -68,6 +69,8 @@ class TrainerNode(Node):
             if v["resume"]:
                 trainer.resume()
             while trainer.epoch < config.epochs:
+                if self._stop.is_set():  # stopped between epochs: the resumable state of the last one is kept
+                    return
                 self.result = trainer.fit(max_epochs=1)
                 last = trainer.history[-1] if trainer.history else {}
                 self.status.publish("training", trainer.epoch / config.epochs, epoch=trainer.epoch,
@@ -79,15 +82,21 @@ class TrainerNode(Node):
                                 best_score=float(r.best_score), frames=len(ds), novel_ids=list(trainer.novel_ids),
                                 seconds=round(time.perf_counter() - t0, 1))
         except Exception as e:
+            if self._stop.is_set():  # the node is being destroyed under the training: shutdown, not a failure
+                return
             self.exit_code = 1
             self.get_logger().error(f"training failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
             self.status.publish("failed", None, error=f"{type(e).__name__}: {e}")
         finally:
-            time.sleep(0.5)  # let the last status go out before the process exits
+            if not self._stop.is_set():
+                time.sleep(0.5)  # let the last status go out before the process exits
             self.done.set()
 
     def close(self) -> None:
-        self.worker.join(timeout=1.0)
+        """Stop after the epoch in progress (an epoch is not interrupted: if it outlasts the bound, the process
+        ends without it)."""
+        self._stop.set()
+        self.worker.join(timeout=runtime.JOIN_TIMEOUT_S)
 
 
 def main(args: list[str] | None = None) -> int:
