@@ -134,3 +134,7 @@ class SynthError(ScimError, ValueError):
 # --- ros
 class LaunchError(ScimError, ValueError):
     """The launch config is invalid (names the file and the entry)."""
+
+
+class ShutdownRequested(ScimError):
+    """The node process is stopping (SIGINT / SIGTERM / launch shutdown): a long step ends early, publishing nothing."""
