@@ -4,6 +4,7 @@ of another module (what import-linter would check, written against the AST so it
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,12 @@ def modules() -> dict[str, Path]:
 MODULES = modules()
 
 
+@functools.cache
+def parsed(path: Path) -> ast.Module:
+    """Each file is parsed once for all the checks."""
+    return ast.parse(path.read_text())
+
+
 def layer(module: str) -> str:
     parts = module.split(".")
     return "<root>" if module in ROOT_MODULES or len(parts) == 1 else parts[1]
@@ -34,7 +41,7 @@ def layer(module: str) -> str:
 def imports(path: Path) -> list[tuple[str, list[str], int]]:
     """(imported scim_ros module, names taken from it, line) for every import, function-local ones too."""
     out = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(parsed(path)):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             for a in node.names:
                 full = f"{node.module}.{a.name}"
@@ -52,7 +59,7 @@ def test_every_subpackage_has_a_layer():
 
 
 def test_no_relative_imports():
-    bad = [f"{m}:{n.lineno}" for m, f in MODULES.items() for n in ast.walk(ast.parse(f.read_text()))
+    bad = [f"{m}:{n.lineno}" for m, f in MODULES.items() for n in ast.walk(parsed(f))
            if isinstance(n, ast.ImportFrom) and n.level]
     assert not bad, bad
 
@@ -94,7 +101,7 @@ def test_rclpy_only_in_ros():
     for m, f in MODULES.items():
         if layer(m) == "ros":
             continue
-        for node in ast.walk(ast.parse(f.read_text())):
+        for node in ast.walk(parsed(f)):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             bad += [f"{m}:{node.lineno} imports {n}" for n in names if n.split(".")[0] in ("rclpy", "tf2_ros")]
@@ -105,7 +112,7 @@ def private_uses(files: dict[str, Path]) -> list[str]:
     bad = []
     for m, f in files.items():
         aliases = {}
-        tree = ast.parse(f.read_text())
+        tree = parsed(f)
         for target, names, line in imports(f):
             bad += [f"{m}:{line} imports {target}.{n}" for n in names if n.startswith("_") and not n.startswith("__")]
         for node in ast.walk(tree):
@@ -138,7 +145,7 @@ def test_tests_benchmarks_and_tools_use_public_names_only():
 @pytest.mark.parametrize("sub", [s for s in LAYERS if s not in ("<root>",)])
 def test_each_subpackage_says_what_it_is_for(sub):
     init = PKG / sub / "__init__.py"
-    assert init.is_file() and ast.get_docstring(ast.parse(init.read_text())), f"scim_ros/{sub}/__init__.py docstring"
+    assert init.is_file() and ast.get_docstring(parsed(init)), f"scim_ros/{sub}/__init__.py docstring"
 
 
 def test_one_errors_module():
@@ -146,7 +153,7 @@ def test_one_errors_module():
     from scim_ros import errors
 
     elsewhere = [f"{m}.{n.name}" for m, f in MODULES.items() if m != "scim_ros.errors"
-                 for n in ast.parse(f.read_text()).body if isinstance(n, ast.ClassDef) and n.name.endswith("Error")]
+                 for n in parsed(f).body if isinstance(n, ast.ClassDef) and n.name.endswith("Error")]
     assert not elsewhere, elsewhere
     classes = [v for v in vars(errors).values() if isinstance(v, type) and issubclass(v, Exception)]
     assert len(classes) > 20 and all(issubclass(c, errors.ScimError) for c in classes)

@@ -32,6 +32,7 @@ def test_novel_share_of_training_scenes() -> None:
     assert not any(pretrain.novel_for_seed(s, 0.0) for s in seeds) and all(pretrain.novel_for_seed(s, 1.0) for s in seeds)
 
 
+@pytest.mark.slow
 def test_training_scenes_follow_novel_share(tmp_path: Path) -> None:
     """``novel_share=0`` trains on scenes without novel objects (seed 1001 has all three at the default 0.5);
     the meta records what each scene was asked for, and a share out of range is refused before any data."""

@@ -196,6 +196,7 @@ def test_search_beats_defaults_writes_trace(tmp_path, planted):
     assert (tmp_path / "trace.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_select_tolerance_keeps_the_coarsest_near_best_call(planted):
     d = planted
     plain = ClusterSearch(n_calls=30, seed=0).fit(d["descs"], d["confident"], d["labels"])

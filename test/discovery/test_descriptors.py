@@ -156,6 +156,7 @@ def test_imagenet_normalisation():
     np.testing.assert_allclose(x[0, :, 0, 0].numpy(), exp, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_foundation_models_shapes_with_random_weights(make_record, tmp_path):
     torch.manual_seed(0)
     vit = ds.build_dino_vits16()

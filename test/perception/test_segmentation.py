@@ -145,6 +145,7 @@ def test_preprocess_uses_meta() -> None:
         seg.preprocess(rgb.astype(np.float32), {"input": seg.SCIM_INPUT})
 
 
+@pytest.mark.slow
 def test_bare_torchvision_state_dict_loads_strict(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = seg.build_model("deeplabv3", "resnet50", 40, aux=True)

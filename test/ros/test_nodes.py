@@ -251,6 +251,7 @@ def test_mapping_integrates_and_publishes_voxels(h):
     assert np.mean(r.labels[right] == 5) > 0.95 and np.mean(r.labels[:, :10][hit[:, :10]] == 0) > 0.9
 
 
+@pytest.mark.slow
 def test_mapping_burst_of_frames_keeps_every_frame(h):
     """Frames published back to back: each stream keeps its order through the executor threads (one
     mutually exclusive callback group per stream), so nothing is dropped as superseded or late."""
@@ -660,6 +661,7 @@ def test_topics_are_remappable(h, tiny_checkpoint):
 
 
 # ------------------------------------------------------------------ trainer
+@pytest.mark.slow
 def test_trainer_node_trains_on_a_bag_and_exits(h, tiny_checkpoint, tmp_path):
     from scim_ros.perception import segmentation as seg
     from scim_ros.ros.nodes.trainer_node import TrainerNode

@@ -190,6 +190,7 @@ def test_done_announcement_and_bad_parameters(small_bag: Path, tmp_path: Path) -
     assert res.returncode == 1 and "mode" in res.stdout + res.stderr
 
 
+@pytest.mark.slow
 def test_a_bag_without_the_graphs_inputs_fails_at_once(small_bag: Path, tmp_path: Path) -> None:
     """A bag without depth: an error naming the topic before the first frame, not a timeout per frame."""
     no_depth = tmp_path / "no_depth"

@@ -487,9 +487,11 @@ def _run_mapping_on_tf(camera_frame: str) -> None:
         rclpy.shutdown(context=ctx)
 
 
+@pytest.mark.slow
 def test_mapping_node_takes_poses_from_tf(fake_tf2):
     _run_mapping_on_tf(camera_frame="camera")
 
 
+@pytest.mark.slow
 def test_mapping_node_tf_camera_frame_from_image_header(fake_tf2):
     _run_mapping_on_tf(camera_frame="")
