@@ -85,7 +85,7 @@ def test_launch_configs_hold_only_overrides():
                 assert isinstance(p, dict), f"{path.name}: {n['name']}: parameter files hold no overrides here"
                 per_node = p if n.get("ros_nodes") else {next(iter(known)): p}
                 for node, values in per_node.items():
-                    defaults = {s.name: s.default for s in node_settings(node)}
+                    defaults = {s.name: s.default for s in node_settings(node)} | {"use_sim_time": False}
                     for k, v in values.items():
                         d = list(defaults[k]) if isinstance(defaults[k], tuple) else defaults[k]
                         assert v != d, f"{path.name}: {node}.{k}: {v!r} is the default"

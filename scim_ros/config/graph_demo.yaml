@@ -26,16 +26,20 @@ nodes:
       # the features of every frame: the finalize step's dense assignment then needs no second network pass
       # in the mapper (a short trajectory: 150 maps of 96 x 30 x 40 floats, 69 MB)
       - feature_every: 1
+        use_sim_time: true   # a replay: every node's clock is the player's /clock (the bag's time)
 
   # one process, three rclpy nodes sharing one map (see docs/architecture.md)
   - name: mapper
     module: scim_ros.ros.nodes.discovery_node
     ros_nodes: [mapping, rendering, discovery]
+    parameters:
+      - {mapping: {use_sim_time: true}, rendering: {use_sim_time: true}, discovery: {use_sim_time: true}}
 
   - name: recorder
     module: scim_ros.ros.nodes.recorder_node
     parameters:
-      - bag: runs/demo/pseudolabels_bag
+      - use_sim_time: true   # headerless topics (status, class table) stamped in the bag's time
+        bag: runs/demo/pseudolabels_bag
         topics:
           - /camera/color/image_raw:sensor_msgs/msg/Image
           - /scim/pseudolabels:sensor_msgs/msg/Image

@@ -21,17 +21,22 @@ nodes:
 
   - name: segmentation
     module: scim_ros.ros.nodes.segmentation_node
+    parameters:
+      - use_sim_time: true   # a replay: every node's clock is the player's /clock (the bag's time)
 
   # The mapper process: three rclpy nodes (mapping, rendering, discovery) around one map; it is not
   # renamed and its parameters are keyed by those node names (docs/architecture.md).
   - name: mapper
     module: scim_ros.ros.nodes.discovery_node
     ros_nodes: [mapping, rendering, discovery]
+    parameters:
+      - {mapping: {use_sim_time: true}, rendering: {use_sim_time: true}, discovery: {use_sim_time: true}}
 
   - name: recorder
     module: scim_ros.ros.nodes.recorder_node
     parameters:
-      - bag: runs/online/outputs
+      - use_sim_time: true   # headerless topics (status, class table) stamped in the bag's time
+        bag: runs/online/outputs
         topics:
           # the colour frames too: with them this bag is what `scim train` / the trainer node fine-tune on
           - /camera/color/image_raw:sensor_msgs/msg/Image

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from scim_ros.ros import runtime
 from scim_ros.ros.runtime import Counters, guarded
 from scim_ros.settings import setting
 
@@ -167,7 +168,7 @@ class PoseSource:
             self.tf_buffer = tf2_ros.Buffer(cache_time=Duration(nanoseconds=int(cache_s * 1e9)))
             self._tf_listener = tf2_ros.TransformListener(self.tf_buffer, node)
         elif self.pose_type == "auto":
-            self._timer = node.create_timer(0.2, self._resolve_type, callback_group=callback_group)
+            self._timer = runtime.wall_timer(node, 0.2, self._resolve_type, callback_group=callback_group)
             self._resolve_type()
         else:
             self._subscribe(self.pose_type)

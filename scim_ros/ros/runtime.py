@@ -171,6 +171,16 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+def wall_timer(node: Any, period_s: float, callback: Callable[[], Any], callback_group: Any = None) -> Any:
+    """A timer on the steady clock. Why: with ``use_sim_time`` a node's own clock is the player's ``/clock``,
+    which pauses while the lossless player waits and stops at the end of a bag; status reports, the map's
+    publishing and the recorder's stop checks must go on in wall time (stamps stay in the data's time)."""
+    from rclpy.clock import Clock, ClockType
+
+    return node.create_timer(period_s, callback, callback_group=callback_group,
+                             clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
 def guarded(node: Any, counters: Counters, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
     """Wrap a timer / subscription callback: an exception is logged (throttled) and counted as
     ``error_<name>`` instead of escaping into the executor (which would end ``spin``)."""

@@ -17,6 +17,7 @@ import yaml
 from scim_ros.data import bag
 from scim_ros.data import conversions as cv
 from scim_ros.data.scene import Frame
+from scim_ros.data.stamps import EPOCH_NS
 
 pytestmark = pytest.mark.ros
 N, H, W = 60, 48, 64
@@ -205,3 +206,24 @@ def test_done_flags_on_the_stop_topic() -> None:
     assert is_done('{"node": "discovery", "stage": "done"}') and is_done('{"node": "player", "state": "done"}')
     assert not is_done('{"node": "discovery", "stage": "clustering"}') and not is_done("[1, 2]")
     assert is_done(" Done ") and not is_done("running")
+
+
+@pytest.mark.slow
+def test_a_replay_records_in_the_bags_time(small_bag: Path, tmp_path: Path) -> None:
+    """With ``use_sim_time`` (as the shipped replay graphs) headerless topics are stamped with the player's
+    /clock: the recorded bag starts at the first frame and lasts exactly the trajectory."""
+    out = tmp_path / "sim"
+    env = own_domain()
+    rec = recorder(out, f"topics:=['{IMG}', '/scim/status:std_msgs/msg/String']", "use_sim_time:=true",
+                   "stop_delay_s:=0.5", "status_period_s:=0.2", env=env)
+    wait_line(rec, "recording /camera/color/image_raw")
+    pl = player(small_bag, "mode:=lossless", "topics:=['/camera/color/image_raw']", "wait_for_subscribers:=1",
+                "start_delay_s:=0.2", "startup_timeout_s:=30.0", env=env)
+    assert pl.wait(timeout=60) == 0, pl.stdout.read()
+    assert rec.wait(timeout=30) == 0, rec.stdout.read()
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    stamps = [s for s, _ in images(small_bag)]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    assert counts["/scim/status"] >= 1 and counts["/camera/color/image_raw"] == N, counts
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == stamps[0] >= EPOCH_NS
+    assert meta["duration"]["nanoseconds"] == stamps[-1] - stamps[0], meta["duration"]

@@ -433,7 +433,8 @@ def test_launch_file_starts_the_launcher_graph(graph: str, monkeypatch: pytest.M
     assert names == ["player", "segmentation", None, "recorder"]  # None: the mapper process is not renamed
     mapper = launched.nodes[2]
     assert mapper.executable == "discovery_node"
-    assert _params_docs(mapper.cmd()) == []   # the three nodes run on their defaults
+    assert _params_docs(mapper.cmd()) == [{n: {"ros__parameters": {"use_sim_time": True}}
+                                           for n in ("mapping", "rendering", "discovery")}]   # the bag's clock
     for node in launched.nodes:
         for p in node.parameters:
             assert Path(p).parent in (REPO / "scim_ros" / "config", tmp_path) or Path(p).parent.name.startswith("scim_launch_")

@@ -130,10 +130,10 @@ class MappingNode(Node):
         self._voxels_not_before = 0.0  # perf_counter time before which no voxel message is built (duty limit)
         self._voxel_cbg = MutuallyExclusiveCallbackGroup()
         if float(v["publish_period_s"]) > 0:
-            self.create_timer(float(v["publish_period_s"]), g("voxels", self.publish_voxels),
+            runtime.wall_timer(self, float(v["publish_period_s"]), g("voxels", self.publish_voxels),
                               callback_group=self._voxel_cbg)
-        self.create_timer(0.5, g("sync", self._poll), callback_group=self.cbg)  # expire waiting frames
-        self.create_timer(float(v["status_period_s"]), g("status", self.publish_status), callback_group=self.cbg)
+        runtime.wall_timer(self, 0.5, g("sync", self._poll), callback_group=self.cbg)  # expire waiting frames
+        runtime.wall_timer(self, float(v["status_period_s"]), g("status", self.publish_status), callback_group=self.cbg)
         self._stop = threading.Event()
         self.worker = threading.Thread(target=self._work, name="mapping-worker", daemon=True)
         self.worker.start()

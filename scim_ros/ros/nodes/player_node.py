@@ -118,7 +118,7 @@ class Player:
         self._wait_specs = [split_topic_spec(s) for s in cfg["wait_for_topics"]] if cfg["mode"] == "lossless" else []
         self._echo_subs: list[Any] = []
         self.finished = False  # the latched status keeps the final summary once set
-        self._status_timer = node.create_timer(max(0.05, float(cfg["status_period_s"])), self._report)
+        self._status_timer = runtime.wall_timer(node, max(0.05, float(cfg["status_period_s"])), self._report)
 
     # -- acknowledgements
     def _subscribe_acks(self) -> None:

@@ -74,6 +74,8 @@ class Recorder:
         self.qos = make_qos("reliable", int(cfg["qos_depth"]))
         self.latched_qos = make_qos("reliable", int(cfg["qos_depth"]), "transient_local")
         self.added: set[str] = set()
+        self._held: list[tuple[str, bytes]] = []
+        self._held_lock = threading.Lock()
         self.q: queue.Queue = queue.Queue(maxsize=max(1, int(cfg["queue_size"])))
         self.subs: dict[str, Any] = {}
         self.types: dict[str, str] = {}
@@ -89,9 +91,9 @@ class Recorder:
         # (transient-local) would not match a volatile publisher and would never hear the recorder
         self.status_pub = node.create_publisher(String, cfg["status_topic"], status_qos())
         self._subscribe_known()
-        self._disc_timer = node.create_timer(max(0.05, float(cfg["discovery_period_s"])), self._discover)
-        self._status_timer = node.create_timer(max(0.1, float(cfg["status_period_s"])), self._report)
-        self._stop_timer = node.create_timer(0.05, self._check_stop)
+        self._disc_timer = runtime.wall_timer(node, max(0.05, float(cfg["discovery_period_s"])), self._discover)
+        self._status_timer = runtime.wall_timer(node, max(0.1, float(cfg["status_period_s"])), self._report)
+        self._stop_timer = runtime.wall_timer(node, 0.05, self._check_stop)
         self._stop_sub = None
         if cfg["stop_on_topic"]:
             latched = make_qos("reliable", 10, "transient_local" if cfg["stop_on_type"].endswith("Bool")
@@ -156,6 +158,26 @@ class Recorder:
                 stamp = None
         if stamp is None:
             stamp = self.node.get_clock().now().nanoseconds
+        with self._held_lock:
+            if stamp <= 0:   # sim time before the first /clock: the bag's time is not known yet, hold it
+                if len(self._held) < 1000:
+                    self._held.append((topic, raw))
+                else:
+                    self.dropped += 1
+                return
+            held, self._held = self._held, []
+        for h_topic, h_raw in held:   # stamped at the first time the recording learnt
+            self._enqueue(h_topic, stamp, h_raw)
+        self._enqueue(topic, stamp, raw)
+
+    def flush_held(self) -> None:
+        """Messages still waiting for the bag's time when the recording ends: stamped with the wall clock."""
+        with self._held_lock:
+            held, self._held = self._held, []
+        for topic, raw in held:
+            self._enqueue(topic, time.time_ns(), raw)
+
+    def _enqueue(self, topic: str, stamp: int, raw: bytes) -> None:
         if topic not in self.added:   # the bag's topic keeps the QoS its publishers offer (known once one sent)
             self.added.add(topic)
             self.q.put(("add", topic, self.types[topic], int(self.offered_latched(topic)), b""))
@@ -248,6 +270,7 @@ class Recorder:
             self.node.destroy_subscription(sub)
         self.subs.clear()
         if self.thread.is_alive():
+            self.flush_held()
             self.q.put(("end", "", "", 0, b""))
             self.thread.join()
         if self.error is not None:

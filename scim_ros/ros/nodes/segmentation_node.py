@@ -68,7 +68,7 @@ class SegmentationNode(Node):
         self.sub = self.create_subscription(Image, COLOR_TOPIC, runtime.guarded(self, self.counters, "color_in",
                                                                                self._on_color), qos)
         self.status = runtime.StatusPublisher(self, counters=self.counters)
-        self.status_timer = self.create_timer(float(v["status_period_s"]),
+        self.status_timer = runtime.wall_timer(self, float(v["status_period_s"]),
                                                runtime.guarded(self, self.counters, "status", self._publish_status))
         self.processed = 0
         self.infer_s = 0.0
