@@ -8,7 +8,8 @@ venv="${SCIM_VENV:-$here/.venv}"
 stamp="$venv/.scim-installed"
 need_apt=()
 for lib in libusb-1.0.so.0 libgomp.so.1; do
-  ldconfig -p 2>/dev/null | grep -q "$lib" || need_apt+=("$lib")
+  # no grep -q: it exits at the first match, ldconfig then dies of SIGPIPE and pipefail calls the library missing
+  ldconfig -p 2>/dev/null | grep "$lib" >/dev/null || need_apt+=("$lib")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "[scim.sh] installing Debian packages libusb-1.0-0 libgomp1 (open3d needs them)" >&2
