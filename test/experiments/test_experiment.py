@@ -308,7 +308,7 @@ def test_report_and_goals_from_hand_made_scene_results(tmp_path: Path) -> None:
     assert [g["met"] for g in res["goals"]] == [True, True, True, True]
     assert "Beyond the paper" not in text and bc.M_SCIM_UNC not in text and res["beyond_paper"] is None
     # SCIM worse than the base model on one new trajectory: do no harm fails and says where (and the mean
-    # new-trajectory mIoU, 50.0, is no longer 3 above the base model's)
+    # new-trajectory mIoU, 50.0, is then less than 3 above the base model's)
     bad = [good[0], _fake_scene("synth_13_television", 13, 0.45)]
     gl = br.goals(bad)
     assert [g["met"] for g in gl] == [True, False, True, False]

@@ -92,7 +92,7 @@ def test_sync_superseded_when_stream_moved_on():
 
 def test_sync_completes_older_groups_first():
     """A lookup stored without a poll (another thread) makes an older group complete: the next add
-    hands on both, oldest first (it used to hand on the added stamp first)."""
+    hands on both, oldest first, not the added stamp first."""
     poses: dict[int, str] = {}
     s = StampSynchronizer(["depth"], lookups={"pose": poses.get}, clock=FakeClock())
     assert s.add("depth", 1, "d1") == []
