@@ -41,21 +41,6 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
-def children(parent: int) -> dict[str, int]:
-    out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == parent and "scim_ros.ros.nodes." in cmd:
-            out[cmd.split("scim_ros.ros.nodes.")[1].split()[0]] = int(d.name)
-    return out
-
-
 def build_bag(path: Path, frames: int, width: int, height: int) -> Path:
     from scim_ros.data import bag
     from scim_ros.data.scene import Scene
@@ -84,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     width, height = (int(v) for v in args.size.split("x"))
     from scim_ros.adaptation.pretrain import cached_base_model
+    from scim_ros.ros.launcher import node_processes
 
     model = args.model or str(cached_base_model("test"))
     tmp = Path(tempfile.mkdtemp(prefix="scim_soak_"))
@@ -108,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     samples: dict[str, list[tuple[float, float]]] = {}
     t_start = time.monotonic()
     while launch.poll() is None:
-        for name, pid in children(launch.pid).items():
+        for name, pid in node_processes(launch.pid).items():
             r = rss_mb(pid)
             if r is not None:
                 samples.setdefault(name, []).append((time.monotonic() - t_start, r))

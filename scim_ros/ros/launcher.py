@@ -331,6 +331,23 @@ def nodes_on_domain(env: dict[str, str], seconds: float) -> list[str] | None:
         return None
 
 
+def node_processes(launcher_pid: int) -> dict[str, int]:
+    """The node processes a running launch started (Linux ``/proc``): node module (``player_node``, ...) -> pid;
+    for tools that watch or stop one node of a graph."""
+    out: dict[str, int] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == launcher_pid and "scim_ros.ros.nodes." in cmd:
+            out[cmd.split("scim_ros.ros.nodes.", 1)[1].split()[0]] = int(d.name)
+    return out
+
+
 def ros_node_names(spec: NodeSpec) -> list[str]:
     """The rclpy node names a process runs (a multi-node process: its ros_nodes)."""
     return list(spec.ros_nodes) or [spec.name]

@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from scim_ros.data import bag
+from scim_ros.ros import launcher
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[2]
@@ -56,21 +57,6 @@ def graph_config(path: Path, src: Path, model: Path, out: Path) -> Path:
     return path
 
 
-def child_pid(parent: int, module: str) -> int | None:
-    """The launched process running ``module`` (a child of the launcher)."""
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == parent and f"scim_ros.ros.nodes.{module}" in cmd:
-            return int(d.name)
-    return None
-
-
 @pytest.mark.parametrize("victim", sorted(PROCESSES))
 def test_a_killed_node_stops_the_graph_cleanly(victim: str, inputs: tuple[Path, Path], tmp_path: Path) -> None:
     src, model = inputs
@@ -105,7 +91,7 @@ def test_a_killed_node_stops_the_graph_cleanly(victim: str, inputs: tuple[Path, 
             time.sleep(0.1)
         else:
             raise AssertionError("nothing was recorded:\n" + "".join(log[-60:]))
-        pid = child_pid(launch.pid, PROCESSES[victim])
+        pid = launcher.node_processes(launch.pid).get(PROCESSES[victim])
         assert pid is not None, f"no {victim} process under the launcher"
         os.kill(pid, signal.SIGKILL)
         rc = launch.wait(timeout=90)
