@@ -68,7 +68,9 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     env = graph_env(LaunchConfig(path=REPO / "scim_ros" / "config" / "graph_online.yaml", nodes=[], transport=transport,
                                  domain_id=int(os.environ.get("ROS_DOMAIN_ID", str(200 + os.getpid() % 30)))),
                     dict(os.environ, OMP_NUM_THREADS=str(threads)))
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    # the probe below joins the graph as the nodes do: the same domain, discovery range and transport profile
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "FASTRTPS_DEFAULT_PROFILES_FILE",
+                                           "FASTDDS_DEFAULT_PROFILES_FILE") if k in env})
 
     def params(node: str, **kw) -> Path:
         doc = {node: {"ros__parameters": dict(kw)}}
@@ -108,7 +110,7 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
     try:
         start("mapping", ["--params-file", str(map_p)])
         start("segmentation", ["--params-file", str(seg_p)])
-        player = start("player", ["-p", f"bag:={bag}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=2",
+        player = start("player", ["-p", f"bag:={bag}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=1",
                                   "-p", "wait_for_topics:=[/scim/map/keyframes]", "-p", f"max_frames:={n}",
                                   "-p", "startup_timeout_s:=120.0", "-p", "start_delay_s:=2.0"])
         while player.poll() is None or not done:
