@@ -131,3 +131,25 @@ def scene_frames(n: int = 8):
         out.append({"stamp_ns": 10**9 + i * 33_333_333, "color": fr.color, "depth": fr.depth, "K": fr.K,
                     "pose": fr.pose})
     return out
+
+
+class RandomScene:
+    """A scene of random 64 x 48 colour and depth frames at 30 Hz from ``start_ns`` (``convert_scene`` takes it):
+    the player and recorder tests need bags, not content. ``step_x`` moves the camera along x per frame."""
+
+    skipped_invalid_pose = 0
+
+    def __init__(self, name: str, n: int, seed: int, start_ns: int, step_x: float = 0.0) -> None:
+        self.name, self.n, self.seed, self.start_ns, self.step_x = name, n, seed, start_ns, step_x
+
+    def frames(self):
+        from scim_ros.data.scene import Frame
+
+        rng = np.random.default_rng(self.seed)
+        for i in range(self.n):
+            T = np.eye(4)
+            T[0, 3] = self.step_x * i
+            yield Frame(index=i, stamp_ns=self.start_ns + i * 33_333_333,
+                        color=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                        depth=rng.uniform(0.5, 3, (48, 64)).astype(np.float32), pose=T,
+                        K=np.array([[40.0, 0, 32], [0, 40.0, 24], [0, 0, 1]]))

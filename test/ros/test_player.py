@@ -12,11 +12,10 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+from builders import RandomScene
 
 from scim_ros.data import bag
-from scim_ros.data.scene import Frame
 
 pytestmark = pytest.mark.ros
 N_FRAMES, H, W = 60, 48, 64
@@ -58,25 +57,10 @@ ECHO = textwrap.dedent("""
 """)
 
 
-class _Scene:
-    name = "player-test"
-    skipped_invalid_pose = 0
-
-    def frames(self):
-        rng = np.random.default_rng(7)
-        for i in range(N_FRAMES):
-            T = np.eye(4)
-            T[0, 3] = 0.01 * i
-            yield Frame(index=i, stamp_ns=1_000_000_000 + i * 33_333_333,
-                        color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
-                        depth=rng.uniform(0.5, 3, (H, W)).astype(np.float32), pose=T,
-                        K=np.array([[40.0, 0, 32], [0, 40.0, 24], [0, 0, 1]]))
-
-
 @pytest.fixture(scope="module")
 def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     p = tmp_path_factory.mktemp("player") / "b60"
-    bag.convert_scene(_Scene(), p)
+    bag.convert_scene(RandomScene("player-test", N_FRAMES, seed=7, start_ns=1_000_000_000, step_x=0.01), p)
     return p
 
 

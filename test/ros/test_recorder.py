@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from builders import RandomScene
 
 from scim_ros.data import bag
 from scim_ros.data import conversions as cv
-from scim_ros.data.scene import Frame
 from scim_ros.data.stamps import EPOCH_NS
 
 pytestmark = pytest.mark.ros
@@ -24,23 +24,10 @@ N, H, W = 60, 48, 64
 IMG = "/camera/color/image_raw:sensor_msgs/msg/Image"
 
 
-class _Scene:
-    name = "recorder-test"
-    skipped_invalid_pose = 0
-
-    def frames(self):
-        rng = np.random.default_rng(3)
-        for i in range(N):
-            yield Frame(index=i, stamp_ns=2_000_000_000 + i * 33_333_333,
-                        color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
-                        depth=rng.uniform(0.5, 3, (H, W)).astype(np.float32), pose=np.eye(4),
-                        K=np.array([[40.0, 0, 32], [0, 40.0, 24], [0, 0, 1]]))
-
-
 @pytest.fixture(scope="module")
 def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     p = tmp_path_factory.mktemp("rec") / "b60"
-    bag.convert_scene(_Scene(), p)
+    bag.convert_scene(RandomScene("recorder-test", N, seed=3, start_ns=2_000_000_000), p)
     return p
 
 
