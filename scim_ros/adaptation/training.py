@@ -20,7 +20,10 @@ Defaults. The paper fine-tunes with Adam, lr 1e-5, batch 10, 30 epochs, 256x256 
 synthetic scenes, on CPU, and the paper's lr does not move them within a CPU budget (with
 ``bench/bench_training.py``, lr 1e-4 leaves the novel class at out IoU 0, lr 1e-3 reaches 76).
 Hence :class:`TrainConfig` defaults to lr 1e-3, 8 epochs, batch 8, 192 px crops (capped to the
-image size); :data:`CPU_SMALL_CONFIG` is that setting.
+image size); :data:`CPU_SMALL_CONFIG` is that setting. The losses are computed on the decoder's own
+1/4 grid of a crop (``TrainConfig.loss_stride`` 4: the label of the pixel nearest each cell's
+centre, no upsampling of the logits), which halves the time of an iteration; 1 is every pixel, as
+the paper.
 
 Beyond the paper, two changes against forgetting (both switchable back to the paper):
 
@@ -30,8 +33,9 @@ Beyond the paper, two changes against forgetting (both switchable back to the pa
   uncertain floor whose pixels land in dropped or novel clusters). The added loss is the KL
   divergence of the frozen base model's softmax to the adapted model's softmax over the old
   classes (as in Learning without Forgetting), averaged over the unlabelled pixels of the batch;
-  the novel outputs stay free. It costs one forward pass of the base model per batch (about 1.4x
-  per iteration).
+  the novel outputs stay free. It costs one forward pass of the base model's heads per batch; a
+  :class:`TeacherCache` shared by trainers on the same frames (the benchmark's methods) computes it
+  once for all of them.
 - Heads only (``TrainConfig.train_backbone`` False, the default; the paper fine-tunes
   everything): ASPP, decoder and classifiers are trained, the backbone keeps the base model's
   weights and BatchNorm statistics. Full fine-tuning of the default base model on one short
@@ -42,6 +46,7 @@ Beyond the paper, two changes against forgetting (both switchable back to the pa
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import os
@@ -65,7 +70,7 @@ from scim_ros.settings import setting
 __all__ = [
     "TrainingError", "TrainConfig", "PAPER_CONFIG", "CPU_SMALL_CONFIG", "PseudoLabelDataset",
     "load_pseudolabel_bag", "parse_classes", "extend_last_layer", "extend_model", "heldout_split",
-    "augment", "Trainer", "TrainResult", "train", "LABEL_TOPIC", "COLOR_TOPIC", "CLASSES_TOPIC",
+    "augment", "Trainer", "TrainResult", "train", "TeacherCache", "weights_digest", "LABEL_TOPIC", "COLOR_TOPIC", "CLASSES_TOPIC",
 ]
 
 LABEL_TOPIC = "/scim/pseudolabels"
@@ -107,6 +112,9 @@ class TrainConfig:
     distill: float = setting(1.0, "beyond the paper: weight of a distillation loss (KL of the base model's class "
                                   "distribution to the adapted model's over the old classes) on the pixels the "
                                   "pseudo-labels leave unlabelled (0 = off, the paper)")
+    loss_stride: int = setting(4, "the losses are computed on every loss_stride-th pixel of a crop in each "
+                                  "direction, where the logits are not upsampled: 4 is the decoder's own 1/4 grid "
+                                  "(half the time of an iteration against 1, every pixel)")
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -119,12 +127,15 @@ class TrainConfig:
             raise TrainingError(f"crop must be >= 16 pixels, got {self.crop}")
         if not self.distill >= 0:
             raise TrainingError(f"distill must be >= 0, got {self.distill}")
+        if self.loss_stride < 1:
+            raise TrainingError(f"loss_stride must be >= 1, got {self.loss_stride}")
         if self.val_block < 1 or self.val_every < 2:
             raise TrainingError(f"val_block must be >= 1 and val_every >= 2 (got {self.val_block}, {self.val_every})")
 
 
-PAPER_CONFIG = dict(epochs=30, lr=1e-5, batch_size=10, crop=256, distill=0.0, train_backbone=True)
-CPU_SMALL_CONFIG = dict(epochs=8, lr=1e-3, batch_size=8, crop=192, distill=1.0, train_backbone=False)
+PAPER_CONFIG = dict(epochs=30, lr=1e-5, batch_size=10, crop=256, distill=0.0, train_backbone=True, loss_stride=1)
+CPU_SMALL_CONFIG = dict(epochs=8, lr=1e-3, batch_size=8, crop=192, distill=1.0, train_backbone=False,
+                        loss_stride=4)
 
 
 # =============================================================================================
@@ -419,6 +430,56 @@ class TrainResult:
 
 
 
+class TeacherCache:
+    """What the frozen parts of a base model give for a batch of crops, kept for the next trainer.
+
+    Trainers of one base model on the same frames with the same seed (one scene's pseudo-labels from
+    several methods) draw the same crops, and with the heads only trained, the backbone's output and
+    the base model's class distribution on a crop are the same for all of them. Entries are keyed by
+    the base model's weights and the crops' bytes, so a trainer fed other crops or another model
+    computes its own; the oldest entries go beyond ``max_bytes``.
+    """
+
+    def __init__(self, max_bytes: int = 2 << 30) -> None:
+        self.max_bytes = int(max_bytes)
+        self.entries: dict[tuple[str, str], tuple[Any, torch.Tensor | None]] = {}
+        self.nbytes = 0
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def _size(value: tuple[Any, torch.Tensor | None]) -> int:
+        shared, target = value
+        n = sum(t.numel() * t.element_size() for t in (shared or {}).values())
+        return n + (target.numel() * target.element_size() if target is not None else 0)
+
+    def get(self, key: tuple[str, str]) -> tuple[Any, torch.Tensor | None] | None:
+        value = self.entries.get(key)
+        if value is None:
+            self.misses += 1
+        else:
+            self.hits += 1
+        return value
+
+    def put(self, key: tuple[str, str], value: tuple[Any, torch.Tensor | None]) -> None:
+        size = self._size(value)
+        if size > self.max_bytes:
+            return
+        while self.entries and self.nbytes + size > self.max_bytes:
+            self.nbytes -= self._size(self.entries.pop(next(iter(self.entries))))
+        self.entries[key] = value
+        self.nbytes += size
+
+
+def weights_digest(model: nn.Module) -> str:
+    """A digest of a model's weights and buffers (which base model a cached result belongs to)."""
+    h = hashlib.blake2b(digest_size=16)
+    for name, t in model.state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def state_path(checkpoint: str | os.PathLike) -> Path:
     """Where the resume state of a training writing ``checkpoint`` lives."""
     p = Path(checkpoint)
@@ -431,12 +492,16 @@ class Trainer:
     ``base`` is a checkpoint path or ``(model, meta)``; ``out`` the adapted checkpoint (written
     atomically whenever the held-out pseudo-label mIoU improves); ``<out>.state`` holds the
     resume state (model, optimiser, scheduler, RNGs, split, history) after every epoch.
+    ``cache``: a :class:`TeacherCache` shared with other trainers of the same base model (the same
+    numbers, less time).
     """
 
     def __init__(self, base: str | os.PathLike | tuple[seg.SegmentationModel, Mapping[str, Any]],
                  dataset: PseudoLabelDataset, out: str | os.PathLike, config: TrainConfig | None = None,
-                 progress: bool = True, log: Callable[[str], None] | None = print) -> None:
+                 progress: bool = True, log: Callable[[str], None] | None = print,
+                 cache: TeacherCache | None = None) -> None:
         self.config = config or TrainConfig()
+        self.cache = cache
         self.dataset = dataset
         self.out = Path(out)
         self.progress = progress
@@ -462,6 +527,9 @@ class Trainer:
             self.teacher = copy.deepcopy(model).to(self.device).eval()
             for p in self.teacher.parameters():
                 p.requires_grad_(False)
+        # the cache key of this base model (and of this loss grid): entries of another one never match
+        self.cache_tag = (f"{weights_digest(model)}/{c.loss_stride}/{c.train_backbone}"
+                          if cache is not None else "")
         self.model, self.meta = extend_model(model, meta, self.novel_ids, seed=c.seed)
         self.model.to(self.device)
         ids = [int(i) for i in self.meta["class_ids"]]
@@ -554,15 +622,38 @@ class Trainer:
         lab = np.asarray(lab, np.int64)
         return self.lut[np.minimum(lab, self.lut.size - 1)]
 
-    def _distill_loss(self, x: torch.Tensor, logits: torch.Tensor, y: torch.Tensor,
-                      backbone_out: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """Mean KL(base || adapted over the old classes) on the unlabelled pixels (0 when there are none)."""
-        assert self.teacher is not None
-        mask = (y == IGNORE_INDEX).unsqueeze(1).to(logits.dtype)
-        if not mask.any():   # every pixel labelled: no base-model pass needed
-            return logits.new_zeros(())
+    def _frozen(self, x: torch.Tensor, rgb: np.ndarray, size: tuple[int, int],
+                need_target: bool) -> tuple[dict[str, torch.Tensor] | None, torch.Tensor | None]:
+        """The frozen backbone's output (heads only) and the base model's softmax at ``size`` (distillation).
+
+        Heads only, the frozen backbone (eval BatchNorm, the base model's weights) is the teacher's too, so
+        one pass serves both; with a :class:`TeacherCache`, another trainer's pass on the same crops does.
+        """
+        c = self.config
+        key = None
+        if self.cache is not None:
+            h = hashlib.blake2b(rgb.tobytes(), digest_size=16)
+            key = (self.cache_tag, f"{h.hexdigest()}/{rgb.shape}")
+            hit = self.cache.get(key)
+            if hit is not None and (hit[1] is not None or not need_target):
+                return hit
+        shared = None
         with torch.no_grad():
-            target = F.softmax(self.teacher(x, backbone_out=backbone_out)["out"].float(), 1)
+            if not c.train_backbone and (self.teacher is not None or self.cache is not None):
+                shared = self.model.backbone(x)
+            target = None
+            if need_target and self.teacher is not None:
+                target = F.softmax(self.teacher(x, out_size=size, backbone_out=shared)["out"].float(), 1)
+        if key is not None:
+            assert self.cache is not None
+            self.cache.put(key, (shared, target))
+        return shared, target
+
+    def _distill_loss(self, logits: torch.Tensor, y: torch.Tensor, target: torch.Tensor | None) -> torch.Tensor:
+        """Mean KL(base || adapted over the old classes) on the unlabelled pixels (0 when there are none)."""
+        mask = (y == IGNORE_INDEX).unsqueeze(1).to(logits.dtype)
+        if target is None or not mask.any():
+            return logits.new_zeros(())
         n_old = target.shape[1]
         kl = F.kl_div(F.log_softmax(logits[:, :n_old].float(), 1), target, reduction="none").sum(1, keepdim=True)
         return (kl * mask).sum() / mask.sum().clamp_min(1.0)
@@ -594,20 +685,22 @@ class Trainer:
                 h = min(s[0] for s in hs)
                 w = min(s[1] for s in hs)
                 crops = [(r[:h, :w], t[:h, :w]) for r, t in crops]
-            x = seg.preprocess(np.stack([r for r, _ in crops]), self.meta, self.device)
-            y = torch.from_numpy(np.stack([self._target(t) for _, t in crops])).to(self.device)
-            # heads only: the frozen backbone (eval BatchNorm, the base model's weights) is the teacher's too, so
-            # one pass serves both (the same numbers as two passes, in less time)
-            shared = None
-            if not c.train_backbone and self.teacher is not None:
-                with torch.no_grad():
-                    shared = self.model.backbone(x)
-            out = self.model(x, backbone_out=shared)
+            rgb = np.stack([r for r, _ in crops])
+            x = seg.preprocess(rgb, self.meta, self.device)
+            target_np = np.stack([self._target(t) for _, t in crops])
+            s = c.loss_stride
+            if s > 1:   # the pixel nearest each cell centre of the coarse grid
+                target_np = np.ascontiguousarray(target_np[:, s // 2::s, s // 2::s])
+            y = torch.from_numpy(target_np).to(self.device)
+            size = (int(y.shape[1]), int(y.shape[2]))
+            need_target = self.teacher is not None and bool((y == IGNORE_INDEX).any())
+            shared, teacher_p = self._frozen(x, rgb, size, need_target)
+            out = self.model(x, out_size=size, backbone_out=shared)
             loss = F.cross_entropy(out["out"], y, ignore_index=IGNORE_INDEX)
             if "aux" in out and c.aux_weight > 0:
                 loss = loss + c.aux_weight * F.cross_entropy(out["aux"], y, ignore_index=IGNORE_INDEX)
             if self.teacher is not None:
-                kd = c.distill * self._distill_loss(x, out["out"], y, shared)
+                kd = c.distill * self._distill_loss(out["out"], y, teacher_p)
                 loss = kd if (y == IGNORE_INDEX).all() else loss + kd   # all ignored: the CE is NaN
             if not torch.isfinite(loss):
                 if (y == IGNORE_INDEX).all():
@@ -696,8 +789,11 @@ class Trainer:
 def train(dataset: PseudoLabelDataset | Sequence[tuple[np.ndarray, np.ndarray]] | str | os.PathLike,
           base: str | os.PathLike | tuple[seg.SegmentationModel, Mapping[str, Any]], out: str | os.PathLike,
           config: TrainConfig | None = None, resume: bool = False, progress: bool = True,
-          classes: Mapping[int, Any] | None = None, log: Callable[[str], None] | None = print) -> TrainResult:
-    """Fine-tune ``base`` on pseudo-labels (a bag path, a dataset or a list of ``(rgb, label)``)."""
+          classes: Mapping[int, Any] | None = None, log: Callable[[str], None] | None = print,
+          cache: TeacherCache | None = None) -> TrainResult:
+    """Fine-tune ``base`` on pseudo-labels (a bag path, a dataset or a list of ``(rgb, label)``).
+
+    ``cache``: see :class:`Trainer`."""
     if isinstance(dataset, (str, os.PathLike)):
         ds = load_pseudolabel_bag(dataset)
     elif isinstance(dataset, PseudoLabelDataset):
@@ -705,7 +801,7 @@ def train(dataset: PseudoLabelDataset | Sequence[tuple[np.ndarray, np.ndarray]] 
     else:
         ds = PseudoLabelDataset([(np.asarray(r), np.asarray(t)) for r, t in dataset],
                                 parse_classes({str(k): v for k, v in (classes or {}).items()}))
-    trainer = Trainer(base, ds, out, config, progress=progress, log=log)
+    trainer = Trainer(base, ds, out, config, progress=progress, log=log, cache=cache)
     if resume:
         trainer.resume()
     return trainer.fit()

@@ -268,6 +268,9 @@ def run_scene(data: SceneData, cfg: BenchConfig, scene_dir: Path, log: Log, opti
     adapted_models: dict[str, Any] = {}
 
     train_colors = [r.color for r in records]
+    # every method fine-tunes the same base model on the same frames with the same seed: the same crops,
+    # so the frozen backbone's output and the base model's targets are computed once for all of them
+    teacher_cache = training.TeacherCache()
 
     def adapt(method: str, pseudolabels: Sequence[np.ndarray], table: dict[int, Any]) -> None:
         t1 = time.perf_counter()
@@ -278,7 +281,7 @@ def run_scene(data: SceneData, cfg: BenchConfig, scene_dir: Path, log: Log, opti
                                     threads=cfg.threads, distill=cfg.distill, train_backbone=cfg.train_backbone)
         tr = training.train([(r.color, p) for r, p in zip(records, pseudolabels)], base=(base_model, base_meta),
                             out=ckpt,
-                            config=tcfg, progress=False, classes=table, log=log.info)
+                            config=tcfg, progress=False, classes=table, log=log.info, cache=teacher_cache)
         st = training.state_path(ckpt)
         if st.exists():
             st.unlink()

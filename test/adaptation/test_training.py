@@ -11,6 +11,7 @@ import torch
 
 from scim_ros.adaptation.training import (
     PseudoLabelDataset,
+    TeacherCache,
     TrainConfig,
     Trainer,
     TrainingError,
@@ -344,6 +345,53 @@ def test_default_fine_tunes_the_heads_only(tmp_path: Path) -> None:
 
     assert moved(False) == (False, True)
     assert moved(True) == (True, True)
+
+
+def test_a_shared_teacher_cache_gives_the_same_model_in_less_work(tmp_path: Path) -> None:
+    """Two methods' pseudo-labels on the same frames and seed: the second trainer takes the frozen backbone's
+    output and the base model's targets from the first one's cache and ends with the same weights, bit for bit,
+    as a trainer without a cache. Another base model never gets the cached entries."""
+    frames = _frames(8)
+    other = [(rgb, np.where(lab == 41, 0, lab).astype(np.uint16)) for rgb, lab in frames]   # another method's labels
+    table = parse_classes({"41": {"name": "c1", "kind": "novel"}})
+    base = _tiny_base()
+    cfg = TrainConfig(epochs=2, lr=2e-3, batch_size=4, crop=32, seed=1, val_block=2, val_every=4, threads=2)
+
+    def run(data: list, name: str, cache: TeacherCache | None, model: tuple = base) -> dict[str, torch.Tensor]:
+        t = Trainer(model, PseudoLabelDataset(data, table), tmp_path / f"{name}.pt", cfg, progress=False, log=None,
+                    cache=cache)
+        t.fit()
+        return t.model.state_dict()
+
+    cache = TeacherCache()
+    run(other, "first", cache)
+    first_misses = cache.misses
+    assert first_misses > 0 and cache.hits == 0
+    cached = run(frames, "cached", cache)
+    assert cache.misses == first_misses and cache.hits == first_misses   # every batch came from the cache
+    plain = run(frames, "plain", None)
+    assert all(torch.equal(cached[k], plain[k]) for k in plain)
+    run(frames, "other_base", cache, _tiny_base(seed=3))
+    assert cache.misses == 2 * first_misses                               # another base model: its own passes
+    small = TeacherCache(max_bytes=1)
+    run(frames, "tiny_cache", small)
+    assert small.entries == {} and small.nbytes == 0
+
+
+def test_the_loss_grid_is_a_setting(tmp_path: Path) -> None:
+    """``loss_stride`` 1 computes the losses on every pixel of a crop, 4 (the default) on the decoder's 1/4 grid;
+    both learn the novel square."""
+    assert TrainConfig().loss_stride == 4
+    with pytest.raises(TrainingError, match="loss_stride"):
+        TrainConfig(loss_stride=0)
+    frames = _frames(8)
+    data = PseudoLabelDataset(frames, parse_classes({"41": {"name": "c1", "kind": "novel"}}))
+    for stride in (1, 4):
+        cfg = TrainConfig(epochs=3, lr=3e-3, batch_size=4, crop=48, seed=0, val_block=2, val_every=4, threads=2,
+                          loss_stride=stride)
+        t = Trainer(_tiny_base(), data, tmp_path / f"s{stride}.pt", cfg, progress=False, log=None)
+        losses = [t.train_epoch() for _ in range(3)]
+        assert losses[-1] < losses[0], (stride, losses)
 
 
 def test_bag_with_repeated_stamps_keeps_the_first_and_counts_the_rest(tmp_path: Path) -> None:
