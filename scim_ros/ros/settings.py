@@ -126,10 +126,12 @@ class DiscoveryNodeSettings:
     device: str = setting('cpu', 'torch device of that model')
     threads: int = setting(2, "torch threads (0 = torch's default)")
     delta: str = setting('checkpoint', "confidence threshold on the rendered uncertainty: 'checkpoint' (the checkpoint's calibrated meta['uncertainty']['delta']), 'percentile' (its meta['uncertainty']['percentile_delta']) or a number, e.g. '-5.5'")
-    max_frames: int = setting(5000, 'frames kept for the finalize step (oldest dropped first, counted)')
-    max_frame_mb: float = setting(1024.0, 'memory the kept frames (colour, labels, features) may take, in MiB '
-                                          '(oldest dropped first, counted as drop_frame_buffer_bytes); 320x240 '
-                                          'with features of every frame takes about 0.8 MiB a frame')
+    max_frames: int = setting(5000, 'frames kept for the finalize step; beyond it the trajectory is thinned '
+                                    'evenly (every other kept frame goes, counted as frame_buffer_thinned)')
+    max_frame_mb: float = setting(1024.0, 'memory the kept frames (colour, labels, features) may take, in MiB; '
+                                          'beyond it the trajectory is thinned evenly as for max_frames. 320x240 '
+                                          'with features of every frame takes about 0.8 MiB a frame, 640x480 '
+                                          'about 3.3 MiB')
     out_dir: str = setting('', 'write trace.csv, trace.png and discovery.json of each run here (empty = nowhere)', read_only=True)
     drain_timeout_s: float = setting(60.0, 'finalize first waits this long for the mapping node to integrate queued frames')
     publish_clusters: bool = setting(True, 'also publish /scim/clusters')

@@ -536,7 +536,10 @@ DISCOVERY_OVERRIDES = dict(delta="1.0", frame_step=2, samples_per_frame=40, n_ca
 
 
 @pytest.mark.slow
-def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tiny_scene):
+@pytest.mark.parametrize("max_frames", [0, 6], ids=["all_kept", "thinned"])
+def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tiny_scene, max_frames):
+    """Finalize refuses before frames and while running, then publishes pseudo-labels for every kept frame. With
+    ``max_frames`` 6 of 12 frames, the buffer keeps every other frame of the whole trajectory (counted)."""
     from geometry_msgs.msg import PoseStamped
     from std_srvs.srv import Trigger
 
@@ -550,8 +553,9 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     store = MapStore()
     mapping = h.add(MappingNode(store, context=h.ctx, parameter_overrides=overrides(**MAP_OVERRIDES)))
     rendering = h.add(RenderingNode(store, context=h.ctx))
+    extra = {"max_frames": max_frames} if max_frames else {}
     disc = h.add(DiscoveryNode(store, rendering, mapping, segmenter=segmenter, context=h.ctx,
-                               parameter_overrides=overrides(**DISCOVERY_OVERRIDES)))
+                               parameter_overrides=overrides(**DISCOVERY_OVERRIDES, **extra)))
     pseudo = h.listen("/scim/pseudolabels", Image)
     clusters = h.listen("/scim/clusters", Image)
     classes = h.listen("/scim/pseudolabels/classes", String, latched_qos())
@@ -587,10 +591,14 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     assert h.spin_until(lambda: bool(done()), 240), statuses(status, "discovery")[-3:]
     final = done()[-1]
     assert final["stage"] == "done", final
-    assert h.spin_until(lambda: len(pseudo) == len(stamps) == len(clusters) and len(classes) == 1, 60)
-    assert [cv.stamp_to_ns(m.header.stamp) for m in pseudo] == stamps
-    assert [cv.stamp_to_ns(m.header.stamp) for m in clusters] == stamps
-    assert final["frames"] == len(stamps) and final["counters"]["pseudolabels_out"] == len(stamps)
+    kept = stamps[::2] if max_frames else stamps
+    frames = [fr for fr in tiny_scene if fr.stamp_ns in set(kept)]
+    assert h.spin_until(lambda: len(pseudo) == len(kept) == len(clusters) and len(classes) == 1, 60)
+    assert [cv.stamp_to_ns(m.header.stamp) for m in pseudo] == kept
+    assert [cv.stamp_to_ns(m.header.stamp) for m in clusters] == kept
+    assert final["frames"] == len(kept) and final["counters"]["pseudolabels_out"] == len(kept)
+    thinned = final["counters"].get("frame_buffer_thinned", 0) + final["counters"].get("frame_buffer_skipped", 0)
+    assert thinned == len(stamps) - len(kept) and "skipped_no_color" not in final["counters"]
     stages = [d["stage"] for d in statuses(status, "discovery")]
     assert {"rendering", "search", "assignment"} <= set(stages)
     table = json.loads(classes[0].data)
@@ -598,7 +606,7 @@ def test_discovery_finalize_before_frames_twice_and_done(h, tiny_checkpoint, tin
     assert final["novel"] == len(novel)
     # the oracle marked the TV uncertain: a novel id covers it
     assert novel and min(novel) >= 41
-    gt = np.concatenate([(fr.labels == 25).ravel() for fr in tiny_scene])
+    gt = np.concatenate([(fr.labels == 25).ravel() for fr in frames])
     pl = np.concatenate([cv.image_to_numpy(m, "mono16").ravel() for m in pseudo])
     # (random features may split it into several clusters: the node's job is that uncertain pixels end up
     # with novel ids, so the union of the novel ids is compared)
@@ -686,22 +694,3 @@ def test_trainer_node_needs_bag_and_out(h):
 
     with pytest.raises(ValueError, match="'bag' is required"):
         TrainerNode(context=h.ctx)
-
-
-def test_frames_kept_for_discovery_are_bounded_in_bytes():
-    """The mapper keeps colour, labels and features per frame within max_frame_mb (oldest dropped, counted)."""
-    from scim_ros.ros.nodes.discovery_node import FrameBuffer
-    from scim_ros.ros.runtime import Counters
-
-    c = Counters()
-    buf = FrameBuffer(max_frames=100, counters=c, max_bytes=3 * 1000 + 10)
-    for s in range(6):
-        buf.put(s, color=np.zeros((10, 100), np.uint8))          # 1000 bytes
-    assert len(buf) == 3 and buf.nbytes == 3000 and c.get("drop_frame_buffer_bytes") == 3
-    buf.put(5, labels=np.zeros(500, np.uint16))                   # a frame grows: the oldest goes
-    assert len(buf) == 2 and buf.nbytes == 3000 and buf.get(3) is None and buf.get(5).labels is not None
-    assert c.get("drop_frame_buffer_bytes") == 4
-    small = FrameBuffer(max_frames=2, counters=c)
-    for s in range(3):
-        small.put(s, color=np.zeros(4, np.uint8))
-    assert len(small) == 2 and c.get("drop_frame_buffer_full") == 1

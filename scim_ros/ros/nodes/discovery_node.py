@@ -9,9 +9,11 @@ the topic contract is still served by each node. Parameters: a params file keyed
 
 The discovery node keeps, per stamp, what the finalize step needs from the stream: colour
 (``/camera/color/image_raw``), single-frame labels (``/scim/semantics/labels``) and the features
-the segmentation node publishes every k-th frame (``/scim/semantics/features``); at most
-``max_frames`` frames (oldest dropped, counted). Frames without features get them recomputed with
-the checkpoint (``model_path``) during discovery.
+the segmentation node publishes every k-th frame (``/scim/semantics/features``), in a
+``discovery.frame_buffer.FrameBuffer`` of at most ``max_frames`` frames and ``max_frame_mb``: beyond
+either, it thins the trajectory evenly (every other kept frame goes, counted), so the frames left
+still cover the whole room. Frames without features get them recomputed with the checkpoint
+(``model_path``) during discovery.
 
 ``/scim/finalize`` (std_srvs/Trigger) answers at once -- ``success=True "started ..."``; ``False``
 while a run is going on ("already running") or before any frame was integrated -- and a worker
@@ -26,12 +28,10 @@ with counts. A failed run publishes no pseudo-label and the status ``failed`` wi
 
 from __future__ import annotations
 
-import collections
 import math
 import threading
 import time
 import traceback
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ from std_srvs.srv import Trigger
 
 from scim_ros import settings
 from scim_ros.data import conversions as cv
+from scim_ros.discovery.frame_buffer import FrameBuffer
 from scim_ros.discovery.pipeline import DiscoveryConfig
 from scim_ros.errors import ShutdownRequested
 from scim_ros.ros import runtime
@@ -87,55 +88,6 @@ def discovery_config(v: dict[str, Any], delta: float) -> DiscoveryConfig:
     return settings.build(DiscoveryConfig, v, delta=float(delta))
 
 
-@dataclass
-class _Frame:
-    color: np.ndarray | None = None
-    frame_id: str = ""
-    labels: np.ndarray | None = None
-    features: np.ndarray | None = None
-
-    @property
-    def nbytes(self) -> int:
-        return sum(int(a.nbytes) for a in (self.color, self.labels, self.features) if a is not None)
-
-
-class FrameBuffer:
-    """Per-stamp colour / labels / features of the stream, bounded in frames and in bytes (oldest stamp
-    dropped first, counted): a long trajectory cannot exhaust the mapper's memory."""
-
-    def __init__(self, max_frames: int, counters: runtime.Counters, max_bytes: int | None = None) -> None:
-        self.max_frames = int(max_frames)
-        self.max_bytes = None if max_bytes is None else int(max_bytes)
-        self.counters = counters
-        self._frames: collections.OrderedDict[int, _Frame] = collections.OrderedDict()
-        self._lock = threading.Lock()
-        self.nbytes = 0
-
-    def put(self, stamp_ns: int, **parts: Any) -> None:
-        with self._lock:
-            f = self._frames.get(stamp_ns)
-            if f is None:
-                f = self._frames[stamp_ns] = _Frame()
-            self.nbytes -= f.nbytes
-            for k, val in parts.items():
-                setattr(f, k, val)
-            self.nbytes += f.nbytes
-            while len(self._frames) > self.max_frames:
-                self.nbytes -= self._frames.popitem(last=False)[1].nbytes
-                self.counters.inc("drop_frame_buffer_full")
-            while self.max_bytes is not None and self.nbytes > self.max_bytes and self._frames:
-                self.nbytes -= self._frames.popitem(last=False)[1].nbytes
-                self.counters.inc("drop_frame_buffer_bytes")
-
-    def get(self, stamp_ns: int) -> _Frame | None:
-        with self._lock:
-            return self._frames.get(stamp_ns)
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._frames)
-
-
 class DiscoveryNode(Node):
     """Thin shell around ``core.discovery.run_discovery`` on the map of its process."""
 
@@ -154,7 +106,8 @@ class DiscoveryNode(Node):
             segmenter = seg.load_checkpoint(path, device=str(v["device"]))
         self.segmenter = segmenter
         self.delta = resolve_delta(str(v["delta"]), segmenter)
-        self.frames = FrameBuffer(int(v["max_frames"]), self.counters, max_bytes=int(float(v["max_frame_mb"]) * 2**20))
+        self.frames = FrameBuffer(int(v["max_frames"]), max_bytes=int(float(v["max_frame_mb"]) * 2**20),
+                                  on_drop=self.counters.inc)
         cbg = ReentrantCallbackGroup()
         qos = qos_from_params(v)
         g = lambda name, fn: runtime.guarded(self, self.counters, name, fn)  # noqa: E731
@@ -277,13 +230,16 @@ class DiscoveryNode(Node):
         kfs = self.store.snapshot_keyframes()
         # the colour of the last frames may still be in this node's subscription queue
         end = time.monotonic() + float(v["drain_timeout_s"])
-        while time.monotonic() < end and not all(self._has_color(k.stamp_ns) for k in kfs[-5:]):
+        while time.monotonic() < end and not all(self._has_color(k.stamp_ns) or not self.frames.expects(k.stamp_ns)
+                                                 for k in kfs[-5:]):
             self._check_stop()
             time.sleep(0.05)
         records: list[Any] = []
         for i, kf in enumerate(kfs):
             self._check_stop()
             fr = self.frames.get(kf.stamp_ns)
+            if fr is None and not self.frames.expects(kf.stamp_ns):
+                continue   # thinned away by the frame buffer (counted there)
             if fr is None or fr.color is None:
                 self.counters.inc("skipped_no_color")
                 continue
