@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--settings", default="paper,lr1e-4,lr3e-4,lr1e-3",
-                    help="comma list of: paper, lr<LR>, e<EPOCHS> suffixes like lr1e-4_e4")
+                    help="comma list of: paper, lr<LR>, e<EPOCHS>, ls<LOSS_STRIDE> parts like lr1e-4_e4_ls1")
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--crop", type=int, default=96)
     ap.add_argument("--batch-size", type=int, default=8)
@@ -75,12 +75,14 @@ def main() -> None:
     for name in args.settings.split(","):
         cfg = dict(epochs=args.epochs, lr=1e-4, batch_size=args.batch_size, crop=args.crop)
         if name == "paper":
-            cfg.update(lr=1e-5)
+            cfg.update(lr=1e-5, loss_stride=1)
         for part in name.split("_"):
             if part.startswith("lr"):
                 cfg["lr"] = float(part[2:])
             elif part.startswith("e") and part[1:].isdigit():
                 cfg["epochs"] = int(part[1:])
+            elif part.startswith("ls") and part[2:].isdigit():
+                cfg["loss_stride"] = int(part[2:])
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             res = train(PseudoLabelDataset(frames, classes), base, Path(tmp) / "a.pt",
