@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import re
 import shutil
@@ -39,6 +40,53 @@ NODE = f"#!{sys.executable}\n" + textwrap.dedent("""
 """)
 
 
+# a participant of the same domain that only uses another interface (UDP on a non-loopback address, the wider
+# discovery range): which nodes it discovers and how many /net_check messages it receives in 8 s
+STRANGER = f"#!{sys.executable}\n" + textwrap.dedent("""
+    import json, sys, time, rclpy
+    from std_msgs.msg import String
+    rclpy.init(args=sys.argv)
+    node = rclpy.create_node("stranger")
+    got = []
+    node.create_subscription(String, "/net_check", lambda m: got.append(m.data), 10)
+    seen = set()
+    t = time.time()
+    while time.time() - t < 8:
+        rclpy.spin_once(node, timeout_sec=0.1)
+        seen |= set(node.get_node_names())
+    open(sys.argv[1], "w").write(json.dumps({"nodes": sorted(seen), "received": len(got)}))
+""")
+
+STRANGER_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>other_interface</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>{address}</address></interfaceWhiteList>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="stranger" is_default_profile="true">
+    <rtps>
+      <userTransports><transport_id>other_interface</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+
+def _other_interface_address() -> str | None:
+    """An IPv4 address of this host that is not loopback (None when there is none or ``ip`` is missing)."""
+    if shutil.which("ip") is None:
+        return None
+    out = subprocess.run(["ip", "-o", "-4", "addr", "show", "scope", "global"], capture_output=True,
+                         text=True).stdout
+    for m in re.finditer(r"inet (\d+\.\d+\.\d+\.\d+)/", out):
+        return m.group(1)
+    return None
+
+
 def _descendants(pid: int) -> set[int]:
     out = subprocess.run(["ps", "-e", "-o", "pid=,ppid="], capture_output=True, text=True).stdout
     children: dict[int, list[int]] = {}
@@ -64,7 +112,10 @@ def _bound(pids: set[int]) -> set[str]:
     return addrs
 
 
-def _launch_and_watch(tmp: Path, transport: str) -> tuple[set[str], int]:
+def _launch_and_watch(tmp: Path, transport: str,
+                      stranger: str | None = None) -> tuple[set[str], int, dict | None]:
+    """Launch a publisher and a subscriber node with ``transport``; the addresses their processes bound, what
+    the subscriber received, and (with ``stranger``, an address) what a participant on that interface saw."""
     script = tmp / "node.py"
     script.write_text(NODE)
     script.chmod(0o755)
@@ -77,6 +128,15 @@ def _launch_and_watch(tmp: Path, transport: str) -> tuple[set[str], int]:
     env["ROS_DOMAIN_ID"] = str(150 + os.getpid() % 50)
     proc = subprocess.Popen([sys.executable, "-m", "scim_ros.cli.main", "launch", str(cfg)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    other = None
+    if stranger is not None:
+        (tmp / "stranger.py").write_text(STRANGER)
+        (tmp / "stranger.xml").write_text(STRANGER_PROFILE.format(address=stranger))
+        senv = {**env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET",
+                "FASTDDS_DEFAULT_PROFILES_FILE": str(tmp / "stranger.xml")}
+        senv.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        other = subprocess.Popen([sys.executable, str(tmp / "stranger.py"), str(tmp / f"stranger_{transport}.json")],
+                                 env=senv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     seen: set[str] = set()
     t = time.time()
     while proc.poll() is None and time.time() - t < 40:
@@ -84,7 +144,12 @@ def _launch_and_watch(tmp: Path, transport: str) -> tuple[set[str], int]:
         time.sleep(0.5)
     out = proc.communicate(timeout=30)[0]
     assert proc.returncode == 0, out
-    return seen, int(count.read_text())
+    saw = None
+    if other is not None:
+        sout = other.communicate(timeout=30)[0]
+        assert other.returncode == 0, sout
+        saw = json.loads((tmp / f"stranger_{transport}.json").read_text())
+    return seen, int(count.read_text()), saw
 
 
 @pytest.mark.slow
@@ -92,9 +157,26 @@ def _launch_and_watch(tmp: Path, transport: str) -> tuple[set[str], int]:
 def test_default_launch_binds_no_network_address(tmp_path: Path) -> None:
     """The default transport (SHM only) opens no socket at all, yet the nodes talk; the check itself sees
     the sockets of the multi-host transport, which binds every interface."""
-    addrs, received = _launch_and_watch(tmp_path, "shm")
+    addrs, received, _ = _launch_and_watch(tmp_path, "shm")
     assert received > 0
     open_to_network = {a for a in addrs if a == "*" or not ipaddress.ip_address(a.split("%")[0]).is_loopback}
     assert not open_to_network, f"the default launch's nodes bind {sorted(open_to_network)}"
-    addrs, received = _launch_and_watch(tmp_path, "default")
+    addrs, received, _ = _launch_and_watch(tmp_path, "default")
     assert received > 0 and addrs, "with --transport default the nodes use UDP: the check must see its sockets"
+
+
+@pytest.mark.slow
+def test_a_participant_on_another_interface_finds_nothing_of_the_default_graph(tmp_path: Path) -> None:
+    """A participant of the same domain on a non-loopback interface, with the wider discovery range, discovers
+    no node of the default launch and receives none of its messages; the same participant finds and hears the
+    nodes of a launch with ``transport: default`` (the documented multi-host choice), so it can see a graph
+    that is open to the network."""
+    address = _other_interface_address()
+    if address is None:
+        pytest.skip("this host has no non-loopback IPv4 address (or no `ip`) for the other participant")
+    _, received, saw = _launch_and_watch(tmp_path, "shm", stranger=address)
+    assert received > 0 and saw is not None
+    assert set(saw["nodes"]) == {"stranger"} and saw["received"] == 0, saw      # nothing but itself
+    _, received, saw = _launch_and_watch(tmp_path, "default", stranger=address)
+    assert received > 0 and saw is not None
+    assert {"pub", "sub"} <= set(saw["nodes"]) and saw["received"] > 0, saw    # the launcher names them
