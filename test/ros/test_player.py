@@ -243,3 +243,91 @@ def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
     assert all(abs(t - s) <= period for s, t in seen if t > 0), seen[:5]
     assert times == sorted(times)
     assert end_time == stamps[-1]
+
+
+# Listens to the colour images and /tf and logs both (stamps; for /tf frames, translation, rotation).
+TF_LISTENER = textwrap.dedent("""
+    import json, os, sys
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    from tf2_msgs.msg import TFMessage
+    out = sys.argv[1]
+    rclpy.init()
+    node = rclpy.create_node("tf_listener")
+    log = {"images": [], "tf": []}
+    def save():
+        with open(out + ".tmp", "w") as f:
+            json.dump(log, f)
+        os.replace(out + ".tmp", out)
+    def on_image(msg):
+        log["images"].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        save()
+    def on_tf(msg):
+        for t in msg.transforms:
+            tr, q = t.transform.translation, t.transform.rotation
+            log["tf"].append({"stamp": t.header.stamp.sec * 10**9 + t.header.stamp.nanosec,
+                              "parent": t.header.frame_id, "child": t.child_frame_id,
+                              "xyz": [tr.x, tr.y, tr.z], "xyzw": [q.x, q.y, q.z, q.w]})
+        save()
+    q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Image, "/camera/color/image_raw", on_image, q)
+    node.create_subscription(TFMessage, "/tf", on_tf, q)
+    print("listener ready", flush=True)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, Exception):
+        pass
+""")
+
+
+def tf2_msgs_env() -> dict[str, str]:
+    """The environment of a process that imports tf2_msgs from ``$SCIM_TF2_MSGS`` (tools/build_tf2_msgs.sh)."""
+    root = Path(os.environ.get("SCIM_TF2_MSGS", ""))
+    if not os.environ.get("SCIM_TF2_MSGS") or not (root / "COMPLETE").is_file():
+        pytest.skip("tf2_msgs is not installed here: build it with tools/build_tf2_msgs.sh PREFIX and set "
+                    "SCIM_TF2_MSGS=PREFIX/install (CI does)")
+    site = sorted(root.glob("lib/python*/site-packages"))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(site[0]), *filter(None, [env.get("PYTHONPATH")])])
+    env["LD_LIBRARY_PATH"] = os.pathsep.join([str(root / "lib"), *filter(None, [env.get("LD_LIBRARY_PATH")])])
+    return env
+
+
+@pytest.mark.slow
+def test_the_player_replays_tf_where_tf2_msgs_is_installed(small_bag: Path, tmp_path: Path) -> None:
+    """With tf2_msgs (a full ROS install, or tools/build_tf2_msgs.sh) the bag's ``/tf`` goes out with every
+    frame: ``map`` -> the images' frame at the images' stamps, the bag's poses; without it the player says
+    it does not play ``/tf`` and plays the rest."""
+    env = tf2_msgs_env()
+    script, log = tmp_path / "listener.py", tmp_path / "listener.json"
+    script.write_text(TF_LISTENER)
+    listener = subprocess.Popen([sys.executable, str(script), str(log)], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        assert listener.stdout.readline().strip() == "listener ready"
+        args = [sys.executable, "-m", "scim_ros.ros.nodes.player_node", "--ros-args", "-p", f"bag:={small_bag}",
+                "-p", "mode:=lossless", "-p", "done_linger_s:=0.2"]
+        res = subprocess.run(args, capture_output=True, text=True, timeout=60, env=env)
+        time.sleep(0.5)
+    finally:
+        stop(listener)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0 and "not playing" not in out, out
+    got = json.loads(log.read_text())
+    want = {}
+    for _t, _typ, _s, msg in bag.read_messages(small_bag, ["/tf"]):
+        for t in msg.transforms:
+            want[t.header.stamp.sec * 10**9 + t.header.stamp.nanosec] = t
+    frame_ids = {m.header.frame_id for *_x, m in bag.read_messages(small_bag, ["/camera/color/image_raw"])}
+    assert len(want) == N_FRAMES and sorted(got["images"]) == sorted(want), "a transform per frame, at its stamp"
+    assert sorted(g["stamp"] for g in got["tf"]) == sorted(want), "every transform of the bag, once"
+    for g in got["tf"]:
+        w = want[g["stamp"]]
+        assert (g["parent"], {g["child"]}) == ("map", frame_ids)
+        tr, q = w.transform.translation, w.transform.rotation
+        assert g["xyz"] == [tr.x, tr.y, tr.z] and g["xyzw"] == [q.x, q.y, q.z, q.w]
+    # the same bag without tf2_msgs: /tf is named as not played, every frame still goes out
+    res = run_player(f"bag:={small_bag}", "mode:=lossless", "wait_for_subscribers:=0", "done_linger_s:=0.2")
+    out = res.stdout + res.stderr
+    assert res.returncode == 0 and "not playing /tf" in out and f"{N_FRAMES} frames" in out, out
