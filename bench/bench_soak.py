@@ -12,7 +12,7 @@ same run is each process's RSS at the end of the first tenth of the frames (afte
 
 Goal: memory flat after warm-up (growth under 5 % over the last half of the frames) and 0 frames lost.
 The mapper keeps frames for the finalize step within ``discovery.max_frame_mb``: a soak longer than that
-budget shows it as a plateau, and ``drop_frame_buffer_*`` counters in its status.
+budget (or than ``discovery.max_frames``) shows it as a plateau, and ``frame_buffer_thinned`` in its status.
 """
 
 from __future__ import annotations

@@ -46,8 +46,9 @@ from typing import Any, TextIO
 
 import yaml
 
-from scim_ros.errors import LaunchError
+from scim_ros.errors import LaunchError, SettingsError
 from scim_ros.ros.settings import NODES, node_settings
+from scim_ros.settings import coerce
 
 # the shipped launch configs and transport profile: package data, so a wheel, a colcon install and a source
 # checkout find them alike (colcon also installs them to share/scim_ros/config for `ros2 launch`)
@@ -125,7 +126,7 @@ def known_parameters(module: str | None, ros_nodes: list[str]) -> dict[str, set[
 
 def _check_overrides(extra: dict[str, dict[str, Any]], name: str, module: str | None, ros_nodes: list[str]) -> None:
     """``-p`` keys must name a node that reads them: a multi-node process by one of its nodes, and a parameter
-    that node declares (a silently ignored override is worse than an error)."""
+    that node declares (a silently ignored override is worse than an error); values are made the setting's type."""
     if ros_nodes and name in extra and name not in ros_nodes:
         raise LaunchError(f"override {name}.{next(iter(extra[name]))}: {name!r} runs several nodes "
                           f"({', '.join(ros_nodes)}): name the one the parameter belongs to")
@@ -139,6 +140,15 @@ def _check_overrides(extra: dict[str, dict[str, Any]], name: str, module: str | 
             raise LaunchError(f"override {node}.{bad[0]}: node {node!r} has no parameter {bad[0]!r}"
                               + (f" (did you mean {hints[0]!r}?)" if hints else "")
                               + f"; its parameters: {', '.join(sorted(names))}")
+        # in the setting's type, as rclpy wants it (600 for a float is 600.0); a value of another kind is an
+        # error here, before any process starts, instead of a node dying on its parameter type
+        declared = {s.name: s for s in node_settings(node)}
+        given = extra.get(node, {})
+        for key in [k for k in given if k in declared]:
+            try:
+                given[key] = coerce(declared[key], given[key])
+            except SettingsError as exc:
+                raise LaunchError(f"override {node}.{key}: {exc}") from None
 
 
 def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> LaunchConfig:

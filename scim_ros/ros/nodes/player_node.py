@@ -200,7 +200,7 @@ class Player:
             if not self.stop.is_set():
                 self.log.warning("startup_timeout_s passed before subscribers/acknowledging publishers appeared; "
                                  "starting anyway")
-        time.sleep(float(self.cfg["start_delay_s"]))
+        self.stop.wait(float(self.cfg["start_delay_s"]))
 
     def _wait_delivered(self, when: str) -> None:
         """Block until every reliable subscriber acknowledged every message so far (bounded, ends on a stop).
@@ -270,8 +270,9 @@ class Player:
         ftopic = self.cfg["frame_topic"]
         t0_bag: int | None = None
         max_frames = int(self.cfg["max_frames"])
-        self.log.info(f"playing {self.cfg['bag']} ({self.total_frames} frames, {self.cfg['mode']}"
-                      + (f" x{rate}" if realtime else f", waiting for {self.wait_topics or 'nothing'}") + ")")
+        if not self.stop.is_set():  # stopped while waiting for the graph: nothing is played
+            self.log.info(f"playing {self.cfg['bag']} ({self.total_frames} frames, {self.cfg['mode']}"
+                          + (f" x{rate}" if realtime else f", waiting for {self.wait_topics or 'nothing'}") + ")")
         for group in self._groups():
             if self.stop.is_set():
                 break
