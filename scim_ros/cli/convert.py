@@ -16,6 +16,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("-o", "--out", required=True, help="bag folder to create (e.g. bags/scene0707_00)")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     ap.add_argument("--frame-id", default="camera_color_optical_frame", help="frame_id of the camera messages")
+    ap.add_argument("--body-frame", default="camera_link",
+                    help="camera body frame of /tf (map -> it) and /tf_static (it -> --frame-id, REP 103); "
+                         "'' = /tf map -> --frame-id and no /tf_static")
     ap.add_argument("--max-frames", type=int, default=0, help="convert only the first N valid frames (0 = all)")
     ap.add_argument("--label-map", default=None, metavar="TSV",
                     help="ScanNet label tsv (scannetv2-labels.combined.tsv) for label-filt/; default: in the scene "
@@ -32,7 +35,7 @@ def main(argv: list[str]) -> int:
 
     try:
         rep = convert_scene(args.scene, args.out, storage=args.storage, frame_id=args.frame_id,
-                            force=args.force, max_frames=args.max_frames or None, label_map=args.label_map)
+                            body_frame=args.body_frame, force=args.force, max_frames=args.max_frames or None, label_map=args.label_map)
     except (BagError, FileNotFoundError, ValueError) as exc:
         print(f"scim convert: {exc}", file=sys.stderr)
         return 1

@@ -59,6 +59,7 @@ TOPICS = {
     "depth": ("/camera/depth/image_raw", "sensor_msgs/msg/Image"),
     "pose": ("/camera/pose", "geometry_msgs/msg/PoseStamped"),
     "tf": ("/tf", "tf2_msgs/msg/TFMessage"),
+    "tf_static": ("/tf_static", "tf2_msgs/msg/TFMessage"),
     "labels": ("/scim/gt/labels", "sensor_msgs/msg/Image"),
 }
 
@@ -567,6 +568,7 @@ class BagInfo:
     duration_ns: int
     topics: dict[str, tuple[str, int]]  # name -> (type, count)
     metadata: dict[str, Any] = field(default_factory=dict)
+    latched: frozenset[str] = frozenset()  # topics recorded with a transient-local offered QoS
 
 
 def _open_reader(bag: Path) -> Any:
@@ -590,19 +592,23 @@ def _open_reader(bag: Path) -> Any:
 
 
 def bag_info(bag: str | os.PathLike) -> BagInfo:
-    """Summary of a bag (topics, counts, time span) and its raw ``metadata.yaml`` content."""
+    """Summary of a bag (topics, counts, time span, latched topics) and its raw ``metadata.yaml`` content."""
+    from rosbags.interfaces import QosDurability
 
     path = Path(bag)
     reader = _open_reader(path)
     try:
         topics = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+        latched = frozenset(c.topic for c in reader.connections
+                            if any(getattr(q, "durability", None) == QosDurability.TRANSIENT_LOCAL
+                                   for q in getattr(c.ext, "offered_qos_profiles", None) or []))
         try:
             meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         except Exception:
             meta = {}
         return BagInfo(path=path, storage=str(meta.get("storage_identifier", "")), message_count=reader.message_count,
                        start_ns=reader.start_time if reader.message_count else 0, duration_ns=reader.duration,
-                       topics=topics, metadata=meta)
+                       topics=topics, metadata=meta, latched=latched)
     finally:
         reader.close()
 
@@ -675,12 +681,15 @@ class ConvertReport:
 def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "mcap",
                   frame_id: str = "camera_color_optical_frame", world_frame: str = "map", force: bool = False,
                   max_frames: int | None = None, label_map: Any = None,
-                  progress: Callable[[int], None] | None = None) -> ConvertReport:
+                  progress: Callable[[int], None] | None = None, body_frame: str = "camera_link") -> ConvertReport:
     """Convert a ScanNet export folder or ``.sens`` file (or an open ``Scene``) to a bag.
 
     Topics follow the topic contract: colour ``rgb8``, camera info, depth ``16UC1`` (mm), pose
-    (``PoseStamped`` in ``world_frame``) and, when the scene has labels, ``/scim/gt/labels``
-    (``mono16`` NYU40), and ``/tf`` (``world_frame`` -> ``frame_id`` of every pose, for tf2 and RViz). Header and
+    (``PoseStamped`` of ``frame_id`` in ``world_frame``) and, when the scene has labels, ``/scim/gt/labels``
+    (``mono16`` NYU40). TF as a camera driver gives it (REP 103): ``/tf`` ``world_frame`` -> ``body_frame``
+    (x forward, z up) for every pose and, once, transient-local, ``/tf_static`` ``body_frame`` -> ``frame_id``
+    (the optical frame: z forward, x right), so tf2 gives the pose for ``frame_id``; an empty ``body_frame``
+    writes ``/tf`` ``world_frame`` -> ``frame_id`` and no ``/tf_static``. Header and
     bag stamps are the frame's time (``scene.absolute_stamp``: never 0). Frames that cannot be
     converted (among them zero, NaN or non-pinhole intrinsics) are skipped and counted by reason
     (``report.skipped``), together with the frames the scene reader skipped: invalid poses, colour
@@ -716,6 +725,11 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
     try:
         for name, typ in (TOPICS["color"], TOPICS["camera_info"], TOPICS["depth"], TOPICS["pose"], TOPICS["tf"]):
             w.add_topic(name, typ, qos=default_qos(100) if name == TOPICS["tf"][0] else None)
+        if body_frame:
+            if body_frame in (frame_id, world_frame):
+                raise BagError(f"body_frame {body_frame!r} must differ from frame_id and world_frame")
+            w.add_topic(*TOPICS["tf_static"], qos=default_qos(1, transient_local=True))
+        static_written = not body_frame
         for fr in scene.frames():
             if max_frames is not None and frames >= max_frames:
                 break
@@ -741,8 +755,15 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
                                                                    backend="rosbags")),
                     (TOPICS["depth"][0], cv.numpy_to_image(depth_to_mm(depth), "16UC1", hdr, backend="rosbags")),
                     (TOPICS["pose"][0], pose),
-                    (TOPICS["tf"][0], cv.matrix_to_tf_message(fr.pose, whdr, frame_id, backend="rosbags")),
+                    (TOPICS["tf"][0],
+                     cv.matrix_to_tf_message(np.asarray(fr.pose) @ cv.OPTICAL_IN_BODY_INV, whdr, body_frame,
+                                             backend="rosbags") if body_frame else
+                     cv.matrix_to_tf_message(fr.pose, whdr, frame_id, backend="rosbags")),
                 ]
+                if not static_written:
+                    bhdr = cv.make_header(stamp, body_frame, backend="rosbags")
+                    msgs.append((TOPICS["tf_static"][0],
+                                 cv.matrix_to_tf_message(cv.OPTICAL_IN_BODY, bhdr, frame_id, backend="rosbags")))
                 if getattr(fr, "labels", None) is not None:
                     msgs.append((TOPICS["labels"][0], cv.numpy_to_image(np.asarray(fr.labels, dtype=np.uint16),
                                                                          "mono16", hdr, backend="rosbags")))
@@ -757,6 +778,7 @@ def convert_scene(scene_path: Any, out_bag: str | os.PathLike, storage: str = "m
                 if topic == TOPICS["labels"][0] and not has_labels:
                     continue
                 w.write(topic, stamp, msg)
+            static_written = True
             frames += 1
             if progress is not None:
                 progress(frames)

@@ -25,6 +25,7 @@ __all__ = [
     "image_to_numpy", "image_to_rgb", "image_to_depth", "numpy_to_image", "intrinsics_problem",
     "camera_info_to_intrinsics", "make_camera_info",
     "pose_to_matrix", "transform_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry", "matrix_to_tf_message",
+    "OPTICAL_IN_BODY", "OPTICAL_IN_BODY_INV",
     "pointcloud2_to_arrays", "arrays_to_pointcloud2", "pointcloud2_layout", "pack_rgb", "unpack_rgb",
     "IMAGE_ENCODINGS",
 ]
@@ -381,6 +382,14 @@ def matrix_to_odometry(T: np.ndarray, header: Any = None, child_frame_id: str = 
     return t.Odometry(header=_copy_header(header, backend), child_frame_id=child_frame_id,
                       pose=t.PoseWithCovariance(pose=_pose_msg(T, backend), covariance=cov),
                       twist=t.TwistWithCovariance(twist=t.Twist(linear=zero, angular=zero), covariance=cov))
+
+
+# REP 103: a camera's optical frame (z forward, x right, y down) in its body frame (x forward, y left, z up)
+OPTICAL_IN_BODY = np.array([[0.0, 0.0, 1.0, 0.0],
+                            [-1.0, 0.0, 0.0, 0.0],
+                            [0.0, -1.0, 0.0, 0.0],
+                            [0.0, 0.0, 0.0, 1.0]])
+OPTICAL_IN_BODY_INV = OPTICAL_IN_BODY.T.copy()  # a rotation: its inverse is its transpose
 
 
 def matrix_to_tf_message(T: np.ndarray, header: Any, child_frame_id: str, backend: str = "auto") -> Any:

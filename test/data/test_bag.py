@@ -55,7 +55,7 @@ def _check_bag_equals_scene(path: Path, frames: list[Frame]) -> None:
     seen: dict[str, int] = {}
     for topic, typ, stamp, msg in bag.read_messages(path):
         fr = by_stamp[stamp]
-        assert cv.stamp_to_ns((msg.transforms[0] if topic == "/tf" else msg).header.stamp) == stamp
+        assert cv.stamp_to_ns((msg.transforms[0] if topic.startswith("/tf") else msg).header.stamp) == stamp
         seen[topic] = seen.get(topic, 0) + 1
         if topic == "/camera/color/image_raw":
             assert msg.encoding == "rgb8" and msg.header.frame_id == "camera_color_optical_frame"
@@ -75,13 +75,19 @@ def _check_bag_equals_scene(path: Path, frames: list[Frame]) -> None:
             np.testing.assert_array_equal(cv.image_to_numpy(msg), fr.labels)
         elif topic == "/tf":
             (tf,) = msg.transforms
-            assert tf.header.frame_id == "map" and tf.child_frame_id == "camera_color_optical_frame"
-            np.testing.assert_allclose(cv.transform_to_matrix(tf.transform), fr.pose, atol=1e-5)
+            assert tf.header.frame_id == "map" and tf.child_frame_id == "camera_link"
+            # map -> camera_link -> (static) optical frame is the pose of the images' frame
+            np.testing.assert_allclose(cv.transform_to_matrix(tf.transform) @ cv.OPTICAL_IN_BODY, fr.pose, atol=1e-5)
+        elif topic == "/tf_static":
+            (tf,) = msg.transforms
+            assert (tf.header.frame_id, tf.child_frame_id) == ("camera_link", "camera_color_optical_frame")
+            assert stamp == min(by_stamp), "written once, with the first frame"
+            np.testing.assert_allclose(cv.transform_to_matrix(tf.transform), cv.OPTICAL_IN_BODY, atol=1e-12)
         else:
             raise AssertionError(f"unexpected topic {topic}")
     n = len(frames)
     want = {"/camera/color/image_raw": n, "/camera/depth/image_raw": n, "/camera/color/camera_info": n,
-            "/camera/pose": n, "/tf": n}
+            "/camera/pose": n, "/tf": n, "/tf_static": 1}
     if frames[0].labels is not None:
         want["/scim/gt/labels"] = n
     assert seen == want
@@ -93,6 +99,7 @@ def test_convert_roundtrip_and_metadata(tmp_path: Path, storage: str) -> None:
     rep = bag.convert_scene(_ListScene(frames, skipped=2), tmp_path / "b", storage=storage)
     assert rep.frames == N and rep.has_labels and rep.skipped == {"invalid pose (scene reader)": 2}
     _check_bag_equals_scene(tmp_path / "b", frames)
+    assert bag.bag_info(tmp_path / "b").latched == {"/tf_static"}
     # metadata.yaml as ros2 bag (Jazzy, rosbag2 metadata v9) reads it
     meta = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     for key in ("version", "storage_identifier", "duration", "starting_time", "message_count",
@@ -100,15 +107,17 @@ def test_convert_roundtrip_and_metadata(tmp_path: Path, storage: str) -> None:
                 "files", "custom_data", "ros_distro"):
         assert key in meta, key
     assert meta["version"] == 9 and meta["storage_identifier"] == storage
-    assert meta["message_count"] == 6 * N and meta["starting_time"]["nanoseconds_since_epoch"] == EPOCH_NS + 5
+    assert meta["message_count"] == 6 * N + 1 and meta["starting_time"]["nanoseconds_since_epoch"] == EPOCH_NS + 5
     assert meta["ros_distro"] == "jazzy" and meta["custom_data"]["scim.frames"] == str(N)
     assert meta["duration"]["nanoseconds"] == (N - 1) * 33_333_333
     ext = ".mcap" if storage == "mcap" else ".db3"
     assert meta["relative_file_paths"] == [f"b{ext}"] and (tmp_path / "b" / f"b{ext}").exists()
-    assert meta["files"][0]["path"] == f"b{ext}" and meta["files"][0]["message_count"] == 6 * N
+    assert meta["files"][0]["path"] == f"b{ext}" and meta["files"][0]["message_count"] == 6 * N + 1
     for t in meta["topics_with_message_count"]:
         tm = t["topic_metadata"]
-        assert t["message_count"] == N
+        static = tm["name"] == "/tf_static"
+        assert t["message_count"] == (1 if static else N)
+        assert (tm["offered_qos_profiles"][0]["durability"] == "transient_local") == static
         assert tm["serialization_format"] == "cdr" and tm["type_description_hash"].startswith("RIHS01_")
         qos = tm["offered_qos_profiles"]
         assert isinstance(qos, list) and qos[0]["reliability"] == "reliable" and qos[0]["history"] == "keep_last"
@@ -291,18 +300,24 @@ def test_converted_bag_reads_with_the_mcap_library(tmp_path: Path) -> None:
     with open(tmp_path / "b" / "b.mcap", "rb") as f:
         reader = mcap_reader.make_reader(f, decoder_factories=[decoder.DecoderFactory()])
         summary = reader.get_summary()   # the seeking reader: summary, statistics and index are in place
-        assert summary is not None and summary.statistics.message_count == 6 * N
+        assert summary is not None and summary.statistics.message_count == 6 * N + 1
         topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert topics["/tf"] == "tf2_msgs/msg/TFMessage" and topics["/camera/pose"] == "geometry_msgs/msg/PoseStamped"
+        assert topics["/tf"] == topics["/tf_static"] == "tf2_msgs/msg/TFMessage"
+        assert topics["/camera/pose"] == "geometry_msgs/msg/PoseStamped"
+        durability = {c.topic: c.metadata.get("offered_qos_profiles", "") for c in summary.channels.values()}
+        assert "transient_local" in durability["/tf_static"] and "transient_local" not in durability["/tf"]
         seen: dict[str, list[int]] = {}
+        links: dict[str, tuple[str, str]] = {}
         for _schema, channel, message, msg in reader.iter_decoded_messages():
-            header = msg.transforms[0].header if channel.topic == "/tf" else msg.header
+            header = msg.transforms[0].header if channel.topic.startswith("/tf") else msg.header
             stamp = header.stamp.sec * 10**9 + header.stamp.nanosec
             assert stamp == message.log_time >= EPOCH_NS   # bag time = header time, never 0
             seen.setdefault(channel.topic, []).append(stamp)
-            if channel.topic == "/tf":
+            if channel.topic.startswith("/tf"):
                 tf = msg.transforms[0]
-                assert (tf.header.frame_id, tf.child_frame_id) == ("map", "camera_color_optical_frame")
+                links[channel.topic] = (tf.header.frame_id, tf.child_frame_id)
+    assert links == {"/tf": ("map", "camera_link"), "/tf_static": ("camera_link", "camera_color_optical_frame")}
+    assert len(seen.pop("/tf_static")) == 1
     assert all(len(v) == N for v in seen.values()) and len(seen) == 6
     meta = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     stamps = seen["/camera/color/image_raw"]

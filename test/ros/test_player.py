@@ -12,10 +12,12 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from builders import RandomScene
 
 from scim_ros.data import bag
+from scim_ros.data import conversions as cv
 
 pytestmark = pytest.mark.ros
 N_FRAMES, H, W = 60, 48, 64
@@ -249,13 +251,13 @@ def test_use_sim_time_follows_the_players_clock(small_bag: Path) -> None:
 TF_LISTENER = textwrap.dedent("""
     import json, os, sys
     import rclpy
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
     from tf2_msgs.msg import TFMessage
     out = sys.argv[1]
     rclpy.init()
     node = rclpy.create_node("tf_listener")
-    log = {"images": [], "tf": []}
+    log = {"images": [], "tf": [], "tf_static": []}
     def save():
         with open(out + ".tmp", "w") as f:
             json.dump(log, f)
@@ -263,16 +265,20 @@ TF_LISTENER = textwrap.dedent("""
     def on_image(msg):
         log["images"].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
         save()
-    def on_tf(msg):
+    def on_tf(msg, key="tf"):
         for t in msg.transforms:
             tr, q = t.transform.translation, t.transform.rotation
-            log["tf"].append({"stamp": t.header.stamp.sec * 10**9 + t.header.stamp.nanosec,
-                              "parent": t.header.frame_id, "child": t.child_frame_id,
-                              "xyz": [tr.x, tr.y, tr.z], "xyzw": [q.x, q.y, q.z, q.w]})
+            log[key].append({"stamp": t.header.stamp.sec * 10**9 + t.header.stamp.nanosec,
+                             "parent": t.header.frame_id, "child": t.child_frame_id,
+                             "xyz": [tr.x, tr.y, tr.z], "xyzw": [q.x, q.y, q.z, q.w]})
         save()
     q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(Image, "/camera/color/image_raw", on_image, q)
     node.create_subscription(TFMessage, "/tf", on_tf, q)
+    # as tf2's static listener subscribes: transient-local, so a late subscriber still gets it
+    node.create_subscription(TFMessage, "/tf_static", lambda m: on_tf(m, "tf_static"),
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
     print("listener ready", flush=True)
     try:
         rclpy.spin(node)
@@ -297,8 +303,9 @@ def tf2_msgs_env() -> dict[str, str]:
 @pytest.mark.slow
 def test_the_player_replays_tf_where_tf2_msgs_is_installed(small_bag: Path, tmp_path: Path) -> None:
     """With tf2_msgs (a full ROS install, or tools/build_tf2_msgs.sh) the bag's ``/tf`` goes out with every
-    frame: ``map`` -> the images' frame at the images' stamps, the bag's poses; without it the player says
-    it does not play ``/tf`` and plays the rest."""
+    frame (``map`` -> ``camera_link`` at the images' stamps) and its ``/tf_static`` latched (``camera_link`` ->
+    the images' frame), and the two compose to the bag's poses; without tf2_msgs the player says it does not
+    play them and plays the rest."""
     env = tf2_msgs_env()
     script, log = tmp_path / "listener.py", tmp_path / "listener.json"
     script.write_text(TF_LISTENER)
@@ -319,15 +326,34 @@ def test_the_player_replays_tf_where_tf2_msgs_is_installed(small_bag: Path, tmp_
     for _t, _typ, _s, msg in bag.read_messages(small_bag, ["/tf"]):
         for t in msg.transforms:
             want[t.header.stamp.sec * 10**9 + t.header.stamp.nanosec] = t
+    poses = {cv.stamp_to_ns(m.header.stamp): cv.pose_to_matrix(m)
+             for *_x, m in bag.read_messages(small_bag, ["/camera/pose"])}
     frame_ids = {m.header.frame_id for *_x, m in bag.read_messages(small_bag, ["/camera/color/image_raw"])}
-    assert len(want) == N_FRAMES and sorted(got["images"]) == sorted(want), "a transform per frame, at its stamp"
+    assert len(want) == N_FRAMES and sorted(got["images"]) == sorted(want) == sorted(poses), \
+        "a transform per frame, at its stamp"
     assert sorted(g["stamp"] for g in got["tf"]) == sorted(want), "every transform of the bag, once"
+    (static,) = got["tf_static"]
+    assert (static["parent"], {static["child"]}) == ("camera_link", frame_ids)
+    optical = tf_matrix(static)
     for g in got["tf"]:
         w = want[g["stamp"]]
-        assert (g["parent"], {g["child"]}) == ("map", frame_ids)
+        assert (g["parent"], g["child"]) == ("map", "camera_link")
         tr, q = w.transform.translation, w.transform.rotation
         assert g["xyz"] == [tr.x, tr.y, tr.z] and g["xyzw"] == [q.x, q.y, q.z, q.w]
-    # the same bag without tf2_msgs: /tf is named as not played, every frame still goes out
+        # what tf2 looks up for the images' frame: the camera pose of the bag
+        np.testing.assert_allclose(tf_matrix(g) @ optical, poses[g["stamp"]], atol=1e-6)
+    # the same bag without tf2_msgs: /tf and /tf_static are named as not played, every frame still goes out
     res = run_player(f"bag:={small_bag}", "mode:=lossless", "wait_for_subscribers:=0", "done_linger_s:=0.2")
     out = res.stdout + res.stderr
-    assert res.returncode == 0 and "not playing /tf" in out and f"{N_FRAMES} frames" in out, out
+    assert res.returncode == 0 and "not playing /tf:" in out and "not playing /tf_static" in out, out
+    assert f"{N_FRAMES} frames" in out, out
+
+
+def tf_matrix(t: dict) -> np.ndarray:
+    """4x4 of a logged transform (xyz, quaternion xyzw)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(t["xyzw"]).as_matrix()
+    T[:3, 3] = t["xyz"]
+    return T

@@ -94,7 +94,8 @@ class Player:
                 self.not_played[t] = str(exc)
                 self.log.warning(f"not playing {t}: {exc}")
                 continue
-            self.pubs[t] = node.create_publisher(cls, t, qos)
+            # a topic recorded latched (/tf_static, a class table) is offered latched again, as ros2 bag play does
+            self.pubs[t] = node.create_publisher(cls, t, latched_qos() if t in self.info.latched else qos)
         self.topics = list(self.pubs)
         self.clock_pub = None
         if cfg["publish_clock"]:
