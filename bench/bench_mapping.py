@@ -2,8 +2,10 @@
 
 Runs on the real 7-Scenes frames (``../shared/data/7scenes-redkitchen-300``, 640x480) or,
 when absent, on a synthetic scene (``scim_ros.synth.cache.cached_scene``).  Per voxel size it integrates the
-frames with the semantic update (labels + uncertainty + colour) and, as the baseline in the same
-run, TSDF(+colour)-only integration of the same frames into a second map; then renders every
+frames with the semantic update (labels + uncertainty + colour) and, as the baselines in the same
+run, TSDF + colour integration of the same frames by Open3D itself (``VoxelBlockGrid.integrate``, same voxel
+size, block resolution, truncation and depth range: ``o3d ms``) and the map's own TSDF + colour path without
+semantics (``tsdf-only ms``); then renders every
 ``--render-every``-th pose.  ``--threads`` / ``--torch-threads`` compare Open3D (TBB,
 ``o3d.utility.set_max_threads``) and torch thread counts of the map at the first voxel size.  Labels are a colour quantisation
 (40 classes) and uncertainty the inverse brightness: realistic spatial structure, no network.
@@ -71,14 +73,42 @@ def _same(a, b) -> bool:
             and np.array_equal(a.uncertainty, b.uncertainty, equal_nan=True) and np.array_equal(a.voxel_ids, b.voxel_ids))
 
 
+def _open3d_grid(sem):
+    """Open3D's own TSDF + colour voxel block grid with the map's voxel size, block resolution and capacity."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    v = sem.volume
+    return o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
+                                         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+                                         attr_channels=((1), (1), (3)), voxel_size=v.voxel_size,
+                                         block_resolution=v.block_resolution, block_count=200000,
+                                         device=o3c.Device("CPU:0"))
+
+
+def _open3d_integrate(grid, sem, d: np.ndarray, c: np.ndarray, K: np.ndarray, T: np.ndarray) -> None:
+    """One frame as Open3D integrates it (its tutorial's two calls), from the same numpy inputs as the map."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    v = sem.volume
+    depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d, dtype=np.float32)))
+    color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c, dtype=np.float32) / 255.0))
+    Kt, E = o3c.Tensor(K.astype(np.float64)), o3c.Tensor(np.linalg.inv(T))
+    blocks = grid.compute_unique_block_coordinates(depth, Kt, E, 1.0, v.depth_max, v.trunc_voxels)
+    grid.integrate(blocks, depth, color, Kt, Kt, E, 1.0, v.depth_max, v.trunc_voxels)
+
+
 def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every: int, baseline: bool,
         render_threads: list[tuple[int, int]] = ()) -> dict:
     from scim_ros.mapping.semantic_map import SemanticMap
+    from scim_ros.mapping.threads import thread_limits
 
     kw = dict(voxel_size=voxel, o3d_threads=o3d_threads, torch_threads=torch_threads, block_count=200000)
     sem = SemanticMap(**kw)
     base = SemanticMap(**kw) if baseline else None
-    t_sem, t_sem_part, t_base, t_render, poses = [], [], [], [], []
+    o3d_grid = _open3d_grid(sem) if baseline else None
+    t_sem, t_sem_part, t_base, t_o3d, t_render, poses = [], [], [], [], [], []
     K = None
     for d, c, T, K in frames:
         labels, unc = _semantics(c)
@@ -90,6 +120,10 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
             t0 = time.perf_counter()
             base.integrate(d, K, T, color=c)
             t_base.append(time.perf_counter() - t0)
+            with thread_limits(torch_threads, o3d_threads):
+                t0 = time.perf_counter()
+                _open3d_integrate(o3d_grid, sem, d, c, K, T)
+                t_o3d.append(time.perf_counter() - t0)
         poses.append((T, d))
     h, w = poses[0][1].shape
     errs, errs_rc, cover, cover_rc = [], [], [], []
@@ -137,6 +171,7 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
     return {
         "voxel": voxel, "threads": o3d_threads, "torch_threads": torch_threads, "frames": len(t_sem), "size": f"{w}x{h}",
         "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
+        "open3d_ms": ms(t_o3d),
         "render_ms": ms(t_render), "ref_render_ms": ms(t_ref), "raycast_render_ms": ms(t_rc),
         "seq_render_ms": ms(t_seq), "seq_raycast_render_ms": ms(t_seq_rc),
         "first_mesh_render_ms": 1e3 * t_first_mesh, "renders": len(t_render), "render_mismatches": mismatches,
@@ -185,12 +220,15 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(res)
             print({k: (round(x, 4) if isinstance(x, float) else x) for k, x in res.items()}, flush=True)
     print()
-    print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'frames':>6} {'integr+sem ms':>13} {'sem part ms':>11} {'tsdf-only ms':>12} "
-          f"{'ratio':>6} {'render ms':>9} {'depth err med':>13} {'blocks':>7} {'MB used':>8} {'MB alloc':>8}")
+    print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'frames':>6} {'integr+sem ms':>13} {'sem part ms':>11} {'o3d ms':>7} "
+          f"{'ratio':>6} {'tsdf-only ms':>12} {'ratio':>6} {'render ms':>9} {'depth err med':>13} {'blocks':>7} {'MB used':>8} "
+          f"{'MB alloc':>8}")
     for r in rows:
-        ratio = r["integrate_ms"] / r["tsdf_only_ms"] if r["tsdf_only_ms"] == r["tsdf_only_ms"] else float("nan")
+        ratio = r["integrate_ms"] / r["open3d_ms"]
+        ratio_own = r["integrate_ms"] / r["tsdf_only_ms"]
         print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
-              f"{r['semantic_part_ms']:>11.1f} {r['tsdf_only_ms']:>12.1f} {ratio:>6.2f} {r['render_ms']:>9.1f} "
+              f"{r['semantic_part_ms']:>11.1f} {r['open3d_ms']:>7.1f} {ratio:>6.2f} {r['tsdf_only_ms']:>12.1f} "
+              f"{ratio_own:>6.2f} {r['render_ms']:>9.1f} "
               f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}")
     print(f"\nrendering {rows[0]['size']} (ms per frame, median; render = the default 'mesh' method, raycast = "
           "open3d's TSDF ray caster (the baseline), ref = mesh with fast=False, the float64 per-pixel path; same poses, "
@@ -209,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
               + f" {r['coverage']:>6.3f} {r['coverage_raycast']:>8.3f} {r['depth_err_median_m'] * 100:>4.2f}cm"
               f" {r['depth_err_median_raycast_m'] * 100:>4.2f}cm {r['render_mismatches']:>8d}"
               f" {r['load'][0]:>6.2f}-{r['load'][1]:<6.2f}")
-    print(f"\ngoals: integration with semantics <= 30 ms/frame at 3 cm, rendering <= 40 ms/frame ({rows[0]['size']})")
+    print(f"\ngoals: integration with semantics <= 30 ms/frame at 3 cm and within 1.3x of Open3D's own TSDF + colour "
+          f"integration (o3d ms), rendering <= 40 ms/frame ({rows[0]['size']})")
     return 0
 
 

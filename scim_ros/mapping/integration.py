@@ -20,7 +20,7 @@ import torch
 from scim_ros.errors import MapError, MapFullError
 from scim_ros.mapping import semantics
 from scim_ros.mapping.inputs import check_frame
-from scim_ros.mapping.tensors import from_numpy, to_o3d, to_torch
+from scim_ros.mapping.tensors import from_numpy, gather, scatter_, to_o3d, to_torch
 from scim_ros.mapping.volume import TsdfVolume
 from scim_ros.mapping.voxels import MAX_VOXEL_ID
 
@@ -183,6 +183,8 @@ def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np
     keys = to_torch(bc).to(torch.float32)
     if not bool(found_t.all()):  # cannot happen (all frame blocks were activated); never write blindly
         buf_t, keys = buf_t[found_t], keys[found_t]
+    # gathers and scatters below go through index_select / index_copy_ (tensors.gather / scatter_): the same
+    # values as x[i] and x[i] = y, in a third of the time; every index set is free of repeats
     r, vs, res3 = volume.block_resolution, volume.voxel_size, volume.res3
     R = torch.as_tensor(E[:3, :3], dtype=torch.float32, device=tdev)
     t = torch.as_tensor(E[:3, 3], dtype=torch.float32, device=tdev)
@@ -199,26 +201,26 @@ def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np
     v = torch.floor(cam[:, 1] * inv_z * fy + (cy + 0.5))
     inb = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     sel = inb.nonzero().squeeze(1)                                      # flat voxel rows in view
-    pix = v[sel].to(torch.int64) * W + u[sel].to(torch.int64)
+    pix = gather(v, sel).to(torch.int64) * W + gather(u, sel).to(torch.int64)
     depth_t = torch.from_numpy(d).to(tdev).reshape(-1)
-    dz = depth_t[pix]
-    sdf = dz - z[sel]
+    dz = gather(depth_t, pix)
+    sdf = dz - gather(z, sel)
     trunc = volume.trunc
     upd = (dz > 0) & (sdf >= -trunc)
     k = upd.nonzero().squeeze(1)
-    sel, pix, sdf = sel[k], pix[k], sdf[k]
-    lin = buf_t[torch.div(sel, res3, rounding_mode="floor")] * res3 + sel % res3
+    sel, pix, sdf = gather(sel, k), gather(pix, k), gather(sdf, k)
+    lin = gather(buf_t, torch.div(sel, res3, rounding_mode="floor")) * res3 + sel % res3
     # TSDF + colour (weight 1 per observation)
     tsdf_a = volume.attr("tsdf").reshape(-1)
     w_a = volume.attr("weight").reshape(-1)
-    w = w_a[lin]
+    w = gather(w_a, lin)
     inv = 1.0 / (w + 1.0)
-    tsdf_a[lin] = (tsdf_a[lin] * w + torch.clamp(sdf, max=trunc) / trunc) * inv
+    scatter_(tsdf_a, lin, (gather(tsdf_a, lin) * w + torch.clamp(sdf, max=trunc) / trunc) * inv)
     if color is not None:
         col_a = volume.attr("color").reshape(-1, 3)
-        cin = from_numpy(color).reshape(-1, 3).to(tdev)[pix].to(torch.float32)
-        col_a[lin] = (col_a[lin] * w[:, None] + cin) * inv[:, None]
-    w_a[lin] = w + 1.0
+        cin = gather(from_numpy(color).reshape(-1, 3).to(tdev), pix).to(torch.float32)
+        scatter_(col_a, lin, (gather(col_a, lin) * w[:, None] + cin) * inv[:, None])
+    scatter_(w_a, lin, w + 1.0)
     if labels is None and uncertainty is None:
         return 0.0
     t_sem = time.perf_counter()

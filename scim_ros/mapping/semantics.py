@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from scim_ros.mapping.tensors import from_numpy
+from scim_ros.mapping.tensors import from_numpy, gather, scatter_
 from scim_ros.mapping.volume import TsdfVolume
 
 __all__ = ["class_counts", "counts_int32", "fuse", "gather_counts", "lookup", "u16_inc", "voxel_semantics"]
@@ -90,29 +90,29 @@ def fuse(volume: TsdfVolume, lin: torch.Tensor, pix: torch.Tensor, sdf: torch.Te
     dropped = 0
     vote = sdf.abs() < band
     if labels is not None:
-        lab = from_numpy(labels).reshape(-1).to(tdev)[pix].to(torch.int64)  # gather first, convert the few
+        lab = gather(from_numpy(labels).reshape(-1).to(tdev), pix).to(torch.int64)  # gather first, convert the few
         vote &= lab > 0
     if uncertainty is not None:
-        unc = from_numpy(uncertainty, np.float32).to(tdev).reshape(-1)[pix]
+        unc = gather(from_numpy(uncertainty, np.float32).to(tdev).reshape(-1), pix)
         fin = torch.isfinite(unc)
         dropped = int((vote & ~fin).sum())
         vote &= fin
     idx = vote.nonzero().squeeze(1)
-    lin = lin[idx]
+    lin = gather(lin, idx)   # distinct voxels: every (voxel, class) pair below is written once
     votes = 0
     if labels is not None and idx.numel():
-        cls = lab[idx] - 1
-        counts = volume.attr("counts").reshape(-1, volume.num_classes)
+        flat = lin * volume.num_classes + (gather(lab, idx) - 1)
+        counts = volume.attr("counts").reshape(-1)
         if volume.counts_dtype == "uint16":
             c16 = counts.view(torch.int16)
-            c16[lin, cls] = u16_inc(c16[lin, cls])
+            scatter_(c16, flat, u16_inc(gather(c16, flat)))
         else:
-            counts[lin, cls] += 1.0
+            scatter_(counts, flat, gather(counts, flat) + 1.0)
         votes = int(idx.numel())
     if uncertainty is not None and idx.numel():
         um = volume.attr("unc_mean").reshape(-1)
         uw = volume.attr("unc_weight").reshape(-1)
-        wu = uw[lin]
-        um[lin] = (um[lin] * wu + unc[idx]) / (wu + 1.0)
-        uw[lin] = wu + 1.0
+        wu = gather(uw, lin)
+        scatter_(um, lin, (gather(um, lin) * wu + gather(unc, idx)) / (wu + 1.0))
+        scatter_(uw, lin, wu + 1.0)
     return dropped, votes

@@ -15,7 +15,7 @@ import torch.utils.dlpack as tdl
 
 from scim_ros.errors import MapInputError
 
-__all__ = ["from_numpy", "o3d_device", "to_o3d", "to_torch", "torch_device", "writable"]
+__all__ = ["from_numpy", "gather", "o3d_device", "scatter_", "to_o3d", "to_torch", "torch_device", "writable"]
 
 
 def to_torch(t: o3c.Tensor) -> torch.Tensor:
@@ -57,3 +57,16 @@ def from_numpy(a: np.ndarray, dtype: Any = None) -> torch.Tensor:
     if not (a.flags.writeable and a.flags.c_contiguous):
         a = np.array(a, order="C")
     return torch.from_numpy(a)
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]`` for a 1-D int64 ``idx`` along dim 0, by ``index_select``: the same values, about 3x faster
+    on CPU than advanced indexing, which the per-frame voxel passes do dozens of times (uint16 via int16)."""
+    if x.dtype == torch.uint16:
+        return x.view(torch.int16).index_select(0, idx).view(torch.uint16)
+    return x.index_select(0, idx)
+
+
+def scatter_(x: torch.Tensor, idx: torch.Tensor, values: torch.Tensor) -> None:
+    """``x[idx] = values`` in place for 1-D int64 ``idx`` without repeats, by ``index_copy_``."""
+    x.index_copy_(0, idx, values)
