@@ -202,10 +202,17 @@ def _geometric(ctx: DescriptorContext, record: FrameRecord, cells: Cells) -> np.
 # ------------------------------------------------------------------------------------------------
 
 
+def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c > 0.04045, ((c + 0.055) / 1.055) ** 2.4, c / 12.92)
+
+
+_SRGB_LINEAR_LUT = _srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)  # float32, one per uint8 value
+
+
 def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
-    """sRGB uint8 (..., 3) -> CIE-Lab (D65) float32."""
-    c = np.asarray(rgb, dtype=np.float32) / 255.0
-    c = np.where(c > 0.04045, ((c + 0.055) / 1.055) ** 2.4, c / 12.92)
+    """sRGB uint8 (..., 3) -> CIE-Lab (D65) float32 (uint8 through a table of the same float32 values)."""
+    rgb = np.asarray(rgb)
+    c = _SRGB_LINEAR_LUT[rgb] if rgb.dtype == np.uint8 else _srgb_to_linear(rgb.astype(np.float32) / 255.0)
     m = np.array([[0.4124564, 0.3575761, 0.1804375], [0.2126729, 0.7151522, 0.0721750],
                   [0.0193339, 0.1191920, 0.9503041]], np.float32)
     xyz = c @ m.T / np.array([0.95047, 1.0, 1.08883], np.float32)
@@ -229,13 +236,23 @@ def lbp_codes(gray: np.ndarray) -> np.ndarray:
 
 
 def _box_means(maps: np.ndarray, v: np.ndarray, u: np.ndarray, half: int) -> np.ndarray:
-    """Mean of each channel of ``maps`` (H, W, C) over the patch [v-half, v+half) x [u-half, u+half)."""
+    """Mean of each channel of ``maps`` (H, W, C) over the patch [v-half, v+half) x [u-half, u+half).
+
+    An integral image, float64, but only at the rows and columns where a patch starts or ends: the
+    patches of a frame's cells share a few dozen of them, so one pass of band sums over the maps
+    replaces two full cumulative sums (a tenth of the time)."""
     H, W, C = maps.shape
-    ii = np.zeros((H + 1, W + 1, C), np.float64)
-    ii[1:, 1:] = np.cumsum(np.cumsum(maps, 0, dtype=np.float64), 1)
     y0, y1 = np.clip(v - half, 0, H), np.clip(v + half, 1, H)
     x0, x1 = np.clip(u - half, 0, W), np.clip(u + half, 1, W)
-    s = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+    rows = np.unique(np.concatenate([[0, H], y0, y1]))
+    cols = np.unique(np.concatenate([[0, W], x0, x1]))
+    row_prefix = np.zeros((rows.size, W, C), np.float64)                     # sum of maps[:rows[i]]
+    np.cumsum(np.add.reduceat(maps, rows[:-1], axis=0, dtype=np.float64), 0, out=row_prefix[1:])
+    ii = np.zeros((rows.size, cols.size, C), np.float64)                     # ... and [:, :cols[j]]
+    np.cumsum(np.add.reduceat(row_prefix, cols[:-1], axis=1), 1, out=ii[:, 1:])
+    r0, r1 = np.searchsorted(rows, y0), np.searchsorted(rows, y1)
+    c0, c1 = np.searchsorted(cols, x0), np.searchsorted(cols, x1)
+    s = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
     area = ((y1 - y0) * (x1 - x0)).astype(np.float64)[:, None]
     return s / np.maximum(area, 1)
 

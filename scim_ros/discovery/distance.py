@@ -285,6 +285,7 @@ def assign_nearest(query: Mapping[str, np.ndarray], samples: Mapping[str, np.nda
     coef = {k: dtype(v) for k, v in fused.coefficients.items()}
     sx = {k: np.ascontiguousarray(samples[k][keep], dtype=dtype) for k in fused.names}
     sn = {k: np.einsum("ij,ij->i", v, v) for k, v in sx.items()}
+    sx = {k: -2 * v for k, v in sx.items()}   # q . (-2 s) is -2 (q . s) exactly: one pass fewer per block
     ns = keep.size
     sblock = min(ns, max(1, max_block_elems // max(1, min(batch, m))))
     qblock = max(1, min(batch, max_block_elems // sblock))
@@ -299,7 +300,6 @@ def assign_nearest(query: Mapping[str, np.ndarray], samples: Mapping[str, np.nda
             acc = None
             for k in fused.names:
                 g = qx[k] @ sx[k][s0:s1].T
-                g *= -2
                 g += qn[k][:, None]
                 g += sn[k][None, s0:s1]
                 np.maximum(g, 0, out=g)
