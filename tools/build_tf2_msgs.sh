@@ -17,6 +17,8 @@ VENV_PY=${SCIM_VENV:-$REPO/.venv}/bin/python
 for tool in cmake make c++; do
   command -v "$tool" >/dev/null || { echo "build_tf2_msgs: '$tool' is not installed" >&2; exit 2; }
 done
+"$VENV_PY" -c 'import os, sysconfig; raise SystemExit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' \
+  || { echo "build_tf2_msgs: the headers of $VENV_PY are missing (Python.h; python3-dev on Debian / Ubuntu)" >&2; exit 2; }
 SRC=$PREFIX/src/tf2_msgs BUILD=$PREFIX/build BENV=$PREFIX/buildenv INSTALL=$PREFIX/install
 rm -rf "$BUILD" "$INSTALL"
 mkdir -p "$SRC/msg"
