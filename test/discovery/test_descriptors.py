@@ -197,3 +197,20 @@ def test_foundation_weights_errors(make_record, tmp_path):
         ds.build_dino_vits16(bad)
     with pytest.raises(ds.DescriptorError, match="do not exist"):
         ds.build_imagenet_resnet("resnet50", tmp_path / "missing.pth")
+
+
+def test_visual_patch_means_do_not_depend_on_the_other_cells() -> None:
+    """The patch means come from an integral image at the patches' borders only: a cell's descriptor is the
+    same alone as among a frame's other cells, and equals the plain mean over its patch (clipped at the edges)."""
+    rng = np.random.default_rng(3)
+    img = (rng.random((48, 64, 3)) * 256).astype(np.uint8)
+    v, u = rng.integers(-4, 52, 40), rng.integers(-4, 68, 40)
+    together = ds.visual_descriptor(img, v, u, patch=16)
+    alone = np.concatenate([ds.visual_descriptor(img, v[i:i + 1], u[i:i + 1], patch=16) for i in range(len(v))])
+    np.testing.assert_allclose(together, alone, rtol=0, atol=1e-6)
+    maps = ds.visual_maps(img).astype(np.float64)
+    lab_mean = np.stack([maps[max(0, a - 8):max(1, min(48, a + 8)), max(0, b - 8):max(1, min(64, b + 8)), :3]
+                         .reshape(-1, 3).mean(0) for a, b in zip(v, u)])
+    # the first three entries are the Lab mean before the final L2 normalisation: compare directions
+    np.testing.assert_allclose(together[:, :3] / np.linalg.norm(together[:, :3], axis=1, keepdims=True),
+                               lab_mean / np.linalg.norm(lab_mean, axis=1, keepdims=True), atol=1e-5)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
+import torch
 from box_room import (
     K_SMALL,
     LABEL_BOX,
@@ -24,7 +25,7 @@ from scim_ros.data.classes import palette
 from scim_ros.errors import MapFullError, MapInputError, NoValidDepthError
 from scim_ros.mapping.semantic_map import SemanticMap
 from scim_ros.mapping.surface import Surface
-from scim_ros.mapping.tensors import o3d_device
+from scim_ros.mapping.tensors import gather, o3d_device, scatter_
 from scim_ros.mapping.voxels import MAX_VOXEL_ID
 
 # ----------------------------------------------------------------------------------------------
@@ -450,3 +451,19 @@ def test_real_7scenes_depth_error():
     assert np.mean(valid) > 0.8
     s = m.surface()
     assert len(s) > 10000 and np.isfinite(s.points).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.int16, torch.uint16, torch.int64])
+def test_gather_and_scatter_are_indexing(dtype: torch.dtype) -> None:
+    """``tensors.gather`` / ``scatter_`` (what integration uses for speed) give exactly ``x[i]`` and ``x[i] = y``,
+    uint16 (which index_select lacks) included."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randint(0, 30000, (1000, 3), generator=g).to(dtype)
+    idx = torch.randperm(1000, generator=g)[:300]
+    assert torch.equal(gather(x, idx).to(torch.int64), x.to(torch.int64)[idx])
+    if dtype != torch.uint16:   # torch writes no uint16; the map writes its counts through an int16 view
+        y, want = x.clone(), x.clone()
+        vals = torch.randint(0, 30000, (300, 3), generator=g).to(dtype)
+        scatter_(y, idx, vals)
+        want[idx] = vals
+        assert torch.equal(y, want)
