@@ -146,9 +146,10 @@ def _check_overrides(extra: dict[str, dict[str, Any]], name: str, module: str | 
         given = extra.get(node, {})
         for key in [k for k in given if k in declared]:
             try:
-                given[key] = coerce(declared[key], given[key])
+                value = coerce(declared[key], given[key])
             except SettingsError as exc:
                 raise LaunchError(f"override {node}.{key}: {exc}") from None
+            given[key] = list(value) if isinstance(value, tuple) else value   # a ROS parameter list
 
 
 def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> LaunchConfig:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 
 from scim_ros.ros import launcher
 
@@ -31,7 +32,8 @@ def test_unknown_override_is_an_error(override: str, message: str) -> None:
 
 def test_an_override_takes_its_settings_type() -> None:
     """rclpy refuses an int for a float parameter: ``startup_timeout_s=600`` reaches the node as 600.0."""
-    cfg = launcher.load_config(GRAPH, ["player.startup_timeout_s=600", "discovery.n_calls=12.0"])
+    cfg = launcher.load_config(GRAPH, ["player.startup_timeout_s=600", "discovery.n_calls=12.0",
+                                       "discovery.min_cluster_size=[2, 50]"])
     player = next(n for n in cfg.nodes if n.name == "player")
     mapper = next(n for n in cfg.nodes if n.name == "mapper")
     got = next(p for p in player.params if isinstance(p, dict) and "startup_timeout_s" in p)["startup_timeout_s"]
@@ -39,6 +41,9 @@ def test_an_override_takes_its_settings_type() -> None:
     n_calls = [p["discovery"]["n_calls"] for p in mapper.params
                if isinstance(p, dict) and "n_calls" in p.get("discovery", {})][-1]
     assert n_calls == 12 and isinstance(n_calls, int)
+    mcs = [p["discovery"]["min_cluster_size"] for p in mapper.params
+           if isinstance(p, dict) and "min_cluster_size" in p.get("discovery", {})][-1]
+    assert mcs == [2, 50] and yaml.safe_load(yaml.safe_dump(mcs)) == [2, 50], "a list, as a parameters file holds it"
 
 
 @pytest.mark.parametrize("override, message", [
