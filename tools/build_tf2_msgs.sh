@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Build geometry2's tf2_msgs (the TFMessage type, which /tf carries) against the ROS 2 Jazzy wheels of
 # .venv, into PREFIX/install, for installs without a full ROS: with it the player replays a bag's /tf.
-# A full ROS install has tf2_msgs already and needs none of this. Needs cmake, make and a C/C++ compiler;
+# A full ROS install has tf2_msgs already and needs none of this. Needs cmake, make, a C/C++ compiler and the
+# interpreter's headers (python3-dev);
 # the generators come from the package index into PREFIX/buildenv, at the versions .venv runs.
 #
 #   tools/build_tf2_msgs.sh PREFIX
