@@ -35,7 +35,8 @@ def main(argv: list[str]) -> int:
 
     try:
         rep = convert_scene(args.scene, args.out, storage=args.storage, frame_id=args.frame_id,
-                            body_frame=args.body_frame, force=args.force, max_frames=args.max_frames or None, label_map=args.label_map)
+                            body_frame=args.body_frame, force=args.force, max_frames=args.max_frames or None,
+                            label_map=args.label_map)
     except (BagError, FileNotFoundError, ValueError) as exc:
         print(f"scim convert: {exc}", file=sys.stderr)
         return 1

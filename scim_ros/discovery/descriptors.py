@@ -240,7 +240,7 @@ def _box_means(maps: np.ndarray, v: np.ndarray, u: np.ndarray, half: int) -> np.
 
     An integral image, float64, but only at the rows and columns where a patch starts or ends: the
     patches of a frame's cells share a few dozen of them, so one pass of band sums over the maps
-    replaces two full cumulative sums (a tenth of the time)."""
+    replaces two full cumulative sums (less than half the time)."""
     H, W, C = maps.shape
     y0, y1 = np.clip(v - half, 0, H), np.clip(v + half, 1, H)
     x0, x1 = np.clip(u - half, 0, W), np.clip(u + half, 1, W)
