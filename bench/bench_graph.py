@@ -56,7 +56,7 @@ def offline(scene_path: Path, model: Path, threads: int, voxel_size: float, n: i
 
 
 def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp: Path, transport: str = "shm",
-           voxels_period: float = 2.0, subscribe_voxels: bool = False) -> dict:
+           voxels_period: float = 2.0, subscribe_voxels: bool = False, max_in_flight: int = 0) -> dict:
     import rclpy
     from std_msgs.msg import String
 
@@ -112,7 +112,8 @@ def online(bag: Path, model: Path, threads: int, voxel_size: float, n: int, tmp:
         start("segmentation", ["--params-file", str(seg_p)])
         player = start("player", ["-p", f"bag:={bag}", "-p", "mode:=lossless", "-p", "wait_for_subscribers:=1",
                                   "-p", "wait_for_topics:=[/scim/map/keyframes]", "-p", f"max_frames:={n}",
-                                  "-p", "startup_timeout_s:=120.0", "-p", "start_delay_s:=2.0"])
+                                  "-p", "startup_timeout_s:=120.0", "-p", "start_delay_s:=2.0",
+                                  *(["-p", f"max_in_flight:={max_in_flight}"] if max_in_flight else [])])
         while player.poll() is None or not done:
             rclpy.spin_once(node, timeout_sec=0.1)
             if player.poll() is not None and not done:
@@ -154,7 +155,11 @@ def main() -> int:
     ap.add_argument("--transport", choices=("shm", "default"), default="shm", help="as scim launch's transport:=")
     ap.add_argument("--voxels-period", type=float, default=2.0, help="mapping publish_period_s of /scim/map/voxels (0 = never)")
     ap.add_argument("--subscribe-voxels", action="store_true", help="subscribe to /scim/map/voxels (as RViz would)")
+    ap.add_argument("--max-in-flight", type=int, default=0, help="the player's max_in_flight (0 = its default)")
     a = ap.parse_args()
+    from scim_ros.allocator import keep_freed_memory
+
+    keep_freed_memory()  # the offline loop runs as the node processes do (scim_ros.allocator)
 
     from scim_ros.data import bag as bagmod
     from scim_ros.perception import segmentation as seg
@@ -175,7 +180,7 @@ def main() -> int:
         print(f"offline (one process, segment + integrate): {off['fps']:.2f} frames/s "
               f"({off['segment_ms']:.0f} ms segment + {off['integrate_ms']:.0f} ms integrate per frame)")
         on = online(bag, model, a.threads, a.voxel_size, a.frames, tmp, a.transport, a.voxels_period,
-                    a.subscribe_voxels)
+                    a.subscribe_voxels, a.max_in_flight)
         print(f"online graph (player lossless + segmentation + mapping): {on['fps']:.2f} frames/s "
               f"({on['frames']} frames, {on['timeouts']} timeouts)")
         print(f"ratio online / offline: {on['fps'] / off['fps']:.2f}")

@@ -23,6 +23,11 @@ no other rendering in between to evict the caches.
   python bench/bench_mapping.py --frames 60 --voxels 0.03 --threads 1,2 --torch-threads 1,2
   python bench/bench_mapping.py --voxels 0.02,0.03,0.05 --render-threads 2/1,2/2
 
+The run keeps freed memory as the node processes do (``scim_ros.allocator``; ``--system-malloc``: glibc's
+defaults) and prints the minor page faults per integrate call of the map and of Open3D.  ``--torch-threads``
+matters for the baseline too: a 2-thread torch pool keeps spinning after the map's call and slows Open3D's
+next one, so the 1-thread row is the fair comparison of the two integrators.
+
 Timings on a shared machine are distorted by other load: compare the ratios of one run.
 """
 
@@ -73,6 +78,13 @@ def _same(a, b) -> bool:
             and np.array_equal(a.uncertainty, b.uncertainty, equal_nan=True) and np.array_equal(a.voxel_ids, b.voxel_ids))
 
 
+def _faults() -> int:
+    """Minor page faults of this process so far (a fresh allocation is zero-filled page by page)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def _open3d_grid(sem):
     """Open3D's own TSDF + colour voxel block grid with the map's voxel size, block resolution and capacity."""
     import open3d as o3d
@@ -109,21 +121,24 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
     base = SemanticMap(**kw) if baseline else None
     o3d_grid = _open3d_grid(sem) if baseline else None
     t_sem, t_sem_part, t_base, t_o3d, t_render, poses = [], [], [], [], [], []
+    f_sem, f_o3d = [], []
     K = None
     for d, c, T, K in frames:
         labels, unc = _semantics(c)
-        t0 = time.perf_counter()
+        f0, t0 = _faults(), time.perf_counter()
         sem.integrate(d, K, T, labels, unc, c)
         t_sem.append(time.perf_counter() - t0)
+        f_sem.append(_faults() - f0)
         t_sem_part.append(sem.stats()["last_semantic_ms"] / 1e3)
         if base is not None:
             t0 = time.perf_counter()
             base.integrate(d, K, T, color=c)
             t_base.append(time.perf_counter() - t0)
             with thread_limits(torch_threads, o3d_threads):
-                t0 = time.perf_counter()
+                f0, t0 = _faults(), time.perf_counter()
                 _open3d_integrate(o3d_grid, sem, d, c, K, T)
                 t_o3d.append(time.perf_counter() - t0)
+                f_o3d.append(_faults() - f0)
         poses.append((T, d))
     h, w = poses[0][1].shape
     errs, errs_rc, cover, cover_rc = [], [], [], []
@@ -171,7 +186,8 @@ def run(frames, voxel: float, o3d_threads: int, torch_threads: int, render_every
     return {
         "voxel": voxel, "threads": o3d_threads, "torch_threads": torch_threads, "frames": len(t_sem), "size": f"{w}x{h}",
         "integrate_ms": ms(t_sem), "semantic_part_ms": ms(t_sem_part), "tsdf_only_ms": ms(t_base),
-        "open3d_ms": ms(t_o3d),
+        "open3d_ms": ms(t_o3d), "faults_per_frame": float(np.mean(f_sem)),
+        "open3d_faults_per_frame": float(np.mean(f_o3d)) if f_o3d else float("nan"),
         "render_ms": ms(t_render), "ref_render_ms": ms(t_ref), "raycast_render_ms": ms(t_rc),
         "seq_render_ms": ms(t_seq), "seq_raycast_render_ms": ms(t_seq_rc),
         "first_mesh_render_ms": 1e3 * t_first_mesh, "renders": len(t_render), "render_mismatches": mismatches,
@@ -196,7 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render-threads", default="",
                     help="extra o3d/torch thread pairs to time rendering with, e.g. 2/1,2/2 (every voxel size)")
     ap.add_argument("--synthetic", action="store_true", help="use the synthetic scene even if 7-Scenes exists")
+    ap.add_argument("--system-malloc", action="store_true",
+                    help="keep glibc's default allocator thresholds (the nodes raise them: scim_ros.allocator)")
     args = ap.parse_args(argv)
+    from scim_ros.allocator import keep_freed_memory
+
+    kept = False if args.system_malloc else keep_freed_memory()
 
     import torch
     data = Path(os.environ.get("SCIM_SHARED_DATA", REPO.parent / "shared" / "data")) / "7scenes-redkitchen-300"
@@ -211,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     tthreads = [int(t) for t in args.torch_threads.split(",")]
     rthreads = [tuple(int(x) for x in p.split("/")) for p in args.render_threads.split(",") if p]
     print(f"data: {src}; torch default threads {torch.get_num_threads()}; cpu count {os.cpu_count()}; "
-          f"load avg {os.getloadavg()[0]:.1f}", flush=True)
+          f"load avg {os.getloadavg()[0]:.1f}; allocator thresholds raised (as in the nodes): {kept}", flush=True)
     rows = []
     for i, v in enumerate(voxels):
         combos = [(th, tthreads[0]) for th in threads] + [(threads[0], tt) for tt in tthreads[1:]]
@@ -222,14 +243,15 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"{'voxel':>6} {'o3d thr':>7} {'tch thr':>7} {'frames':>6} {'integr+sem ms':>13} {'sem part ms':>11} {'o3d ms':>7} "
           f"{'ratio':>6} {'tsdf-only ms':>12} {'ratio':>6} {'render ms':>9} {'depth err med':>13} {'blocks':>7} {'MB used':>8} "
-          f"{'MB alloc':>8}")
+          f"{'MB alloc':>8} {'faults':>7} {'o3d flt':>7}")
     for r in rows:
         ratio = r["integrate_ms"] / r["open3d_ms"]
         ratio_own = r["integrate_ms"] / r["tsdf_only_ms"]
         print(f"{r['voxel']:>6.3f} {r['threads']:>7d} {r['torch_threads']:>7d} {r['frames']:>6d} {r['integrate_ms']:>13.1f} "
               f"{r['semantic_part_ms']:>11.1f} {r['open3d_ms']:>7.1f} {ratio:>6.2f} {r['tsdf_only_ms']:>12.1f} "
               f"{ratio_own:>6.2f} {r['render_ms']:>9.1f} "
-              f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}")
+              f"{r['depth_err_median_m'] * 100:>11.2f}cm {r['blocks']:>7d} {r['mb_used']:>8.0f} {r['mb_allocated']:>8.0f}"
+              f" {r['faults_per_frame']:>7.0f} {r['open3d_faults_per_frame']:>7.0f}")
     print(f"\nrendering {rows[0]['size']} (ms per frame, median; render = the default 'mesh' method, raycast = "
           "open3d's TSDF ray caster (the baseline), ref = mesh with fast=False, the float64 per-pixel path; same poses, "
           "interleaved; 1st mesh = the first render of the finished map, marching cubes included; coverage = share of "

@@ -13,7 +13,7 @@ PKG = Path(__file__).resolve().parents[1] / "scim_ros"
 # lowest first: a subpackage may import its own and lower layers only
 LAYERS = ["<root>", "models", "data", "synth", "perception", "mapping", "discovery", "evaluation", "adaptation",
           "ros", "experiments", "cli"]
-ROOT_MODULES = {"scim_ros", "scim_ros.errors", "scim_ros.settings"}
+ROOT_MODULES = {"scim_ros", "scim_ros.allocator", "scim_ros.errors", "scim_ros.settings"}
 
 
 def modules() -> dict[str, Path]:

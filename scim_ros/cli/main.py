@@ -8,6 +8,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from scim_ros.allocator import keep_freed_memory
+
 COMMANDS: dict[str, str] = {
     "synth": "generate synthetic ScanNet-format scenes with ground truth",
     "convert": "convert a ScanNet scene folder or .sens file to a rosbag2",
@@ -33,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"scim: unknown command {name!r} (see 'scim --help')", file=sys.stderr)
         return 2
+    keep_freed_memory()
     module = importlib.import_module(f"scim_ros.cli.{name}")
     return int(module.main(argv[1:]) or 0)
 

@@ -15,6 +15,16 @@ from scim_ros.errors import MapInputError, NoValidDepthError
 __all__ = ["CheckedFrame", "check_frame", "check_intrinsics", "check_pose"]
 
 
+_K_ROW = np.array([0.0, 0.0, 1.0])
+_T_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _close(a: np.ndarray, b: np.ndarray, atol: float = 1e-8) -> bool:
+    """``np.allclose(a, b, atol=atol)`` for the few entries of one row, without its per-call overhead
+    (the map checks every frame's K and pose)."""
+    return bool(np.all(np.abs(a - b) <= atol + 1e-5 * np.abs(b)))
+
+
 def check_intrinsics(K: Any, what: str = "K") -> np.ndarray:
     """3x3 finite pinhole intrinsics with positive focal lengths, as float64."""
     if K is None:
@@ -24,7 +34,7 @@ def check_intrinsics(K: Any, what: str = "K") -> np.ndarray:
         raise MapInputError(f"{what} must be 3x3, got shape {K.shape}")
     if not np.all(np.isfinite(K)):
         raise MapInputError(f"{what} has non-finite entries")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or abs(K[0, 1]) > 1e-9:
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not _close(K[2], _K_ROW) or K[1, 0] != 0 or abs(K[0, 1]) > 1e-9:
         raise MapInputError(f"{what} is not a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx,fy>0: {K.tolist()}")
     return K
 
@@ -38,7 +48,7 @@ def check_pose(T: Any, what: str = "pose", tol: float = 1e-3) -> np.ndarray:
         raise MapInputError(f"{what} must be 4x4, got shape {T.shape}")
     if not np.all(np.isfinite(T)):
         raise MapInputError(f"{what} has non-finite entries (NaN/inf pose)")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol):
+    if not _close(T[3], _T_ROW, atol=tol):
         raise MapInputError(f"{what} last row must be [0,0,0,1], got {T[3].tolist()}")
     R = T[:3, :3]
     err = float(np.abs(R.T @ R - np.eye(3)).max())
@@ -98,9 +108,10 @@ def check_frame(depth: Any, K: Any, pose: Any, labels: Any, uncertainty: Any, co
         if color.dtype != np.uint8:
             raise MapInputError(f"color must be uint8 RGB, got dtype {color.dtype}")
     d = depth.astype(np.float32, copy=True)
-    bad = ~np.isfinite(d) | (d < depth_min) | (d > depth_max)
-    d[bad] = 0.0
-    n_bad = int(bad.sum())
+    ok = (d >= depth_min) & (d <= depth_max)  # False for NaN and +-inf too
+    n_bad = d.size - int(np.count_nonzero(ok))
+    if n_bad:
+        np.copyto(d, 0.0, where=~ok)
     if not np.any(d > 0):
         raise NoValidDepthError(f"depth frame has no valid depth: all {d.size} pixels are 0, non-finite or outside "
                                 f"[{depth_min:g}, {depth_max:g}] m")

@@ -174,7 +174,10 @@ def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np
                 color: np.ndarray | None, semantic_band_voxels: float | None) -> float:
     """One vectorised pass over the voxels of the frame's blocks: TSDF, weight and colour
     (as Open3D's integrator: projective sdf, truncated, running mean) and the semantic votes.
-    Returns the seconds spent on the semantic part."""
+    Returns the seconds spent on the semantic part.
+
+    Vectors of three are held channel-major, (3, n): torch's element-wise kernels run their inner
+    loop along the last dimension, and an inner dimension of 3 costs several times the arithmetic."""
     tdev = volume.tdev
     hm = volume.grid.hashmap()
     buf, found = hm.find(bc)
@@ -183,33 +186,45 @@ def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np
     keys = to_torch(bc).to(torch.float32)
     if not bool(found_t.all()):  # cannot happen (all frame blocks were activated); never write blindly
         buf_t, keys = buf_t[found_t], keys[found_t]
-    # gathers and scatters below go through index_select / index_copy_ (tensors.gather / scatter_): the same
+    # gathers and scatters below go through index_select / scatter_ (tensors.gather / scatter_): the same
     # values as x[i] and x[i] = y, in a third of the time; every index set is free of repeats
     r, vs, res3 = volume.block_resolution, volume.voxel_size, volume.res3
-    R = torch.as_tensor(E[:3, :3], dtype=torch.float32, device=tdev)
-    t = torch.as_tensor(E[:3, 3], dtype=torch.float32, device=tdev)
-    # camera coordinates = R (key * r * vs) + t  +  R (local * vs): per block + per local offset
-    blk = (keys * (r * vs)) @ R.T + t                                   # (M, 3)
-    loc = (volume.local.to(torch.float32) * vs) @ R.T                   # (res3, 3)
-    cam = (blk[:, None, :] + loc[None, :, :]).reshape(-1, 3)           # (M * res3, 3)
-    z = cam[:, 2]
     H, W = d.shape
-    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-    front = z > 1e-6
-    inv_z = torch.where(front, 1.0 / z, torch.zeros_like(z))
-    u = torch.floor(cam[:, 0] * inv_z * fx + (cx + 0.5))  # nearest pixel (pixel centres at integers)
-    v = torch.floor(cam[:, 1] * inv_z * fy + (cy + 0.5))
-    inb = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    sel = inb.nonzero().squeeze(1)                                      # flat voxel rows in view
-    pix = gather(v, sel).to(torch.int64) * W + gather(u, sel).to(torch.int64)
-    depth_t = torch.from_numpy(d).to(tdev).reshape(-1)
-    dz = gather(depth_t, pix)
-    sdf = dz - gather(z, sel)
+    # image coordinates = P (key * r * vs) + p  +  P (local * vs), P = K' R, p = K' t: per block + per local
+    # offset.  K' has the principal point moved by half a pixel, so floor(x / z) is the nearest pixel (pixel
+    # centres at integers); its last row is (0, 0, 1), so the third coordinate is the camera z exactly.
+    Kp = np.array(K, dtype=np.float64)
+    Kp[:2, 2] += 0.5
+    P = torch.as_tensor(Kp @ E[:3, :3], dtype=torch.float32, device=tdev)
+    p = torch.as_tensor(Kp @ E[:3, 3], dtype=torch.float32, device=tdev)
+    blk = torch.addmm(p[:, None], P, keys.T * (r * vs))                 # (3, M)
+    loc = P @ (volume.local.T.to(torch.float32) * vs)                   # (3, res3)
+    x, y, z = (blk[:, :, None] + loc[:, None, :]).reshape(3, -1)        # each (M * res3,), row = k
+    # pixels are looked up in the depth image with a border of zeros, every voxel's pixel clamped onto that
+    # border: a voxel out of view reads depth 0 and is not updated, with no bounds test of its own; behind
+    # the camera (z <= 0) the clamped z only keeps the projection finite, z > 0 rejects those voxels
+    inv_z = z.clamp(min=1e-6).reciprocal()
+    u = torch.floor(x * inv_z).clamp_(-1, W)
+    v = torch.floor(y * inv_z).clamp_(-1, H)
+    Wp = W + 2
+    if (H + 2) * Wp < 2**24:  # float32 holds every pixel index exactly
+        pixp = torch.add(u, v, alpha=Wp).add_(Wp + 1).to(torch.int64)   # (v + 1) * Wp + (u + 1)
+    else:
+        pixp = (v.to(torch.int64) + 1) * Wp + u.to(torch.int64) + 1
+    dpad = torch.zeros((H + 2, Wp), dtype=torch.float32, device=tdev)
+    dpad[1:-1, 1:-1] = torch.from_numpy(d).to(tdev)
+    dz = gather(dpad.reshape(-1), pixp)
+    sdf = dz - z
     trunc = volume.trunc
-    upd = (dz > 0) & (sdf >= -trunc)
-    k = upd.nonzero().squeeze(1)
-    sel, pix, sdf = gather(sel, k), gather(pix, k), gather(sdf, k)
-    lin = gather(buf_t, torch.div(sel, res3, rounding_mode="floor")) * res3 + sel % res3
+    upd = (dz > 0) & (sdf >= -trunc) & (z > 1e-6)
+    k = upd.nonzero().squeeze(1)                                        # flat voxel rows to update
+    pixp, sdf = gather(pixp, k), gather(sdf, k)
+    row = torch.div(pixp, Wp, rounding_mode="floor")                    # v + 1, in [1, H]
+    pix = pixp - (Wp + 1) - 2 * (row - 1)                               # v * W + u
+    if res3 & (res3 - 1) == 0:  # a power of two: shift and mask
+        lin = gather(buf_t, k >> (res3.bit_length() - 1)) * res3 + (k & (res3 - 1))
+    else:
+        lin = gather(buf_t, torch.div(k, res3, rounding_mode="floor")) * res3 + k % res3
     # TSDF + colour (weight 1 per observation)
     tsdf_a = volume.attr("tsdf").reshape(-1)
     w_a = volume.attr("weight").reshape(-1)
@@ -217,9 +232,7 @@ def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np
     inv = 1.0 / (w + 1.0)
     scatter_(tsdf_a, lin, (gather(tsdf_a, lin) * w + torch.clamp(sdf, max=trunc) / trunc) * inv)
     if color is not None:
-        col_a = volume.attr("color").reshape(-1, 3)
-        cin = gather(from_numpy(color).reshape(-1, 3).to(tdev), pix).to(torch.float32)
-        scatter_(col_a, lin, (gather(col_a, lin) * w[:, None] + cin) * inv[:, None])
+        _fuse_colour(volume, lin, pix, w, inv, color)
     scatter_(w_a, lin, w + 1.0)
     if labels is None and uncertainty is None:
         return 0.0
@@ -229,3 +242,16 @@ def _fuse_frame(volume: TsdfVolume, counters: MapCounters, bc: o3c.Tensor, d: np
     counters.dropped_nonfinite_uncertainty += dropped
     counters.label_votes += votes
     return time.perf_counter() - t_sem
+
+
+def _fuse_colour(volume: TsdfVolume, lin: torch.Tensor, pix: torch.Tensor, w: torch.Tensor, inv: torch.Tensor,
+                 color: np.ndarray) -> None:
+    """Running mean of the voxels' colour (weights ``w`` before this frame, ``inv`` = 1 / (w + 1)),
+    through flat channel-major indices: ``(3, n)`` rows of the (voxels, 3) colour array."""
+    tdev = volume.tdev
+    col_a = volume.attr("color").reshape(-1)
+    ch = torch.arange(3, device=tdev)[:, None]
+    lin3 = (lin * 3 + ch).reshape(-1)
+    cin = gather(from_numpy(color).reshape(-1).to(tdev), (pix * 3 + ch).reshape(-1)).to(torch.float32)
+    new = (gather(col_a, lin3).reshape(3, -1) * w + cin.reshape(3, -1)) * inv
+    scatter_(col_a, lin3, new.reshape(-1))

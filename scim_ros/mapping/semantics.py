@@ -16,14 +16,11 @@ from scim_ros.mapping.volume import TsdfVolume
 
 __all__ = ["class_counts", "counts_int32", "fuse", "gather_counts", "lookup", "u16_inc", "voxel_semantics"]
 
-_U16_MAX = 65535
-
 
 def u16_inc(x: torch.Tensor) -> torch.Tensor:
-    """Saturating +1 on uint16 values held in an int16 view (torch cannot write uint16)."""
-    v = x.to(torch.int32) & 0xFFFF
-    v = torch.clamp(v + 1, max=_U16_MAX)
-    return torch.where(v > 32767, v - 65536, v).to(torch.int16)
+    """Saturating +1 on uint16 values held in an int16 view (torch cannot write uint16): 0xFFFF is -1
+    there and stays; every other value + 1 wraps in int16 exactly as the uint16 value increments."""
+    return torch.where(x == -1, x, x + 1)
 
 
 def counts_int32(raw: torch.Tensor) -> torch.Tensor:
@@ -90,18 +87,19 @@ def fuse(volume: TsdfVolume, lin: torch.Tensor, pix: torch.Tensor, sdf: torch.Te
     dropped = 0
     vote = sdf.abs() < band
     if labels is not None:
-        lab = gather(from_numpy(labels).reshape(-1).to(tdev), pix).to(torch.int64)  # gather first, convert the few
-        vote &= lab > 0
+        lab = gather(from_numpy(labels).reshape(-1).to(tdev), pix)  # gather first, convert the voters only
+        vote &= lab != 0
     if uncertainty is not None:
         unc = gather(from_numpy(uncertainty, np.float32).to(tdev).reshape(-1), pix)
         fin = torch.isfinite(unc)
-        dropped = int((vote & ~fin).sum())
-        vote &= fin
+        if not bool(fin.all()):
+            dropped = int((vote & ~fin).sum())
+            vote &= fin
     idx = vote.nonzero().squeeze(1)
     lin = gather(lin, idx)   # distinct voxels: every (voxel, class) pair below is written once
     votes = 0
     if labels is not None and idx.numel():
-        flat = lin * volume.num_classes + (gather(lab, idx) - 1)
+        flat = lin * volume.num_classes + (gather(lab, idx).to(torch.int64) - 1)
         counts = volume.attr("counts").reshape(-1)
         if volume.counts_dtype == "uint16":
             c16 = counts.view(torch.int16)

@@ -133,7 +133,7 @@ class TsdfVolume:
         for a in ATTRIBUTES:
             # unobserved tsdf = +1 (free): the ray caster then strides a truncation per step
             # through unobserved voxels instead of one voxel (weight 0 keeps them out of everything)
-            writable(self.attr(a))[buf] = 1 if a == "tsdf" else 0
+            writable(self.attr(a)).index_fill_(0, buf, 1 if a == "tsdf" else 0)
         n = int(buf.shape[0])
         uids = torch.arange(self.next_uid, self.next_uid + n, dtype=torch.int64, device=self.tdev)
         self.uid[buf] = uids

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from scim_ros.allocator import keep_freed_memory
 from scim_ros.ros.qos import status_qos
 
 STATUS_TOPIC = "/scim/status"
@@ -131,6 +132,33 @@ def wait_acked(publishers: Iterable[Any], timeout_s: float, stop: threading.Even
             return True
         if left <= 0 or stop.is_set():
             return False
+
+
+class AckPacer:
+    """Paces a burst of reliable messages by their subscribers' acknowledgements: one :func:`wait_acked` after
+    every ``every`` messages and one at the end (:meth:`flush`), not one per message. Each wait costs a
+    round trip of the middleware (tens of ms), while a subscriber whose history holds more than ``every``
+    messages loses none in between.  ``timeout_s`` <= 0: never waits."""
+
+    def __init__(self, publishers: Iterable[Any], timeout_s: float, every: int) -> None:
+        self.publishers = list(publishers)
+        self.timeout_s = float(timeout_s)
+        self.every = max(1, int(every))
+        self.unacked = 0
+
+    def sent(self, stop: threading.Event) -> None:
+        """One more message (or set of messages, one per publisher) went out."""
+        self.unacked += 1
+        if self.unacked >= self.every:
+            self.flush(stop)
+
+    def flush(self, stop: threading.Event) -> bool:
+        """Wait for everything sent so far; True when all of it was acknowledged (or nothing was waiting)."""
+        if self.unacked == 0 or self.timeout_s <= 0:
+            self.unacked = 0
+            return True
+        self.unacked = 0
+        return wait_acked(self.publishers, self.timeout_s, stop)
 
 
 class StatusPublisher:
@@ -283,6 +311,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None, threads:
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
+    keep_freed_memory()
     stop = STOP
     stop.install("start-up")
     nodes: list[Any] = []

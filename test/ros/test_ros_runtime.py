@@ -303,3 +303,39 @@ def test_publishing_once_shut_down_is_dropped_not_raised() -> None:
             publish(live, live.create_publisher(String, "/shutdown_test", 10), "not a message")
     finally:
         rclpy.shutdown(context=ctx)
+
+
+class _Publisher:
+    """Stands in for an rclpy publisher: counts the waits for acknowledgements."""
+
+    def __init__(self) -> None:
+        self.waits = 0
+
+    def wait_for_all_acked(self, timeout) -> bool:  # noqa: ANN001 - rclpy's Duration
+        self.waits += 1
+        return True
+
+
+def test_ack_pacer_waits_once_per_window_and_at_the_end() -> None:
+    from scim_ros.ros.runtime import AckPacer
+
+    pubs = [_Publisher(), _Publisher()]
+    pacer = AckPacer(pubs, timeout_s=2.0, every=10)
+    stop = threading.Event()
+    for _ in range(25):
+        pacer.sent(stop)
+    assert [p.waits for p in pubs] == [2, 2]   # after the 10th and the 20th
+    assert pacer.flush(stop)
+    assert [p.waits for p in pubs] == [3, 3]   # the last 5
+    assert pacer.flush(stop)                   # nothing outstanding: no wait
+    assert [p.waits for p in pubs] == [3, 3]
+
+
+def test_ack_pacer_without_timeout_never_waits() -> None:
+    from scim_ros.ros.runtime import AckPacer
+
+    pub = _Publisher()
+    pacer = AckPacer([pub], timeout_s=0.0, every=1)
+    for _ in range(5):
+        pacer.sent(threading.Event())
+    assert pacer.flush(threading.Event()) and pub.waits == 0

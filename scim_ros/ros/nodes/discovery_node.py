@@ -251,6 +251,7 @@ class DiscoveryNode(Node):
                                        K=kf.K, rendering=rendering, pred_labels=fr.labels, features=fr.features,
                                        frame_id=fr.frame_id or kf.frame_id))
             self.status.publish("rendering", (i + 1) / len(kfs), done=i + 1, total=len(kfs))
+        self.renderer.flush_acks(self._stop)
         if not records:
             raise RuntimeError(f"none of the {len(kfs)} keyframes has its colour frame (received "
                                f"{self.counters.get('color_in')} colour frames)")
@@ -275,16 +276,17 @@ class DiscoveryNode(Node):
     def publish_result(self, result: Any, records: list[Any]) -> None:
         """Pseudo-labels (+ clusters) per frame, then the classes (the 'complete' marker); a stop in between
         leaves the classes out, so no reader takes the partial set as complete."""
-        ack = float(self.values["ack_timeout_s"])
+        acks = runtime.AckPacer([self.pub_pseudo, self.pub_clusters], float(self.values["ack_timeout_s"]),
+                                 int(self.values["ack_every"]))
         for rec, pseudo, clusters in zip(records, result.pseudolabels, result.clusters):
             self._check_stop()
             header = cv.make_header(rec.stamp_ns, rec.frame_id, "rclpy")
             self.pub_pseudo.publish(cv.numpy_to_image(pseudo.astype(np.uint16), "mono16", header, "rclpy"))
             if self.values["publish_clusters"]:
                 self.pub_clusters.publish(cv.numpy_to_image(clusters.astype(np.int32), "32SC1", header, "rclpy"))
-            if ack > 0:
-                runtime.wait_acked([self.pub_pseudo, self.pub_clusters], ack, self._stop)
+            acks.sent(self._stop)
             self.counters.inc("pseudolabels_out")
+        acks.flush(self._stop)  # every pseudo-label is with its subscribers before the 'complete' marker
         self._check_stop()
         self.pub_classes.publish(String(data=result.classes_json()))
 

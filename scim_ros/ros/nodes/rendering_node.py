@@ -64,7 +64,7 @@ class RenderingNode(Node):
         self.store = store
         qos_out = make_qos("reliable", int(v["publish_depth"]))
         self.pubs = {k: self.create_publisher(Image, t, qos_out) for k, t in RENDER_TOPICS.items()}
-        self.ack_timeout = float(v["ack_timeout_s"])
+        self.acks = runtime.AckPacer(self.pubs.values(), float(v["ack_timeout_s"]), int(v["ack_every"]))
         self.status = runtime.StatusPublisher(self, counters=self.counters)
         self._cbg = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, KEYFRAMES_SERVICE, self._on_render_keyframes, callback_group=self._cbg)
@@ -88,8 +88,9 @@ class RenderingNode(Node):
             return self.store.map.render(K, pose, int(width), int(height))
 
     def publish(self, rendering: Any, header: Any, stop: threading.Event | None = None) -> None:
-        """The four render images with ``header``; waits for acknowledgements (``ack_timeout_s``) unless this
-        node or the caller (``stop``) is stopping."""
+        """The four render images with ``header``; every ``ack_every`` renderings waits for acknowledgements
+        (``ack_timeout_s``) unless this node or the caller (``stop``) is stopping. The end of a burst calls
+        :meth:`flush_acks`."""
         r = rendering
         msgs = {"depth": cv.numpy_to_image(r.depth.astype(np.float32), "32FC1", header, "rclpy"),
                 "labels": cv.numpy_to_image(r.labels.astype(np.uint16), "mono16", header, "rclpy"),
@@ -97,9 +98,12 @@ class RenderingNode(Node):
                 "voxel_ids": cv.numpy_to_image(r.voxel_ids_int32(), "32SC1", header, "rclpy")}
         for k, m in msgs.items():
             self.pubs[k].publish(m)
-        if self.ack_timeout > 0:
-            runtime.wait_acked(self.pubs.values(), self.ack_timeout, stop or self._stop)
+        self.acks.sent(stop or self._stop)
         self.counters.inc("renderings_out")
+
+    def flush_acks(self, stop: threading.Event | None = None) -> bool:
+        """Wait (``ack_timeout_s``) until the subscribers acknowledged every rendering published so far."""
+        return self.acks.flush(stop or self._stop)
 
     def render_keyframe(self, kf: Keyframe, publish: bool = True, stop: threading.Event | None = None) -> Any:
         """Render one keyframe (and publish it with its own stamp and frame id; ``stop`` as in :meth:`publish`)."""
@@ -134,6 +138,7 @@ class RenderingNode(Node):
                 self.counters.inc("error_render")
                 self.get_logger().error(f"rendering keyframe {kf.stamp_ns} failed: {e}")
             self.status.publish("rendering", (i + 1) / len(kfs))
+        self.flush_acks()
         self.status.publish("rendered", 1.0, keyframes=len(kfs))
 
     def _on_info(self, msg: Any) -> None:
