@@ -154,11 +154,8 @@ class AckPacer:
 
     def flush(self, stop: threading.Event) -> bool:
         """Wait for everything sent so far; True when all of it was acknowledged (or nothing was waiting)."""
-        if self.unacked == 0 or self.timeout_s <= 0:
-            self.unacked = 0
-            return True
-        self.unacked = 0
-        return wait_acked(self.publishers, self.timeout_s, stop)
+        waiting, self.unacked = self.unacked, 0
+        return waiting == 0 or self.timeout_s <= 0 or wait_acked(self.publishers, self.timeout_s, stop)
 
 
 class StatusPublisher:

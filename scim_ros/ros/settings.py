@@ -115,7 +115,7 @@ class RenderingNodeSettings:
     map_device: str = setting('CPU:0', 'standalone only: Open3D device of the loaded map')
     render_requests: bool = setting(False, 'render every PoseStamped on /scim/render/request (K from camera info)')
     publish_depth: int = setting(100, 'history depth of the render publishers (reliable)')
-    ack_timeout_s: float = setting(2.0, 'after every ack_every published renderings (and at the end of a burst) wait up to this long for subscribers to acknowledge it (paces bursts so no reliable subscriber loses one; 0 = no wait)')
+    ack_timeout_s: float = setting(2.0, 'after every ack_every published renderings (and at the end of a burst) wait up to this long for subscribers to acknowledge them (paces bursts so no reliable subscriber loses one; 0 = no wait)')
     ack_every: int = setting(10, 'renderings published between two waits for acknowledgements (within publish_depth: a reliable subscriber never has more outstanding)')
 
 
@@ -136,7 +136,7 @@ class DiscoveryNodeSettings:
     out_dir: str = setting('', 'write trace.csv, trace.png and discovery.json of each run here (empty = nowhere)', read_only=True)
     drain_timeout_s: float = setting(60.0, 'finalize first waits this long for the mapping node to integrate queued frames')
     publish_clusters: bool = setting(True, 'also publish /scim/clusters')
-    ack_timeout_s: float = setting(2.0, 'after every ack_every published result images (and before the classes table) wait up to this long for subscribers to acknowledge it (so a reliable recorder loses none; 0 = no wait)')
+    ack_timeout_s: float = setting(2.0, 'after every ack_every published result images (and before the classes table) wait up to this long for subscribers to acknowledge them (so a reliable recorder loses none; 0 = no wait)')
     ack_every: int = setting(10, 'result images published between two waits for acknowledgements (each wait is a round trip; the publishers keep 100)')
 
 
